@@ -1,0 +1,136 @@
+"""Typed settings: a profile file (YAML in deploy/profiles), then the environment, then the command line.
+
+A profile file holds the common settings at top level and one section per service:
+
+    robot: wf1
+    zenoh: {listen: ["tcp/127.0.0.1:7447"], connect: []}
+    controller: {samples: 2048}
+
+A service declares its tunables once, in a `ServiceSettings` subclass. Environment variables
+`WAYFAST_<SERVICE>_<FIELD>` (nested with `__`) override the profile, and `field=value`
+command-line overrides (dotted for nested fields, values parsed as YAML) override both.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal, Optional, TypeVar
+
+import yaml
+from pydantic import BaseModel, Field
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "profiles"
+ZENOH_DIR = PROFILE_DIR.parent / "zenoh"
+
+
+class ZenohSettings(BaseModel):
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = False
+    gossip_scouting: bool = True
+    config_file: Optional[str] = None  # a zenoh json5 config applied first (relative to deploy/zenoh)
+    # TLS: paths to PEM files; used by tls/ and quic/ endpoints.
+    tls_root_ca: Optional[str] = None
+    tls_cert: Optional[str] = None
+    tls_key: Optional[str] = None
+    tls_verify_name: bool = False
+    # user/password authentication of sessions (usrpwd): this side's credentials, and the
+    # dictionary file a listening side checks them against.
+    user: Optional[str] = None
+    password: Optional[str] = None
+    dictionary_file: Optional[str] = None
+    extra: dict[str, Any] = Field(default_factory=dict)  # raw zenoh config paths -> values
+
+
+class ServiceSettings(BaseSettings):
+    """Settings every service shares; services subclass it and add their own fields."""
+
+    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", validate_default=True)
+
+    robot: str = "wf1"
+    clock: Literal["wall", "sim"] = "wall"
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    diagnostics_period_s: float = Field(1.0, gt=0)
+    log_level: str = "INFO"
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings):
+        # init (command line) > environment > profile file; the profile arrives as `_profile`.
+        return init_settings, env_settings, _ProfileSource(settings_cls)
+
+
+_PROFILE_DATA: dict[str, Any] = {}
+
+
+class _ProfileSource(PydanticBaseSettingsSource):
+    def get_field_value(self, field, field_name):  # pragma: no cover - __call__ is used instead
+        return _PROFILE_DATA.get(field_name), field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        return {k: v for k, v in _PROFILE_DATA.items() if k in self.settings_cls.model_fields}
+
+
+S = TypeVar("S", bound=ServiceSettings)
+
+
+def resolve_profile(profile: str | os.PathLike | None) -> Optional[Path]:
+    if profile is None:
+        profile = os.environ.get("WAYFAST_PROFILE")
+        if not profile:
+            return None
+    path = Path(profile)
+    if not path.suffix:
+        path = PROFILE_DIR / f"{profile}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"profile {profile!r} not found (looked for {path})")
+    return path
+
+
+def read_profile(profile: str | os.PathLike | None) -> dict[str, Any]:
+    path = resolve_profile(profile)
+    if path is None:
+        return {}
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"profile {path} must be a mapping")
+    return data
+
+
+def parse_overrides(overrides: list[str] | None) -> dict[str, Any]:
+    """["samples=4096", "zenoh.listen=[tcp/127.0.0.1:7447]"] -> nested dict."""
+    out: dict[str, Any] = {}
+    for item in overrides or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r} is not field=value")
+        node = out
+        *parents, leaf = key.strip().split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = yaml.safe_load(raw)
+    return out
+
+
+def _deep_merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_settings(cls: type[S], service: str, profile=None, overrides: list[str] | None = None) -> S:
+    """Build `cls` for `service` from the profile, the environment and `overrides`."""
+    data = read_profile(profile)
+    section = data.get(service) or {}
+    if not isinstance(section, dict):
+        raise ValueError(f"profile section {service!r} must be a mapping")
+    common_keys = {k: v for k, v in data.items() if k in ServiceSettings.model_fields}
+    merged = _deep_merge(common_keys, section)
+    global _PROFILE_DATA
+    _PROFILE_DATA = merged
+    try:
+        return cls(_env_prefix=f"WAYFAST_{service.upper()}_", **parse_overrides(overrides))
+    finally:
+        _PROFILE_DATA = {}

@@ -1,0 +1,75 @@
+"""Key expressions under `wayfast/<robot>/` (DESIGN.md's key table), built in one place."""
+from __future__ import annotations
+
+import re
+
+ROOT = "wayfast"
+_ROBOT_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+# Relative keys of DESIGN.md; service-specific ones take the service name as a suffix.
+GNSS = "sensors/gnss"
+IMU = "sensors/imu"
+RGBD = "sensors/rgbd"
+WHEELS = "sensors/wheels"
+STATE = "state"
+TRAVERSABILITY = "traversability"
+CMD_VEL = "cmd_vel"
+PLAN = "plan"
+GOAL = "goal"
+GOAL_STATUS = "goal/status"
+PERCEPTION_MODEL = "perception/model"
+ESTOP = "estop"
+CLOCK = "clock"
+TRUTH_POSE = "truth/pose"
+TRUTH_TRACTION = "truth/traction"
+TRUTH_TERRAIN = "truth/terrain"
+TRUTH_MAP = "truth/map"
+SIM_EPISODE = "sim/episode"
+OPERATOR_IMAGE = "operator/image"
+
+
+def health(service: str) -> str:
+    return f"health/{service}"
+
+
+def diagnostics(service: str) -> str:
+    return f"diagnostics/{service}"
+
+
+class Keys:
+    """Absolute key expressions for one robot: Keys("wf1").state == "wayfast/wf1/state"."""
+
+    def __init__(self, robot: str):
+        if not _ROBOT_NAME.match(robot):
+            raise ValueError(f"robot name {robot!r} must be letters, digits, '_' or '-'")
+        self.robot = robot
+        self.prefix = f"{ROOT}/{robot}"
+
+    def __call__(self, relative: str) -> str:
+        return f"{self.prefix}/{relative}"
+
+    def relative(self, key: str) -> str:
+        if not key.startswith(self.prefix + "/"):
+            raise ValueError(f"{key!r} is not under {self.prefix}/")
+        return key[len(self.prefix) + 1 :]
+
+    gnss = property(lambda self: self(GNSS))
+    imu = property(lambda self: self(IMU))
+    rgbd = property(lambda self: self(RGBD))
+    wheels = property(lambda self: self(WHEELS))
+    state = property(lambda self: self(STATE))
+    traversability = property(lambda self: self(TRAVERSABILITY))
+    cmd_vel = property(lambda self: self(CMD_VEL))
+    plan = property(lambda self: self(PLAN))
+    goal = property(lambda self: self(GOAL))
+    goal_status = property(lambda self: self(GOAL_STATUS))
+    perception_model = property(lambda self: self(PERCEPTION_MODEL))
+    estop = property(lambda self: self(ESTOP))
+    clock = property(lambda self: self(CLOCK))
+    all = property(lambda self: self("**"))
+
+    def health(self, service: str = "*") -> str:
+        return self(health(service))
+
+    def diagnostics(self, service: str = "*") -> str:
+        return self(diagnostics(service))

@@ -1,0 +1,334 @@
+"""Wire messages: one pydantic model per message type of DESIGN.md, the single source of truth.
+
+Every message carries a `header` (schema name and version, stamp, frame id, sequence).
+Arrays are numpy arrays validated for dtype, rank and finiteness; the codec
+(common.codec) moves them as raw bytes. Floats reject NaN and inf.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Any, ClassVar, Literal, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, WithJsonSchema
+from pydantic.functional_validators import AfterValidator, BeforeValidator
+
+
+def _as_array(value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, (list, tuple)):
+        return np.asarray(value)
+    raise ValueError(f"expected a numpy array, got {type(value).__name__}")
+
+
+def nd(dtype: str | None = None, ndim: int | None = None, shape: tuple | None = None, finite: bool = True):
+    """An ndarray field type: optional dtype, rank and shape (None entries are free), finite floats."""
+
+    def check(a: np.ndarray) -> np.ndarray:
+        if dtype is not None and a.dtype != np.dtype(dtype):
+            if a.dtype.kind in "iuf" and np.can_cast(a.dtype, dtype, casting="same_kind"):
+                a = a.astype(dtype)
+            else:
+                raise ValueError(f"dtype {a.dtype} where {dtype} is expected")
+        if ndim is not None and a.ndim != ndim:
+            raise ValueError(f"rank {a.ndim} where {ndim} is expected")
+        if shape is not None and (
+            a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape))
+        ):
+            raise ValueError(f"shape {a.shape} where {shape} is expected")
+        if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise ValueError("array holds NaN or inf")
+        return a
+
+    return Annotated[
+        np.ndarray,
+        BeforeValidator(_as_array),
+        AfterValidator(check),
+        PlainSerializer(lambda a: a, return_type=Any),
+        WithJsonSchema({"type": "array"}),
+    ]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(arbitrary_types_allowed=True, allow_inf_nan=False, extra="forbid")
+
+
+class Header(Strict):
+    schema_name: str = ""
+    version: int = 0
+    stamp: float = 0.0
+    frame_id: str = ""
+    seq: int = 0
+
+
+class Message(Strict):
+    """Base of every wire message; subclasses set SCHEMA (and VERSION when the layout changes)."""
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    header: Header = Field(default_factory=Header)
+
+    @classmethod
+    def schema_id(cls) -> str:
+        return f"{cls.SCHEMA}/{cls.VERSION}"
+
+    @property
+    def stamp(self) -> float:
+        return self.header.stamp
+
+
+REGISTRY: dict[str, type[Message]] = {}
+
+
+def message(schema: str, version: int = 1):
+    """Class decorator that names a message's schema and registers it for decoding."""
+
+    def register(cls: type[Message]) -> type[Message]:
+        cls.SCHEMA, cls.VERSION = schema, version
+        key = cls.schema_id()
+        if key in REGISTRY:
+            raise RuntimeError(f"schema {key} registered twice")
+        REGISTRY[key] = cls
+        return cls
+
+    return register
+
+
+# ---------------------------------------------------------------- shared parts
+class CameraInfo(Strict):
+    """Pinhole intrinsics of an image (pixel centre (0, 0) at the top-left pixel's centre)."""
+
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+
+
+class Pose3(Strict):
+    """A 2.5-D pose in the world frame (ENU); angles in radians, ZYX order."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+
+# ---------------------------------------------------------------- sensors
+@message("wayfast.GnssFix")
+class GnssFix(Message):
+    """Local ENU position from the GNSS datum (m)."""
+
+    position: nd("float64", shape=(3,))
+    covariance: nd("float64", shape=(3, 3))
+    fix_quality: int = Field(1, ge=0)  # 0 none, 1 single, 2 differential, 4 RTK fixed
+
+
+@message("wayfast.Imu")
+class Imu(Message):
+    angular_velocity: nd("float64", shape=(3,))  # base frame, rad/s
+    linear_acceleration: nd("float64", shape=(3,))  # base frame, m/s^2 (gravity included)
+    roll: float
+    pitch: float
+    compass_yaw: float  # heading from the magnetometer: true yaw + an unknown constant offset
+
+
+@message("wayfast.RgbdFrame")
+class RgbdFrame(Message):
+    rgb: nd("uint8", shape=(None, None, 3))
+    depth: nd("uint16", ndim=2)  # millimetres, 0 = no return
+    depth_scale: float = Field(0.001, gt=0)  # metres per depth unit
+    camera: CameraInfo
+    T_base_camera: nd("float64", shape=(4, 4))
+
+
+@message("wayfast.WheelSpeeds")
+class WheelSpeeds(Message):
+    """Wheel angular speeds (rad/s), order front-left, front-right, rear-left, rear-right."""
+
+    commanded: nd("float64", shape=(4,))
+    measured: nd("float64", shape=(4,))
+    wheel_radius: float = Field(gt=0)
+
+
+# ---------------------------------------------------------------- estimator
+@message("wayfast.State")
+class State(Message):
+    pose: Pose3
+    v: float = 0.0  # forward speed, m/s
+    omega: float = 0.0  # yaw rate, rad/s
+    mu: float = Field(1.0, ge=0, le=1)
+    nu: float = Field(1.0, ge=0, le=1)
+    compass_offset: float = 0.0
+    covariance: nd("float64", shape=(6, 6))  # over (x, y, yaw, mu, nu, compass_offset)
+    status: Literal["ok", "degraded", "initializing"] = "ok"
+
+
+# ---------------------------------------------------------------- perception
+@message("wayfast.TraversabilityMap")
+class TraversabilityMap(Message):
+    """mu (and optionally nu) in [0, 1], either in image space of a camera frame or as a world BEV grid.
+
+    image: mu[v, u] over the camera image; `camera`, `T_base_camera` and `pose` (the robot's pose at
+    capture) project world points into it.  bev: mu[row, col] with row along +y and col along +x,
+    cell (0, 0) centred at (origin_x, origin_y), `resolution` metres per cell.
+    """
+
+    kind: Literal["image", "bev"]
+    mu: nd("float32", ndim=2)
+    nu: Optional[nd("float32", ndim=2)] = None
+    source_stamp: float = 0.0
+    pose: Pose3 = Field(default_factory=Pose3)
+    camera: Optional[CameraInfo] = None
+    T_base_camera: Optional[nd("float64", shape=(4, 4))] = None
+    max_range: float = Field(5.0, gt=0)
+    origin_x: float = 0.0
+    origin_y: float = 0.0
+    resolution: float = Field(0.1, gt=0)
+    model_id: str = ""
+    inference_ms: float = 0.0
+
+
+# ---------------------------------------------------------------- controller
+@message("wayfast.CmdVel")
+class CmdVel(Message):
+    v: float
+    omega: float
+    mode: Literal["tracking", "recovery", "stopped"] = "tracking"
+
+
+@message("wayfast.Plan")
+class Plan(Message):
+    trajectory: nd("float32", shape=(None, 3))  # optimal (x, y, yaw), world frame
+    controls: nd("float32", shape=(None, 2))
+    rollouts: nd("float32", shape=(None, None, 3))  # a subsample of sampled rollouts
+    rollout_costs: nd("float32", ndim=1)
+    cost_min: float = 0.0
+    cost_mean: float = 0.0
+    solve_ms: float = 0.0
+    samples: int = 0
+
+
+GoalStatusName = Literal["idle", "active", "reached", "failed", "canceled"]
+
+
+@message("wayfast.GoalRequest")
+class GoalRequest(Message):
+    action: Literal["set", "cancel", "get"]
+    x: Optional[float] = None
+    y: Optional[float] = None
+    tolerance: Optional[float] = Field(None, gt=0)
+    client: str = ""
+
+
+@message("wayfast.GoalStatus")
+class GoalStatus(Message):
+    status: GoalStatusName = "idle"
+    goal_x: Optional[float] = None
+    goal_y: Optional[float] = None
+    distance: Optional[float] = None
+    detail: str = ""
+
+
+@message("wayfast.GoalReply")
+class GoalReply(Message):
+    accepted: bool
+    reason: str = ""
+    status: GoalStatus = Field(default_factory=GoalStatus)
+
+
+@message("wayfast.Estop")
+class Estop(Message):
+    engaged: bool  # True: stop now (latched); False: release
+    source: str = ""
+    reason: str = ""
+
+
+# ---------------------------------------------------------------- perception model management
+class ModelInfo(Strict):
+    name: str
+    kind: str  # "builtin" or "checkpoint"
+    card: dict[str, Any] = Field(default_factory=dict)
+
+
+@message("wayfast.ModelRequest")
+class ModelRequest(Message):
+    action: Literal["list", "get", "swap"]
+    name: Optional[str] = None
+    checkpoint: Optional[bytes] = None
+    client: str = ""
+
+
+@message("wayfast.ModelReply")
+class ModelReply(Message):
+    ok: bool
+    error: str = ""
+    active: Optional[ModelInfo] = None
+    models: list[ModelInfo] = Field(default_factory=list)
+
+
+# ---------------------------------------------------------------- infrastructure
+@message("wayfast.Clock")
+class Clock(Message):
+    time: float = Field(ge=0)
+
+
+@message("wayfast.Diagnostics")
+class Diagnostics(Message):
+    service: str
+    status: Literal["ok", "degraded", "error"] = "ok"
+    rates_hz: dict[str, float] = Field(default_factory=dict)
+    latencies_ms: dict[str, float] = Field(default_factory=dict)
+    counters: dict[str, int] = Field(default_factory=dict)
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- simulation (truth is for evaluation only)
+@message("wayfast.TruthPose")
+class TruthPose(Message):
+    pose: Pose3
+    v: float = 0.0
+    omega: float = 0.0
+
+
+@message("wayfast.TruthTraction")
+class TruthTraction(Message):
+    """Actual over commanded speed from the physics (nan-free: 1.0 while the command is ~0)."""
+
+    mu: float
+    nu: float
+    commanded_v: float = 0.0
+    commanded_omega: float = 0.0
+
+
+@message("wayfast.TruthTerrain")
+class TruthTerrain(Message):
+    terrain: str
+
+
+@message("wayfast.EpisodeRequest")
+class EpisodeRequest(Message):
+    action: Literal["reset", "status"]
+    scenario: Optional[str] = None
+    seed: Optional[int] = None
+    start: Optional[Pose3] = None
+    goal_x: Optional[float] = None
+    goal_y: Optional[float] = None
+
+
+@message("wayfast.EpisodeReply")
+class EpisodeReply(Message):
+    ok: bool
+    error: str = ""
+    scenario: str = ""
+    seed: int = 0
+    sim_time: float = 0.0
+    start: Optional[Pose3] = None
+    goal_x: Optional[float] = None
+    goal_y: Optional[float] = None
+    collisions: int = 0
+    stuck: bool = False
+    world_size: float = 0.0

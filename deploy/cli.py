@@ -1,0 +1,42 @@
+"""The `wayfast` command. Each service package contributes its commands in `services/<name>/cli.py`
+through `register(commands, benches)`, so this file only dispatches."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMAND_MODULES = [
+    "deploy.commands",
+    "services.sim.cli",
+    "services.estimator.cli",
+    "services.perception.cli",
+    "services.controller.cli",
+    "services.gateway.cli",
+    "services.perception.training.cli",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wayfast", description="WayFAST navigation stack")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    bench = commands.add_parser("bench", help="benchmarks: a table on the console, --json PATH for figures")
+    benches = bench.add_subparsers(dest="bench", required=True, metavar="NAME")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name and name.startswith(exc.name):
+                continue  # that package has no commands (yet)
+            raise
+        module.register(commands, benches)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,9 @@
+# The whole stack on one machine in the MuJoCo simulation (the default without a robot).
+robot: wf1
+clock: sim
+zenoh:
+  mode: peer
+  connect: ["tcp/127.0.0.1:7447"]
+services: [router, sim, estimator, perception, controller, gateway]
+router:
+  zenoh: {mode: router, listen: ["tcp/127.0.0.1:7447"], connect: []}
