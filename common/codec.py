@@ -25,6 +25,10 @@ class DecodeError(ValueError):
     """A payload that is malformed, of another schema, or fails validation."""
 
 
+class EncodeError(ValueError):
+    """A message holding something msgpack cannot carry (an integer beyond 64 bits, an object)."""
+
+
 def encoding_for(cls: type[Message]) -> str:
     return f"{MIME};{cls.schema_id()}"
 
@@ -33,7 +37,7 @@ def _pack_default(obj):
     if isinstance(obj, np.ndarray):
         a = np.ascontiguousarray(obj)
         # A memoryview packs as msgpack bin without an intermediate bytes copy.
-        return {ARRAY_TAG: [a.dtype.str, list(a.shape), a.data.cast("B")]}
+        return {ARRAY_TAG: [a.dtype.str, list(a.shape), a.data.cast("B") if a.size else b""]}
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
@@ -60,7 +64,10 @@ def _unpack_map(obj: dict):
 def encode(msg: Message) -> bytes:
     header = msg.header
     header.schema_name, header.version = msg.SCHEMA, msg.VERSION
-    return msgpack.packb(msg.model_dump(mode="python"), default=_pack_default, use_bin_type=True)
+    try:
+        return msgpack.packb(msg.model_dump(mode="python"), default=_pack_default, use_bin_type=True)
+    except (TypeError, OverflowError, ValueError) as exc:
+        raise EncodeError(f"cannot encode {msg.schema_id()}: {exc}") from exc
 
 
 def decode(payload: bytes | bytearray | memoryview, cls: type[M], encoding: str | None = None) -> M:

@@ -69,7 +69,7 @@ class _ProfileSource(PydanticBaseSettingsSource):
         return _PROFILE_DATA.get(field_name), field_name, False
 
     def __call__(self) -> dict[str, Any]:
-        return {k: v for k, v in _PROFILE_DATA.items() if k in self.settings_cls.model_fields}
+        return dict(_PROFILE_DATA)  # unknown keys reach validation, so a typo in a profile fails loudly
 
 
 S = TypeVar("S", bound=ServiceSettings)

@@ -1,0 +1,145 @@
+"""`wayfast bench transport`: what the codec costs on the wire, against plain Zenoh bytes.
+
+A child process (spawned, not forked) publishes; this process receives. Latency is
+publish-to-receive on one host's clock: the sender stamps just before encoding, the
+receiver measures after decoding, so encode + transfer + decode + validation are all in.
+The baseline puts the same raw array bytes (prefixed with the send time) with no codec.
+Messages are paced so the figures are latency, not queueing; throughput is measured
+separately by sending back to back.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from common.codec import decode, encode, encoding_for
+from common.messages import CameraInfo, CmdVel, Pose3, State, TraversabilityMap
+from common.session import open_session
+from common.config import ZenohSettings
+from common.testing import connect_zenoh, free_port, listen_zenoh
+
+KEY = "wayfast/bench/transport"
+KINDS = ("map", "raw_map", "state", "cmd_vel")
+
+
+def make_message(kind: str, rng: np.random.Generator):
+    if kind in ("map", "raw_map"):
+        return TraversabilityMap(kind="image", mu=rng.random((240, 424), dtype=np.float32),
+                                 camera=CameraInfo(fx=308.0, fy=308.0, cx=211.5, cy=119.5, width=424, height=240),
+                                 T_base_camera=np.eye(4), pose=Pose3(x=1.0, y=2.0, yaw=0.3), model_id="bench")
+    if kind == "state":
+        return State(pose=Pose3(x=1.0, y=2.0, yaw=0.3), v=0.8, mu=0.7, nu=0.9, covariance=np.eye(6) * 0.01)
+    return CmdVel(v=0.8, omega=0.1)
+
+
+def publisher(port: int, kind: str, count: int, period: float) -> None:
+    """Child process: publish `count` messages of `kind`, every `period` s (0: back to back)."""
+    session = open_session(ZenohSettings(**connect_zenoh(port)))
+    try:
+        rng = np.random.default_rng(0)
+        msg = make_message(kind, rng)
+        cls = type(msg)
+        enc = zenoh.Encoding("application/octet-stream") if kind == "raw_map" else zenoh.Encoding(encoding_for(cls))
+        pub = session.declare_publisher(KEY, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK)
+        raw = msg.mu.tobytes() if kind == "raw_map" else b""
+        time.sleep(1.0)  # let the subscription propagate
+        start = time.perf_counter()
+        for i in range(count):
+            if kind == "raw_map":
+                pub.put(struct.pack("<d", time.time()) + raw)
+            else:
+                msg.header.stamp = time.time()
+                pub.put(encode(msg))
+            if period:
+                target = start + (i + 1) * period
+                while time.perf_counter() < target:
+                    time.sleep(max(0.0, min(0.001, target - time.perf_counter())))
+        pub.put(b"done")
+        time.sleep(0.5)
+    finally:
+        session.close()
+
+
+def measure(kind: str, count: int, period: float) -> dict:
+    port = free_port()
+    session = open_session(ZenohSettings(**listen_zenoh(port)))
+    latencies: list[float] = []
+    nbytes = [0]
+    done = threading.Event()
+    cls = type(make_message(kind, np.random.default_rng(0)))
+    first = [None]
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if payload == b"done":
+            done.set()
+            return
+        if first[0] is None:
+            first[0] = time.perf_counter()
+        if kind == "raw_map":
+            (sent,) = struct.unpack_from("<d", payload)
+            arr = np.frombuffer(payload, dtype=np.float32, offset=8).reshape(240, 424)
+            assert arr.shape == (240, 424)
+        else:
+            sent = decode(payload, cls, str(sample.encoding)).header.stamp
+        latencies.append(time.time() - sent)
+        nbytes[0] += len(payload)
+
+    sub = session.declare_subscriber(KEY, on_sample)
+    child = subprocess.Popen([sys.executable, "-m", "deploy.bench_transport", "--child", str(port), kind,
+                              str(count), str(period)])
+    try:
+        done.wait(60 + count * max(period, 0.01))
+        last = time.perf_counter()
+    finally:
+        child.wait(timeout=30)
+        sub.undeclare()
+        session.close()
+    lat_us = np.array(latencies) * 1e6
+    elapsed = max(last - (first[0] or last), 1e-9)
+    return {"received": len(latencies), "sent": count, "p50_us": float(np.median(lat_us)) if len(lat_us) else None,
+            "p99_us": float(np.percentile(lat_us, 99)) if len(lat_us) else None,
+            "msgs_per_s": len(latencies) / elapsed, "mb_per_s": nbytes[0] / elapsed / 1e6}
+
+
+def run(args: argparse.Namespace) -> int:
+    count = args.count
+    results = {}
+    plan = [("map", 0.02), ("raw_map", 0.02), ("state", 0.005), ("cmd_vel", 0.005)]
+    for kind, period in plan:
+        print(f"latency {kind:8s} ({count} msgs, one every {period * 1e3:.0f} ms) ...", flush=True)
+        results[kind] = measure(kind, count, period)
+    for kind in ("map", "raw_map", "state"):
+        print(f"throughput {kind:8s} (back to back) ...", flush=True)
+        results[kind]["throughput"] = measure(kind, count, 0.0)
+    ratio = results["map"]["p50_us"] / results["raw_map"]["p50_us"]
+    print()
+    print(f"{'message':10} {'p50 us':>9} {'p99 us':>9} {'thru msg/s':>11} {'thru MB/s':>10} {'lost':>5}")
+    for kind, r in results.items():
+        t = r.get("throughput", {})
+        print(f"{kind:10} {r['p50_us']:9.0f} {r['p99_us']:9.0f} {t.get('msgs_per_s', float('nan')):11.0f} "
+              f"{t.get('mb_per_s', float('nan')):10.1f} {r['sent'] - r['received']:5d}")
+    print(f"\nmap codec over raw bytes: ratio {ratio:.2f} (target <= 1.2)")
+    summary = {
+        "map": {"codec_p50_us": results["map"]["p50_us"], "raw_p50_us": results["raw_map"]["p50_us"], "ratio": ratio},
+        "state": {"p50_us": results["state"]["p50_us"], "p99_us": results["state"]["p99_us"]},
+        "cmd_vel": {"p50_us": results["cmd_vel"]["p50_us"], "p99_us": results["cmd_vel"]["p99_us"]},
+        "details": results,
+    }
+    if args.json_path:
+        with open(args.json_path, "w") as f:
+            json.dump(summary, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 6 and sys.argv[1] == "--child":
+        publisher(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]), float(sys.argv[5]))

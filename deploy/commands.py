@@ -1,0 +1,96 @@
+"""`wayfast up`, `wayfast router`, `wayfast status` and `wayfast bench transport`."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from common.cli_options import add_network_args, open_client
+
+
+def register(commands, benches) -> None:
+    up = commands.add_parser("up", help="start a profile's services (sim, robot, laptop) and supervise them")
+    up.add_argument("--profile", default="sim")
+    up.add_argument("--only", help="comma-separated subset of the profile's services")
+    up.add_argument("--log-dir", default="logs")
+    up.add_argument("overrides", nargs="*", help="per-service setting overrides: SERVICE.field=value")
+    up.set_defaults(func=cmd_up)
+
+    router = commands.add_parser("router", help="run a Zenoh router (the profile's rendezvous)")
+    router.add_argument("--profile", default="sim")
+    router.add_argument("overrides", nargs="*")
+    router.set_defaults(func=lambda a: __import__("deploy.router").router.main(["--profile", a.profile, *a.overrides]))
+
+    status = commands.add_parser("status", help="each service up/down (liveliness) with its diagnostics")
+    add_network_args(status)
+    status.add_argument("--wait", type=float, default=2.0, help="seconds to collect diagnostics")
+    status.add_argument("--json", dest="json_path", help="also write the status as JSON")
+    status.set_defaults(func=cmd_status)
+
+    transport = benches.add_parser("transport", help="codec vs raw Zenoh latency and throughput between processes")
+    transport.add_argument("--count", type=int, default=400, help="messages per latency run")
+    transport.add_argument("--json", dest="json_path")
+    transport.set_defaults(func=lambda a: __import__("deploy.bench_transport").bench_transport.run(a))
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from deploy.launcher import Launcher
+
+    only = args.only.split(",") if args.only else None
+    return Launcher(args.profile, only, args.overrides, log_dir=args.log_dir).run()
+
+
+def collect_status(args: argparse.Namespace) -> dict:
+    from common.codec import DecodeError, decode
+    from common.config import read_profile
+    from common.messages import Diagnostics
+
+    session, keys, _ = open_client(args)
+    try:
+        alive = set()
+        for reply in session.liveliness().get(keys.health("*"), timeout=min(args.wait, 2.0)):
+            if reply.ok is not None:
+                alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        diagnostics: dict[str, Diagnostics] = {}
+
+        def on_diag(sample) -> None:
+            try:
+                d = decode(sample.payload.to_bytes(), Diagnostics, str(sample.encoding))
+            except DecodeError:
+                return
+            diagnostics[d.service] = d
+
+        sub = session.declare_subscriber(keys.diagnostics("*"), on_diag)
+        time.sleep(args.wait)
+        sub.undeclare()
+    finally:
+        session.close()
+    expected = [s for s in read_profile(args.profile).get("services", [])]
+    names = sorted(set(expected) | alive | set(diagnostics))
+    return {
+        name: {
+            "up": name in alive,
+            "status": diagnostics[name].status if name in diagnostics else None,
+            "rates_hz": diagnostics[name].rates_hz if name in diagnostics else {},
+            "counters": diagnostics[name].counters if name in diagnostics else {},
+            "detail": diagnostics[name].detail if name in diagnostics else {},
+        }
+        for name in names
+    }
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    report = collect_status(args)
+    print(f"{'service':<12} {'health':<6} {'status':<12} rates / counters")
+    for name, s in report.items():
+        rates = ", ".join(f"{k} {v:.1f} Hz" for k, v in sorted(s["rates_hz"].items()))
+        counters = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items()) if v)
+        print(f"{name:<12} {'up' if s['up'] else 'DOWN':<6} {s['status'] or '-':<12} {rates}"
+              + (f" | {counters}" if counters else ""))
+    if args.json_path:
+        with open(args.json_path, "w") as f:
+            json.dump(report, f, indent=2)
+    return 0 if any(s["up"] for s in report.values()) else 1
+
+

@@ -1,0 +1,150 @@
+"""`wayfast up`: start a profile's services as separate processes, supervise and stop them.
+
+Each service runs as `python -m services.<name> --profile P [overrides]` in its own process
+group. Output is prefixed with the service name on the console and written to
+logs/<name>.log. A service that exits unexpectedly is restarted with exponential backoff
+(reset once it has stayed up for `stable_s`). SIGINT/SIGTERM stop every service: SIGTERM
+first, SIGKILL for any still alive after `grace_s`, so nothing is left running.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, TextIO
+
+from common.config import read_profile, resolve_profile
+
+MODULES = {"router": "deploy.router"}
+
+
+def module_for(service: str) -> str:
+    return MODULES.get(service, f"services.{service}")
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: Optional[subprocess.Popen] = None
+    restarts: int = 0
+    started_at: float = 0.0
+    next_start: float = 0.0
+    backoff: float = 1.0
+    log_file: Optional[TextIO] = None
+    reader: Optional[threading.Thread] = field(default=None, repr=False)
+
+
+class Launcher:
+    def __init__(self, profile: str, services: Optional[list[str]] = None, overrides: Optional[list[str]] = None,
+                 log_dir: str | Path = "logs", grace_s: float = 4.0, stable_s: float = 30.0,
+                 max_backoff_s: float = 30.0, console: TextIO = sys.stdout, env: Optional[dict] = None):
+        path = resolve_profile(profile)
+        if path is None:
+            raise ValueError("a profile is needed")
+        data = read_profile(path)
+        names = services or data.get("services") or []
+        if not names:
+            raise ValueError(f"profile {path} lists no services")
+        self.grace_s, self.stable_s, self.max_backoff_s = grace_s, stable_s, max_backoff_s
+        self.console = console
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._stop = threading.Event()
+        self._print_lock = threading.Lock()
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **(env or {})}
+        per_service: dict[str, list[str]] = {}
+        for item in overrides or []:
+            svc, _, rest = item.partition(".")
+            per_service.setdefault(svc, []).append(rest)
+        self.children = [
+            Child(n, [sys.executable, "-m", module_for(n), "--profile", str(path), *per_service.get(n, [])])
+            for n in names
+        ]
+
+    def _emit(self, child: Child, line: str) -> None:
+        with self._print_lock:
+            self.console.write(f"[{child.name:>10}] {line}")
+            self.console.flush()
+        if child.log_file:
+            child.log_file.write(line)
+            child.log_file.flush()
+
+    def _pump(self, child: Child, proc: subprocess.Popen) -> None:
+        for line in iter(proc.stdout.readline, ""):
+            self._emit(child, line)
+
+    def _start(self, child: Child) -> None:
+        if child.log_file is None:
+            child.log_file = open(self.log_dir / f"{child.name}.log", "a", buffering=1)
+        child.proc = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                      env=self.env, start_new_session=True)
+        child.started_at = time.monotonic()
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
+        child.reader.start()
+        self._emit(child, f"started pid {child.proc.pid}: {' '.join(child.argv[1:])}\n")
+
+    def start(self) -> None:
+        for child in self.children:
+            self._start(child)
+            if child.name == "router":
+                time.sleep(0.5)  # let the rendezvous listen before the others connect
+
+    def poll(self) -> None:
+        """Restart children that died, with backoff."""
+        now = time.monotonic()
+        for child in self.children:
+            proc = child.proc
+            if proc is not None and proc.poll() is not None:
+                up_for = now - child.started_at
+                child.backoff = 1.0 if up_for > self.stable_s else min(child.backoff * 2, self.max_backoff_s)
+                child.next_start = now + child.backoff
+                self._emit(child, f"exited with code {proc.returncode} after {up_for:.1f} s; "
+                                  f"restarting in {child.backoff:.0f} s\n")
+                child.proc = None
+            elif proc is None and now >= child.next_start and not self._stop.is_set():
+                child.restarts += 1
+                self._start(child)
+
+    def run(self) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self._stop.set())
+        self.start()
+        try:
+            while not self._stop.wait(0.2):
+                self.poll()
+        finally:
+            self.stop()
+        return 0
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def stop(self) -> None:
+        self._stop.set()
+        live = [c for c in self.children if c.proc is not None and c.proc.poll() is None]
+        for child in reversed(live):
+            os.killpg(child.proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + self.grace_s
+        for child in live:
+            try:
+                child.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._emit(child, f"did not stop within {self.grace_s:.0f} s: killed\n")
+        for child in self.children:
+            if child.proc is not None:
+                try:
+                    os.killpg(child.proc.pid, signal.SIGKILL)  # the whole group: no grandchild survives
+                except ProcessLookupError:
+                    pass
+                child.proc.wait()
+            if child.reader is not None:
+                child.reader.join(timeout=1.0)
+            if child.log_file:
+                child.log_file.close()
+                child.log_file = None

@@ -1,0 +1,102 @@
+"""Hypothesis strategies that build a valid instance of every wire message."""
+import numpy as np
+from hypothesis import strategies as st
+
+from common import messages as m
+
+finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+unit = st.floats(0.0, 1.0)
+text = st.text(max_size=12)
+
+
+def arrays(dtype, shape):
+    n = int(np.prod(shape))
+    if np.dtype(dtype).kind == "f":
+        elems = st.floats(-1e3, 1e3, allow_nan=False, width=np.dtype(dtype).itemsize * 8)
+    else:
+        info = np.iinfo(dtype)
+        elems = st.integers(int(info.min), int(info.max))
+    return st.lists(elems, min_size=n, max_size=n).map(lambda v: np.array(v, dtype=dtype).reshape(shape))
+
+
+headers = st.builds(m.Header, stamp=st.floats(0, 1e9), frame_id=text, seq=st.integers(0, 2**31))
+poses = st.builds(m.Pose3, x=finite, y=finite, z=finite, roll=finite, pitch=finite, yaw=finite)
+cameras = st.builds(m.CameraInfo, fx=st.floats(1, 2000), fy=st.floats(1, 2000), cx=finite, cy=finite,
+                    width=st.integers(1, 4000), height=st.integers(1, 4000))
+small_hw = st.tuples(st.integers(1, 6), st.integers(1, 6))
+status = st.builds(m.GoalStatus, status=st.sampled_from(["idle", "active", "reached", "failed", "canceled"]),
+                   goal_x=st.none() | finite, goal_y=st.none() | finite, distance=st.none() | finite, detail=text)
+infos = st.builds(m.ModelInfo, name=text, kind=st.sampled_from(["builtin", "checkpoint"]),
+                  card=st.dictionaries(text, st.integers(-2**63, 2**63 - 1) | text | finite, max_size=3))
+
+STRATEGIES = {
+    m.GnssFix: st.builds(m.GnssFix, header=headers, position=arrays("float64", (3,)),
+                         covariance=arrays("float64", (3, 3)), fix_quality=st.integers(0, 5)),
+    m.Imu: st.builds(m.Imu, header=headers, angular_velocity=arrays("float64", (3,)),
+                     linear_acceleration=arrays("float64", (3,)), roll=finite, pitch=finite, compass_yaw=finite),
+    m.RgbdFrame: small_hw.flatmap(lambda hw: st.builds(
+        m.RgbdFrame, header=headers, rgb=arrays("uint8", (*hw, 3)), depth=arrays("uint16", hw), camera=cameras,
+        T_base_camera=arrays("float64", (4, 4)))),
+    m.WheelSpeeds: st.builds(m.WheelSpeeds, header=headers, commanded=arrays("float64", (4,)),
+                             measured=arrays("float64", (4,)), wheel_radius=st.floats(0.01, 1)),
+    m.State: st.builds(m.State, header=headers, pose=poses, v=finite, omega=finite, mu=unit, nu=unit,
+                       compass_offset=finite, covariance=arrays("float64", (6, 6)),
+                       status=st.sampled_from(["ok", "degraded", "initializing"])),
+    m.TraversabilityMap: small_hw.flatmap(lambda hw: st.builds(
+        m.TraversabilityMap, header=headers, kind=st.sampled_from(["image", "bev"]), mu=arrays("float32", hw),
+        nu=st.none() | arrays("float32", hw), source_stamp=st.floats(0, 1e9), pose=poses,
+        camera=st.none() | cameras, T_base_camera=st.none() | arrays("float64", (4, 4)),
+        max_range=st.floats(0.1, 100), origin_x=finite, origin_y=finite, resolution=st.floats(0.01, 5),
+        model_id=text, inference_ms=st.floats(0, 1e4))),
+    m.CmdVel: st.builds(m.CmdVel, header=headers, v=finite, omega=finite,
+                        mode=st.sampled_from(["tracking", "recovery", "stopped"])),
+    m.Plan: st.tuples(st.integers(1, 5), st.integers(0, 4)).flatmap(lambda tk: st.builds(
+        m.Plan, header=headers, trajectory=arrays("float32", (tk[0], 3)), controls=arrays("float32", (tk[0], 2)),
+        rollouts=arrays("float32", (tk[1], tk[0], 3)), rollout_costs=arrays("float32", (tk[1],)),
+        cost_min=finite, cost_mean=finite, solve_ms=st.floats(0, 1e3), samples=st.integers(0, 10**5))),
+    m.GoalRequest: st.builds(m.GoalRequest, header=headers, action=st.sampled_from(["set", "cancel", "get"]),
+                             x=st.none() | finite, y=st.none() | finite, tolerance=st.none() | st.floats(0.01, 10),
+                             client=text),
+    m.GoalStatus: status.map(lambda s: s),
+    m.GoalReply: st.builds(m.GoalReply, header=headers, accepted=st.booleans(), reason=text, status=status),
+    m.Estop: st.builds(m.Estop, header=headers, engaged=st.booleans(), source=text, reason=text),
+    m.ModelRequest: st.builds(m.ModelRequest, header=headers, action=st.sampled_from(["list", "get", "swap"]),
+                              name=st.none() | text, checkpoint=st.none() | st.binary(max_size=64), client=text),
+    m.ModelReply: st.builds(m.ModelReply, header=headers, ok=st.booleans(), error=text, active=st.none() | infos,
+                            models=st.lists(infos, max_size=3)),
+    m.Clock: st.builds(m.Clock, header=headers, time=st.floats(0, 1e9)),
+    m.Diagnostics: st.builds(m.Diagnostics, header=headers, service=text,
+                             status=st.sampled_from(["ok", "degraded", "error"]),
+                             rates_hz=st.dictionaries(text, st.floats(0, 1e4), max_size=3),
+                             latencies_ms=st.dictionaries(text, st.floats(0, 1e4), max_size=3),
+                             counters=st.dictionaries(text, st.integers(0, 10**9), max_size=3)),
+    m.TruthPose: st.builds(m.TruthPose, header=headers, pose=poses, v=finite, omega=finite),
+    m.TruthTraction: st.builds(m.TruthTraction, header=headers, mu=unit, nu=unit, commanded_v=finite,
+                               commanded_omega=finite),
+    m.TruthTerrain: st.builds(m.TruthTerrain, header=headers, terrain=text),
+    m.EpisodeRequest: st.builds(m.EpisodeRequest, header=headers, action=st.sampled_from(["reset", "status"]),
+                                scenario=st.none() | text, seed=st.none() | st.integers(0, 10**6),
+                                start=st.none() | poses, goal_x=st.none() | finite, goal_y=st.none() | finite),
+    m.EpisodeReply: st.builds(m.EpisodeReply, header=headers, ok=st.booleans(), error=text, scenario=text,
+                              seed=st.integers(0, 10**6), sim_time=st.floats(0, 1e6), start=st.none() | poses,
+                              goal_x=st.none() | finite, goal_y=st.none() | finite, collisions=st.integers(0, 100),
+                              stuck=st.booleans(), world_size=st.floats(0, 1e3)),
+}
+
+
+def assert_same(a, b):
+    """Field-by-field equality that understands numpy arrays."""
+    assert type(a) is type(b)
+    for name in type(a).model_fields:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            assert isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape
+            np.testing.assert_array_equal(x, y)
+        elif isinstance(x, m.Strict):
+            assert_same(x, y)
+        elif isinstance(x, list) and x and isinstance(x[0], m.Strict):
+            assert len(x) == len(y)
+            for p, q in zip(x, y):
+                assert_same(p, q)
+        else:
+            assert x == y, name

@@ -1,0 +1,160 @@
+"""The wire contract over real Zenoh sessions on loopback: two processes, the node base."""
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import find
+
+from common import keys as K
+from common import messages as m
+from common.codec import decode, encode, encoding_for
+from common.config import ServiceSettings, ZenohSettings
+from common.node import Node, QueryError
+from common.session import open_session
+from common.testing import connect_zenoh, free_port, listen_zenoh
+from tests.common.message_examples import STRATEGIES, assert_same
+
+
+def test_two_processes_exchange_every_message_type():
+    port = free_port()
+    session = open_session(ZenohSettings(**listen_zenoh(port)))
+    inbox: "queue.Queue[zenoh.Sample]" = queue.Queue()
+    sub = session.declare_subscriber("wayfast/test/out/*", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), str(s.encoding))))
+    peer = subprocess.Popen([sys.executable, "-m", "tests.common.echo_peer", str(port)])
+    try:
+        key, _, _ = inbox.get(timeout=30)
+        assert key.endswith("ready")
+        time.sleep(0.3)
+        sent = {}
+        for cls, strategy in STRATEGIES.items():
+            msg = find(strategy, lambda x: True)
+            sent[cls.__name__] = msg
+            session.put(f"wayfast/test/in/{cls.__name__}", encode(msg), encoding=zenoh.Encoding(encoding_for(cls)))
+        session.put("wayfast/test/in/garbage", b"\x00\x01", encoding=zenoh.Encoding(encoding_for(m.State)))
+        got = {}
+        while len(got) < len(sent) + 1:
+            key, payload, encoding = inbox.get(timeout=30)
+            got[key.rsplit("/", 1)[-1]] = (payload, encoding)
+        assert got["garbage"][0].startswith(b"rejected")
+        for name, msg in sent.items():
+            payload, encoding = got[name]
+            assert encoding == encoding_for(type(msg))
+            assert_same(decode(payload, type(msg), encoding), msg)
+    finally:
+        session.put("wayfast/test/in/quit", b"")
+        peer.wait(timeout=20)
+        sub.undeclare()
+        session.close()
+    assert peer.returncode == 0
+
+
+@pytest.fixture
+def two_nodes():
+    port = free_port()
+    a = Node("alpha", ServiceSettings(robot="t1", zenoh=listen_zenoh(port), diagnostics_period_s=0.3))
+    b = Node("beta", ServiceSettings(robot="t1", zenoh=connect_zenoh(port), diagnostics_period_s=0.3))
+    time.sleep(0.5)
+    try:
+        yield a, b
+    finally:
+        a.close()
+        b.close()
+
+
+def _wait(cond, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_bad_payloads_are_counted_and_never_reach_the_callback(two_nodes):
+    a, b = two_nodes
+    got = []
+    b.subscribe(K.CMD_VEL, m.CmdVel, got.append)
+    time.sleep(0.3)
+    key = a.keys(K.CMD_VEL)
+    a.session.put(key, b"garbage", encoding=zenoh.Encoding(encoding_for(m.CmdVel)))
+    a.session.put(key, encode(m.State(pose=m.Pose3(), covariance=np.eye(6))), encoding=zenoh.Encoding(encoding_for(m.State)))
+    a.session.put(key, encode(m.CmdVel(v=1.0, omega=0.0))[:-3], encoding=zenoh.Encoding(encoding_for(m.CmdVel)))
+    a.session.put(key, b"\x82", encoding=zenoh.Encoding("text/plain"))
+    pub = a.publisher(K.CMD_VEL, m.CmdVel)
+    time.sleep(0.3)
+    pub.put(m.CmdVel(v=0.5, omega=0.1))
+    assert _wait(lambda: len(got) == 1)
+    assert got[0].v == 0.5 and got[0].header.seq == 1 and got[0].header.frame_id == "alpha"
+    assert _wait(lambda: b.stats.counters.get("rejected/cmd_vel") == 4)
+
+
+def test_failing_callback_is_counted_and_the_node_keeps_serving(two_nodes):
+    a, b = two_nodes
+    seen = []
+
+    def explode(msg):
+        seen.append(msg)
+        raise RuntimeError("algorithm bug")
+
+    b.subscribe(K.ESTOP, m.Estop, explode)
+    latest = b.latest(K.STATE, m.State)
+    time.sleep(0.3)
+    a.publisher(K.ESTOP, m.Estop).put(m.Estop(engaged=True))
+    pub = a.publisher(K.STATE, m.State)
+    time.sleep(0.3)
+    for x in (1.0, 2.0, 3.0):
+        pub.put(m.State(pose=m.Pose3(x=x), covariance=np.eye(6)))
+    assert _wait(lambda: latest.get() is not None and latest.get().pose.x == 3.0)
+    assert latest.take(0.1).pose.x == 3.0 and latest.take(0.05) is None  # only the newest, once
+    assert latest.age() < 5.0
+    assert _wait(lambda: b.stats.counters.get("errors/estop") == 1)
+
+
+def test_queryable_replies_and_rejects(two_nodes):
+    a, b = two_nodes
+    b.queryable(K.GOAL, m.GoalRequest, lambda r: m.GoalReply(accepted=r.x is not None, reason="ok"))
+    time.sleep(0.3)
+    reply = a.query(K.GOAL, m.GoalRequest(action="set", x=1.0, y=2.0), m.GoalReply)
+    assert reply.accepted
+    with pytest.raises(QueryError, match="rejected"):
+        a.query(K.GOAL, m.CmdVel(v=0.0, omega=0.0), m.GoalReply, timeout=3)
+    with pytest.raises(QueryError, match="no reply"):
+        a.query("nobody/home", m.GoalRequest(action="get"), m.GoalReply, timeout=0.5)
+
+
+def test_diagnostics_and_liveliness(two_nodes):
+    a, b = two_nodes
+    diags = []
+    a.subscribe(K.diagnostics("beta"), m.Diagnostics, diags.append)
+    b.stats.count("rejected/x", 3)
+    assert _wait(lambda: any(d.counters.get("rejected/x") == 3 for d in diags))
+    alive = [str(r.ok.key_expr) for r in a.session.liveliness().get(a.keys.health("*"), timeout=2) if r.ok]
+    assert "wayfast/t1/health/beta" in alive and "wayfast/t1/health/alpha" in alive
+    gone = threading.Event()
+
+    def on_token(sample):
+        if sample.kind == zenoh.SampleKind.DELETE and str(sample.key_expr).endswith("beta"):
+            gone.set()
+
+    sub = a.session.liveliness().declare_subscriber(a.keys.health("*"), on_token)
+    b.close()
+    assert gone.wait(5)
+    sub.undeclare()
+
+
+def test_timers_run_and_stop_cleanly(two_nodes):
+    a, _ = two_nodes
+    ticks = []
+    a.every(0.02, lambda: ticks.append(time.monotonic()), name="tick")
+    time.sleep(0.5)
+    a.close()
+    n = len(ticks)
+    assert 10 <= n <= 30
+    time.sleep(0.1)
+    assert len(ticks) == n
+    assert not [t for t in threading.enumerate() if t.name.startswith("alpha:")]

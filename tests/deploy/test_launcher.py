@@ -1,0 +1,95 @@
+"""`wayfast up` supervises real service processes: start, restart after a kill, clean stop."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+
+from common.testing import free_port
+
+
+def _profile(tmp_path, port, services):
+    path = tmp_path / "test.yaml"
+    path.write_text(
+        f"robot: lt\nzenoh: {{connect: ['tcp/127.0.0.1:{port}']}}\nservices: {services}\n"
+        f"router:\n  zenoh: {{mode: router, listen: ['tcp/127.0.0.1:{port}'], connect: []}}\n"
+    )
+    return path
+
+
+def _children(proc):
+    return [p for p in psutil.Process(proc.pid).children(recursive=True)]
+
+
+def _wait(cond, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.1)
+    return None
+
+
+def test_up_restarts_a_killed_service_and_stops_everything(tmp_path):
+    port = free_port()
+    profile = _profile(tmp_path, port, "[router]")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--profile", str(profile),
+                           "--log-dir", str(tmp_path / "logs")],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        kids = _wait(lambda: [p for p in _children(up) if "deploy.router" in " ".join(p.cmdline())], 30)
+        assert kids and len(kids) == 1
+        time.sleep(1.0)
+        status = subprocess.run([sys.executable, "-m", "deploy.cli", "status", "--profile", str(profile),
+                                 "--wait", "1.5", "--json", str(tmp_path / "s.json")],
+                                capture_output=True, text=True, timeout=60)
+        report = json.loads((tmp_path / "s.json").read_text())
+        assert report["router"]["up"] and report["router"]["status"] == "ok", status.stdout + status.stderr
+        victim = kids[0]
+        victim.kill()
+        restarted = _wait(lambda: [p for p in _children(up) if p.pid not in {k.pid for k in kids}
+                                   and "deploy.router" in " ".join(p.cmdline())], 30)
+        assert restarted, "the killed service was not restarted"
+        everything = _children(up)
+        started = time.monotonic()
+        up.send_signal(signal.SIGINT)
+        up.wait(timeout=10)
+        assert time.monotonic() - started < 5.0
+        time.sleep(0.2)
+        assert not [p for p in everything if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+        out = up.stdout.read()
+        assert "restarting in" in out and "[    router]" in out
+        assert (tmp_path / "logs" / "router.log").read_text()
+    finally:
+        if up.poll() is None:
+            up.kill()
+        for p in psutil.Process().children(recursive=True):
+            p.kill()
+
+
+def test_status_reports_down_services(tmp_path):
+    port = free_port()
+    profile = _profile(tmp_path, port, "[router, estimator]")
+    router = subprocess.Popen([sys.executable, "-m", "deploy.router", "--profile", str(profile)])
+    try:
+        time.sleep(1.5)
+        out = subprocess.run([sys.executable, "-m", "deploy.cli", "status", "--profile", str(profile),
+                              "--wait", "1.5"], capture_output=True, text=True, timeout=60)
+        lines = {l.split()[0]: l for l in out.stdout.splitlines()[1:] if l.strip()}
+        assert " up " in lines["router"] and "DOWN" in lines["estimator"], out.stdout + out.stderr
+    finally:
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=10)
+    assert router.returncode == 0
+
+
+def test_unknown_profile_is_a_clear_error():
+    out = subprocess.run([sys.executable, "-m", "deploy.cli", "up", "--profile", "nope"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode != 0 and "profile 'nope' not found" in out.stderr
