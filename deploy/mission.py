@@ -1,0 +1,216 @@
+"""One navigation mission through the running stack, as an operator (and an evaluator) sees it.
+
+Used by `make demo` and by the navigation benchmark: reset the sim's episode, pick the
+perception model, send the goal through the `goal` queryable, and follow `goal/status`
+and the sim's ground truth until the goal is reached, the mission fails or time runs out.
+Truth is read here for evaluation only; no stack service reads it.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+import zenoh
+
+from common import keys as K
+from common.codec import DecodeError, decode
+from common.messages import (Clock, EpisodeReply, EpisodeRequest, GoalReply, GoalRequest, GoalStatus, ModelReply,
+                             ModelRequest, TraversabilityMap, TruthPose, TruthTraction)
+from common.node import query
+
+
+@dataclass
+class MissionResult:
+    outcome: str  # reached / failed / timeout / collision / stuck
+    scenario: str
+    seed: int
+    model: str
+    start: tuple[float, float, float]
+    goal: tuple[float, float]
+    time_s: float
+    path_length_m: float
+    straight_m: float
+    final_distance_m: float
+    collisions: int
+    stuck: bool
+    mean_true_mu: float
+    trajectory: np.ndarray = field(repr=False)
+    world: Optional[TraversabilityMap] = field(default=None, repr=False)
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "reached" and self.collisions == 0 and not self.stuck and self.final_distance_m <= 1.0
+
+    def summary(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("trajectory", "world")} | {"success": self.success}
+
+
+class _Watch:
+    """Latest goal status, sim time, truth pose trail and traction samples."""
+
+    def __init__(self, session: zenoh.Session, keys: K.Keys):
+        self.lock = threading.Lock()
+        self.status: Optional[GoalStatus] = None
+        self.sim_time = 0.0
+        self.trail: list[tuple[float, float, float, float]] = []
+        self.true_mu: list[float] = []
+        self.world: Optional[TraversabilityMap] = None
+        self._subs = [
+            session.declare_subscriber(keys(K.GOAL_STATUS), self._on(GoalStatus, self._status)),
+            session.declare_subscriber(keys(K.CLOCK), self._on(Clock, self._clock)),
+            session.declare_subscriber(keys(K.TRUTH_POSE), self._on(TruthPose, self._pose)),
+            session.declare_subscriber(keys(K.TRUTH_TRACTION), self._on(TruthTraction, self._traction)),
+            session.declare_subscriber(keys(K.TRUTH_MAP), self._on(TraversabilityMap, self._world)),
+        ]
+
+    @staticmethod
+    def _on(cls, fn):
+        def cb(sample):
+            try:
+                fn(decode(sample.payload.to_bytes(), cls, str(sample.encoding)))
+            except DecodeError:
+                pass
+
+        return cb
+
+    def _status(self, m: GoalStatus):
+        self.status = m
+
+    def _clock(self, m: Clock):
+        self.sim_time = m.time
+
+    def _pose(self, m: TruthPose):
+        with self.lock:
+            self.trail.append((m.header.stamp, m.pose.x, m.pose.y, m.pose.yaw))
+
+    def _traction(self, m: TruthTraction):
+        if abs(m.commanded_v) > 0.1:
+            with self.lock:
+                self.true_mu.append(m.mu)
+
+    def _world(self, m: TraversabilityMap):
+        self.world = m
+
+    def reset(self):
+        with self.lock:
+            self.trail.clear()
+            self.true_mu.clear()
+        self.status = None
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+def wait_for_services(session: zenoh.Session, keys: K.Keys, services: list[str], timeout: float) -> list[str]:
+    """Wait until every service's liveliness token is up; returns those still missing."""
+    end = time.monotonic() + timeout
+    missing = list(services)
+    while time.monotonic() < end:
+        alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                 for r in session.liveliness().get(keys.health("*"), timeout=1.0) if r.ok is not None}
+        missing = [s for s in services if s not in alive]
+        if not missing:
+            return []
+        time.sleep(0.5)
+    return missing
+
+
+def use_model(session: zenoh.Session, keys: K.Keys, name: str, timeout: float = 60.0) -> ModelReply:
+    reply = query(session, keys(K.PERCEPTION_MODEL), ModelRequest(action="swap", name=name, client="mission"),
+                  ModelReply, timeout=timeout)
+    if not reply.ok:
+        raise RuntimeError(f"perception refused model {name!r}: {reply.error}")
+    return reply
+
+
+def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, model: str,
+                time_limit_s: float = 180.0, progress: Callable[[str], None] = print,
+                goal: Optional[tuple[float, float]] = None) -> MissionResult:
+    watch = _Watch(session, keys)
+    try:
+        use_model(session, keys, model)
+        request = EpisodeRequest(action="reset", scenario=scenario, seed=seed,
+                                 goal_x=None if goal is None else goal[0], goal_y=None if goal is None else goal[1])
+        episode = query(session, keys(K.SIM_EPISODE), request, EpisodeReply, timeout=60.0)
+        if not episode.ok:
+            raise RuntimeError(f"sim refused the episode: {episode.error}")
+        start = (episode.start.x, episode.start.y, episode.start.yaw)
+        gx, gy = episode.goal_x, episode.goal_y
+        time.sleep(1.0)  # let the estimator settle on the new pose before the goal arrives
+        watch.reset()
+        reply = query(session, keys(K.GOAL), GoalRequest(action="set", x=gx, y=gy, client="mission"), GoalReply)
+        if not reply.accepted:
+            raise RuntimeError(f"goal refused: {reply.reason}")
+        progress(f"{scenario} seed {seed} [{model}]: start ({start[0]:.1f}, {start[1]:.1f}) -> goal ({gx:.1f}, {gy:.1f})")
+        t0 = watch.sim_time
+        last_print = time.monotonic()
+        outcome = "timeout"
+        while watch.sim_time - t0 < time_limit_s:
+            status = watch.status
+            if status is not None and status.status in ("reached", "failed", "canceled") and watch.sim_time - t0 > 1.0:
+                outcome = status.status
+                break
+            if time.monotonic() - last_print > 5.0:
+                last_print = time.monotonic()
+                d = status.distance if status is not None and status.distance is not None else float("nan")
+                progress(f"  t={watch.sim_time - t0:5.1f} s  status={status.status if status else '-':8s} "
+                         f"distance={d:5.1f} m")
+            time.sleep(0.1)
+        elapsed = watch.sim_time - t0
+        query(session, keys(K.GOAL), GoalRequest(action="cancel", client="mission"), GoalReply)
+        final = query(session, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply, timeout=30.0)
+        with watch.lock:
+            trail = np.array([p[1:] for p in watch.trail]) if watch.trail else np.array([start])
+            mus = list(watch.true_mu)
+        steps = np.diff(trail[:, :2], axis=0)
+        end_xy = trail[-1, :2]
+        final_distance = math.hypot(end_xy[0] - gx, end_xy[1] - gy)
+        if outcome == "reached" and final.collisions:
+            outcome = "collision"
+        if outcome != "reached" and final.stuck:
+            outcome = "stuck"
+        return MissionResult(outcome=outcome, scenario=scenario, seed=seed, model=model, start=start, goal=(gx, gy),
+                             time_s=elapsed, path_length_m=float(np.linalg.norm(steps, axis=1).sum()),
+                             straight_m=math.hypot(gx - start[0], gy - start[1]), final_distance_m=final_distance,
+                             collisions=final.collisions, stuck=final.stuck,
+                             mean_true_mu=float(np.mean(mus)) if mus else float("nan"), trajectory=trail,
+                             world=watch.world)
+    finally:
+        watch.close()
+
+
+def plot_missions(results: list[MissionResult], world: Optional[TraversabilityMap], path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    if world is not None:
+        h, w = world.mu.shape
+        r = world.resolution
+        extent = (world.origin_x - r / 2, world.origin_x + (w - 0.5) * r, world.origin_y - r / 2,
+                  world.origin_y + (h - 0.5) * r)
+        im = ax.imshow(world.mu, origin="lower", extent=extent, cmap="RdYlGn", vmin=0, vmax=1, alpha=0.8)
+        fig.colorbar(im, ax=ax, shrink=0.7, label="true traction mu")
+    colors: dict[str, str] = {}
+    for res in results:
+        first = res.model not in colors
+        c = colors.setdefault(res.model, f"C{len(colors)}")
+        ax.plot(res.trajectory[:, 0], res.trajectory[:, 1], color=c, lw=1.8, label=res.model if first else None)
+        ax.plot(*res.start[:2], "o", color=c, ms=6)
+        ax.plot(*res.goal, "*", color="k", ms=14)
+        ax.add_patch(plt.Circle(res.goal, 1.0, fill=False, color="k", ls="--"))
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(title)
+    ax.set_aspect("equal")
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
