@@ -10,7 +10,7 @@ from typing import TypeVar
 
 import msgpack
 import numpy as np
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from common.messages import REGISTRY, Message
 
@@ -34,6 +34,8 @@ def encoding_for(cls: type[Message]) -> str:
 
 
 def _pack_default(obj):
+    if isinstance(obj, BaseModel):  # nested models pack field by field, without a model_dump pass
+        return obj.__dict__
     if isinstance(obj, np.ndarray):
         a = np.ascontiguousarray(obj)
         # A memoryview packs as msgpack bin without an intermediate bytes copy.
@@ -65,7 +67,7 @@ def encode(msg: Message) -> bytes:
     header = msg.header
     header.schema_name, header.version = msg.SCHEMA, msg.VERSION
     try:
-        return msgpack.packb(msg.model_dump(mode="python"), default=_pack_default, use_bin_type=True)
+        return msgpack.packb(msg.__dict__, default=_pack_default, use_bin_type=True)
     except (TypeError, OverflowError, ValueError) as exc:
         raise EncodeError(f"cannot encode {msg.schema_id()}: {exc}") from exc
 

@@ -24,12 +24,14 @@ def _as_array(value: Any) -> np.ndarray:
 def nd(dtype: str | None = None, ndim: int | None = None, shape: tuple | None = None, finite: bool = True):
     """An ndarray field type: optional dtype, rank and shape (None entries are free), finite floats."""
 
+    want = None if dtype is None else np.dtype(dtype)
+
     def check(a: np.ndarray) -> np.ndarray:
-        if dtype is not None and a.dtype != np.dtype(dtype):
-            if a.dtype.kind in "iuf" and np.can_cast(a.dtype, dtype, casting="same_kind"):
-                a = a.astype(dtype)
+        if want is not None and a.dtype != want:
+            if a.dtype.kind in "iuf" and np.can_cast(a.dtype, want, casting="same_kind"):
+                a = a.astype(want)
             else:
-                raise ValueError(f"dtype {a.dtype} where {dtype} is expected")
+                raise ValueError(f"dtype {a.dtype} where {want} is expected")
         if ndim is not None and a.ndim != ndim:
             raise ValueError(f"rank {a.ndim} where {ndim} is expected")
         if shape is not None and (

@@ -350,6 +350,7 @@ def run_service(service: str, settings: ServiceSettings, build: Callable[[Node],
     """The body of every service's __main__: logging, a node, the service's wiring, spin."""
     logging.basicConfig(level=settings.log_level, format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s")
     node = Node(service, settings)
+    _stop_when_orphaned(node)
     try:
         app = build(node)
         node.log.info("%s up on %s", service, node.keys.prefix)
@@ -359,6 +360,23 @@ def run_service(service: str, settings: ServiceSettings, build: Callable[[Node],
         if callable(closer):
             closer()
         node.close()
+
+
+def _stop_when_orphaned(node: Node) -> None:
+    """Under a supervisor (`wayfast up`), stop when it dies, even by SIGKILL: no orphan keeps driving."""
+    import os
+
+    supervisor = os.environ.get("WAYFAST_SUPERVISOR_PID")
+    if not supervisor:
+        return
+
+    def watch() -> None:
+        while not node.stopping.wait(0.5):
+            if os.getppid() != int(supervisor):
+                node.log.warning("supervisor %s is gone: stopping", supervisor)
+                node.stop()
+
+    node.thread(watch, name="supervisor-watch")
 
 
 def service_main(service: str, settings_cls: type[ServiceSettings], build: Callable[[Node], object], argv=None) -> None:

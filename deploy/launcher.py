@@ -57,7 +57,8 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._stop = threading.Event()
         self._print_lock = threading.Lock()
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **(env or {})}
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+                    "WAYFAST_SUPERVISOR_PID": str(os.getpid()), **(env or {})}
         per_service: dict[str, list[str]] = {}
         for item in overrides or []:
             svc, _, rest = item.partition(".")

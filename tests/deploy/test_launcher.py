@@ -73,6 +73,25 @@ def test_up_restarts_a_killed_service_and_stops_everything(tmp_path):
             p.kill()
 
 
+def test_services_stop_when_the_launcher_is_killed(tmp_path):
+    port = free_port()
+    profile = _profile(tmp_path, port, "[router]")
+    up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--profile", str(profile),
+                           "--log-dir", str(tmp_path / "logs")], stdout=subprocess.DEVNULL)
+    try:
+        kids = _wait(lambda: _children(up), 30)
+        assert kids
+        time.sleep(1.0)
+        up.kill()  # no chance to clean up: the services must notice on their own
+        up.wait()
+        gone = _wait(lambda: all(not p.is_running() or p.status() == psutil.STATUS_ZOMBIE for p in kids), 10)
+        assert gone, "a service outlived its killed launcher"
+    finally:
+        for p in kids or []:
+            if p.is_running():
+                p.kill()
+
+
 def test_status_reports_down_services(tmp_path):
     port = free_port()
     profile = _profile(tmp_path, port, "[router, estimator]")
