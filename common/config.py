@@ -40,6 +40,7 @@ class ZenohSettings(BaseModel):
     # dictionary file a listening side checks them against.
     user: Optional[str] = None
     password: Optional[str] = None
+    password_file: Optional[str] = None  # a user:password file; this side's password is read from it
     dictionary_file: Optional[str] = None
     extra: dict[str, Any] = Field(default_factory=dict)  # raw zenoh config paths -> values
 

@@ -39,12 +39,22 @@ def zenoh_config(s: ZenohSettings) -> zenoh.Config:
         put("transport/link/tls/verify_name_on_connect", s.tls_verify_name)
     if s.user is not None:
         put("transport/auth/usrpwd/user", s.user)
-        put("transport/auth/usrpwd/password", s.password or "")
+        put("transport/auth/usrpwd/password", s.password if s.password is not None else _password_from_file(s))
     if s.dictionary_file:
         put("transport/auth/usrpwd/dictionary_file", str(s.dictionary_file))
     for path, value in s.extra.items():
         put(path, value)
     return conf
+
+
+def _password_from_file(s: ZenohSettings) -> str:
+    if not s.password_file:
+        raise ValueError(f"zenoh user {s.user!r} needs a password or a password_file")
+    for line in Path(s.password_file).read_text().splitlines():
+        user, sep, password = line.strip().partition(":")
+        if sep and user == s.user:
+            return password
+    raise ValueError(f"no password for {s.user!r} in {s.password_file}")
 
 
 def open_session(s: ZenohSettings) -> zenoh.Session:

@@ -1,0 +1,64 @@
+"""Profiles for a robot and a laptop on a real field network: TLS, session passwords, access control.
+
+`wayfast certs --profiles` writes `robot-field.yaml` and `laptop-field.yaml` next to the secrets:
+
+- robot: a router listens on loopback for its own services and on TLS (`tls/<addr>:7448`) for the
+  laptop; every session authenticates (usrpwd) against credentials.txt; the robot's services
+  run as Zenoh clients, so all their traffic passes the router and its access control;
+- access control on the router: only the `operator` user may put or query `goal`, `estop` and
+  `perception/model`; the robot's own services (user `robot`) may not; unknown users nothing;
+- laptop: the gateway connects over TLS as `operator`, checking the robot's certificate.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import yaml
+
+COMMAND_KEYS = ["wayfast/*/goal", "wayfast/*/estop", "wayfast/*/perception/model"]
+
+
+def access_control(operator: str = "operator", robot: str = "robot") -> dict:
+    everything = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {"id": "all", "permission": "allow", "flows": ["ingress", "egress"], "messages": everything,
+             "key_exprs": ["**"]},
+            {"id": "no-commands", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete", "query"],
+             "key_exprs": COMMAND_KEYS},
+        ],
+        "subjects": [{"id": "operator", "usernames": [operator]}, {"id": "robot", "usernames": [robot]}],
+        "policies": [{"rules": ["all"], "subjects": ["operator", "robot"]},
+                     {"rules": ["no-commands"], "subjects": ["robot"]}],
+    }
+
+
+def write_profiles(secrets: str | Path, robot_address: str, out: str | Path | None = None, port: int = 7448,
+                   local_port: int = 7447, robot_name: str = "wf1") -> tuple[Path, Path]:
+    secrets = Path(secrets).resolve()
+    out = Path(out or secrets)
+    tls = {"tls_root_ca": str(secrets / "ca.pem")}
+    robot_services = {"mode": "client", "connect": [f"tcp/127.0.0.1:{local_port}"], "user": "robot",
+                      "password_file": str(secrets / "credentials.txt")}
+    router = {"mode": "router", "listen": [f"tcp/127.0.0.1:{local_port}", f"tls/{robot_address}:{port}"],
+              "connect": [], **tls, "tls_cert": str(secrets / "robot.pem"), "tls_key": str(secrets / "robot.key"),
+              "dictionary_file": str(secrets / "credentials.txt"), "user": "robot",
+              "password_file": str(secrets / "credentials.txt"), "extra": {"access_control": access_control()}}
+    robot = {"robot": robot_name, "clock": "sim", "zenoh": robot_services,
+             "services": ["router", "sim", "estimator", "perception", "controller"], "router": {"zenoh": router}}
+    laptop = {"robot": robot_name, "clock": "sim",
+              "zenoh": {"mode": "peer", "connect": [f"tls/{robot_address}:{port}"], **tls, "tls_verify_name": True,
+                        "user": "operator", "password_file": str(secrets / "credentials.txt")},
+              "services": ["gateway"]}
+    robot_path, laptop_path = out / "robot-field.yaml", out / "laptop-field.yaml"
+    robot_path.write_text("# made by `wayfast certs --profiles`\n" + yaml.safe_dump(robot, sort_keys=False))
+    laptop_path.write_text("# made by `wayfast certs --profiles`\n" + yaml.safe_dump(laptop, sort_keys=False))
+    return robot_path, laptop_path
+
+
+if __name__ == "__main__":
+    print(json.dumps(access_control(), indent=2))
