@@ -194,6 +194,19 @@ class TraversabilityMap(Message):
     inference_ms: float = 0.0
 
 
+@message("wayfast.OperatorImage")
+class OperatorImage(Message):
+    """A downsampled, JPEG-compressed camera view with the traversability overlay, for the operator
+    across the field link (full-rate `sensors/rgbd` and `traversability` stay on the robot)."""
+
+    jpeg: bytes
+    overlay_jpeg: Optional[bytes] = None
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    source_stamp: float = 0.0
+    model_id: str = ""
+
+
 # ---------------------------------------------------------------- controller
 @message("wayfast.CmdVel")
 class CmdVel(Message):

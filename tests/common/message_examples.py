@@ -48,6 +48,9 @@ STRATEGIES = {
         camera=st.none() | cameras, T_base_camera=st.none() | arrays("float64", (4, 4)),
         max_range=st.floats(0.1, 100), origin_x=finite, origin_y=finite, resolution=st.floats(0.01, 5),
         model_id=text, inference_ms=st.floats(0, 1e4))),
+    m.OperatorImage: st.builds(m.OperatorImage, header=headers, jpeg=st.binary(max_size=64),
+                               overlay_jpeg=st.none() | st.binary(max_size=64), width=st.integers(1, 4000),
+                               height=st.integers(1, 4000), source_stamp=st.floats(0, 1e9), model_id=text),
     m.CmdVel: st.builds(m.CmdVel, header=headers, v=finite, omega=finite,
                         mode=st.sampled_from(["tracking", "recovery", "stopped"])),
     m.Plan: st.tuples(st.integers(1, 5), st.integers(0, 4)).flatmap(lambda tk: st.builds(
