@@ -1,0 +1,132 @@
+"""`wayfast bench nav`: the paper's comparison, reproduced in simulation with the whole stack.
+
+Every service runs as its own process over Zenoh with the sim in the loop. For each scenario
+and episode seed the sim is reset to that world (the robot facing away from a goal 15-30 m
+away), and each method drives one mission; methods differ only in the perception model,
+swapped live through `perception/model`. Success: within 1 m of the goal inside the time limit,
+no collision and not stuck.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.cli_options import client_settings
+from common.keys import Keys
+from common.session import open_session
+from deploy.launcher import Launcher
+from deploy.mission import MissionResult, plot_missions, run_mission, wait_for_services
+
+METHOD_MODELS = {"wayfast": "default", "geometric": "geometric", "blind": "blind"}
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(results: list[MissionResult]) -> dict:
+    n = len(results)
+    ok = [r for r in results if r.success]
+    lo, hi = wilson(len(ok), n)
+    finite = lambda xs: [x for x in xs if np.isfinite(x)]
+    return {
+        "episodes": n,
+        "success_rate": len(ok) / n if n else 0.0,
+        "success_ci95": [lo, hi],
+        "time_to_goal_s": float(np.mean([r.time_s for r in ok])) if ok else None,
+        "path_ratio": float(np.mean([r.path_length_m / max(r.straight_m, 1e-6) for r in ok])) if ok else None,
+        "collisions": int(sum(r.collisions for r in results)),
+        "stuck": int(sum(r.stuck for r in results)),
+        "mean_true_mu": float(np.mean(finite([r.mean_true_mu for r in results]))) if finite(
+            [r.mean_true_mu for r in results]) else None,
+    }
+
+
+def print_table(scenario: str, table: dict) -> None:
+    print(f"\n{scenario}")
+    print(f"  {'method':10} {'success':>8} {'95% CI':>13} {'time s':>7} {'path/straight':>13} {'coll':>5} "
+          f"{'stuck':>5} {'true mu':>7}")
+    fmt = lambda v, f: "-" if v is None else format(v, f)
+    for method, s in table.items():
+        print(f"  {method:10} {s['success_rate']:8.0%} {s['success_ci95'][0]:6.0%}-{s['success_ci95'][1]:<6.0%} "
+              f"{fmt(s['time_to_goal_s'], '7.1f')} {fmt(s['path_ratio'], '13.2f')} {s['collisions']:5d} "
+              f"{s['stuck']:5d} {fmt(s['mean_true_mu'], '7.2f')}")
+
+
+def run(args: argparse.Namespace) -> int:
+    scenarios = args.scenarios.split(",")
+    methods = args.methods.split(",")
+    unknown = [m for m in methods if m not in METHOD_MODELS]
+    if unknown:
+        raise SystemExit(f"unknown methods {unknown}; choose from {sorted(METHOD_MODELS)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = open(out / "services.log", "w")
+    launcher = Launcher("sim", overrides=[f"sim.real_time_factor={args.rtf}"] if args.rtf else None,
+                        log_dir=out / "logs", console=log)
+    launcher.start()
+    settings = client_settings(argparse.Namespace(profile="sim", connect=None, robot=None))
+    session = open_session(settings.zenoh)
+    keys = Keys(settings.robot)
+    report: dict = {"scenarios": {}, "episodes": []}
+    try:
+        services = [c.name for c in launcher.children if c.name not in ("router", "gateway")]
+        missing = wait_for_services(session, keys, services, timeout=180)
+        if missing:
+            raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
+        total = len(scenarios) * args.episodes * len(methods)
+        done = 0
+        started = time.monotonic()
+        for scenario in scenarios:
+            per_method: dict[str, list[MissionResult]] = {m: [] for m in methods}
+            for episode in range(args.episodes):
+                seed = args.seed + episode
+                for method in methods:
+                    launcher.poll()
+                    result = run_mission(session, keys, scenario, seed, METHOD_MODELS[method],
+                                         time_limit_s=args.time_limit, progress=lambda s: None)
+                    result.model = method
+                    per_method[method].append(result)
+                    report["episodes"].append(result.summary())
+                    done += 1
+                    eta = (time.monotonic() - started) / done * (total - done)
+                    print(f"[{done}/{total}] {scenario} seed {seed} {method:9s}: {result.outcome:9s} "
+                          f"{result.time_s:5.1f} s  (eta {eta / 60:.0f} min)", flush=True)
+            table = {m: summarize(rs) for m, rs in per_method.items()}
+            report["scenarios"][scenario] = table
+            print_table(scenario, table)
+            world = next((r.world for rs in per_method.values() for r in rs if r.world is not None), None)
+            plot_missions([r for rs in per_method.values() for r in rs], world, out / f"nav_{scenario}.png",
+                          f"{scenario}: {', '.join(methods)}")
+        if args.json_path:
+            Path(args.json_path).write_text(json.dumps(report, indent=2, default=float))
+        print(f"\nplots in {out}/nav_<scenario>.png")
+        return 0
+    finally:
+        session.close()
+        launcher.stop()
+        log.close()
+
+
+def register(benches) -> None:
+    p = benches.add_parser("nav", help="navigation benchmark: methods x scenarios x episodes, whole stack in the sim")
+    p.add_argument("--scenarios", default="forest,snowfield,urban,tallgrass")
+    p.add_argument("--methods", default="wayfast,geometric,blind")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--seed", type=int, default=100, help="first episode seed (seeds not used for training)")
+    p.add_argument("--time-limit", type=float, default=120.0, help="sim seconds per mission")
+    p.add_argument("--rtf", type=float, default=None, help="sim real-time factor (lower on slow machines)")
+    p.add_argument("--out", default="out/bench_nav")
+    p.add_argument("--json", dest="json_path")
+    p.set_defaults(func=run)
