@@ -6,7 +6,8 @@
   laptop; every session authenticates (usrpwd) against credentials.txt; the robot's services
   run as Zenoh clients, so all their traffic passes the router and its access control;
 - access control on the router: only the `operator` user may put or query `goal`, `estop` and
-  `perception/model`; the robot's own services (user `robot`) may not; unknown users nothing;
+  `perception/model`; the robot's own services (user `robot`) may not; the operator may watch but
+  never publish what the robot produces (`cmd_vel`, sensors, state, maps); unknown users nothing;
 - laptop: the gateway connects over TLS as `operator`, checking the robot's certificate.
 """
 from __future__ import annotations
@@ -17,6 +18,9 @@ from pathlib import Path
 import yaml
 
 COMMAND_KEYS = ["wayfast/*/goal", "wayfast/*/estop", "wayfast/*/perception/model"]
+# What only the robot itself produces: the operator may watch it, never inject it.
+ROBOT_KEYS = ["wayfast/*/cmd_vel", "wayfast/*/sensors/**", "wayfast/*/state", "wayfast/*/traversability",
+              "wayfast/*/clock", "wayfast/*/truth/**", "wayfast/*/plan"]
 
 
 def access_control(operator: str = "operator", robot: str = "robot") -> dict:
@@ -30,10 +34,13 @@ def access_control(operator: str = "operator", robot: str = "robot") -> dict:
              "key_exprs": ["**"]},
             {"id": "no-commands", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete", "query"],
              "key_exprs": COMMAND_KEYS},
+            {"id": "no-driving", "permission": "deny", "flows": ["ingress"], "messages": ["put", "delete"],
+             "key_exprs": ROBOT_KEYS},
         ],
         "subjects": [{"id": "operator", "usernames": [operator]}, {"id": "robot", "usernames": [robot]}],
         "policies": [{"rules": ["all"], "subjects": ["operator", "robot"]},
-                     {"rules": ["no-commands"], "subjects": ["robot"]}],
+                     {"rules": ["no-commands"], "subjects": ["robot"]},
+                     {"rules": ["no-driving"], "subjects": ["operator"]}],
     }
 
 

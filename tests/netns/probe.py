@@ -1,0 +1,58 @@
+"""Run inside a namespace: open a session, listen to the robot's keys, and (in command mode) try to
+command it: publish cmd_vel stamped with this probe's name and set a goal. Prints JSON."""
+import json
+import sys
+import time
+
+import zenoh
+
+from common import keys as K
+from common.codec import DecodeError, decode, encode, encoding_for
+from common.config import ZenohSettings
+from common.messages import CmdVel, GoalReply, GoalRequest, Header
+from common.node import QueryError, query
+from common.session import open_session
+
+
+def main(settings_json: str, name: str, seconds: float, command: bool) -> None:
+    z = ZenohSettings.model_validate_json(settings_json)
+    keys = K.Keys("wf1")
+    out = {"opened": False, "samples": {}, "commands_from": {}, "goal": None}
+    try:
+        session = open_session(z)
+    except Exception as exc:
+        out["open_error"] = str(exc)
+        print(json.dumps(out))
+        return
+    out["opened"] = True
+
+    def seen(sample):
+        key = keys.relative(str(sample.key_expr))
+        out["samples"][key] = out["samples"].get(key, 0) + 1
+        if key == K.CMD_VEL:
+            try:
+                frame = decode(sample.payload.to_bytes(), CmdVel, str(sample.encoding)).header.frame_id
+            except DecodeError:
+                return
+            out["commands_from"][frame] = out["commands_from"].get(frame, 0) + 1
+
+    sub = session.declare_subscriber(keys("**"), seen)
+    payload = encode(CmdVel(header=Header(frame_id=f"probe-{name}"), v=1.5, omega=0.0))
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if command:
+            session.put(keys(K.CMD_VEL), payload, encoding=zenoh.Encoding(encoding_for(CmdVel)))
+        time.sleep(0.1)
+    if command:
+        try:
+            reply = query(session, keys(K.GOAL), GoalRequest(action="set", x=3.0, y=0.0, client=name), GoalReply, 3.0)
+            out["goal"] = {"accepted": reply.accepted, "reason": reply.reason}
+        except QueryError as exc:
+            out["goal"] = {"error": str(exc)}
+    sub.undeclare()
+    session.close()
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4] == "command")
