@@ -87,6 +87,7 @@ class TypedPublisher(Generic[M]):
             payload = encode(msg)
             self._pub.put(payload)
         self.node.stats.event(f"pub/{self.relative}")
+        self.node.stats.count(f"published/{self.relative}")  # a running total, to compare with recordings
 
     def undeclare(self) -> None:
         self._pub.undeclare()

@@ -1,0 +1,338 @@
+// WayFAST operator page: one websocket for what the robot does, the HTTP API for what the operator asks.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const map = $("map"), mapCtx = map.getContext("2d");
+const cam = $("camera"), camCtx = cam.getContext("2d");
+
+const ui = {
+  offlineAfterMs: 1500,
+  lastStateAt: 0,
+  linkUp: false,
+  state: null,
+  trail: [],
+  plan: null,
+  goal: null,          // {x, y, status} from goal/status
+  pendingGoal: null,   // clicked, not yet confirmed
+  bev: null,           // {bitmap, header}
+  cameraBitmap: null,
+  overlayBitmap: null,
+  overlayHeader: null,
+  view: { cx: 0, cy: 0, scale: 40, placed: false },  // world point at the canvas centre, px per metre
+  marker: null,        // the robot marker in canvas pixels (tests read it)
+  counts: {},
+};
+window.wayfast = ui;
+
+// ------------------------------------------------------------------ top-down view
+function worldToCanvas(x, y) {
+  const v = ui.view;
+  return [map.width / 2 + (x - v.cx) * v.scale, map.height / 2 - (y - v.cy) * v.scale];
+}
+function canvasToWorld(px, py) {
+  const v = ui.view;
+  return [v.cx + (px - map.width / 2) / v.scale, v.cy - (py - map.height / 2) / v.scale];
+}
+ui.canvasToWorld = canvasToWorld;
+ui.worldToCanvas = worldToCanvas;
+
+function keepRobotInView(x, y) {
+  const v = ui.view;
+  if (!v.placed) { v.cx = x; v.cy = y; v.placed = true; return; }
+  const [px, py] = worldToCanvas(x, y);
+  const mx = map.width * 0.2, my = map.height * 0.2;
+  if (px < mx || px > map.width - mx || py < my || py > map.height - my) { v.cx = x; v.cy = y; }
+}
+
+function drawGrid() {
+  const v = ui.view;
+  let step = 1;
+  while (step * v.scale < 40) step *= step === 1 ? 5 : 2;
+  const [x0, y1] = canvasToWorld(0, 0), [x1, y0] = canvasToWorld(map.width, map.height);
+  mapCtx.lineWidth = 1;
+  for (let x = Math.floor(x0 / step) * step; x <= x1; x += step) {
+    const [px] = worldToCanvas(x, 0);
+    mapCtx.strokeStyle = Math.abs(x) < 1e-9 ? "#4b5663" : "#2a3037";
+    mapCtx.beginPath(); mapCtx.moveTo(px, 0); mapCtx.lineTo(px, map.height); mapCtx.stroke();
+  }
+  for (let y = Math.floor(y0 / step) * step; y <= y1; y += step) {
+    const [, py] = worldToCanvas(0, y);
+    mapCtx.strokeStyle = Math.abs(y) < 1e-9 ? "#4b5663" : "#2a3037";
+    mapCtx.beginPath(); mapCtx.moveTo(0, py); mapCtx.lineTo(map.width, py); mapCtx.stroke();
+  }
+  mapCtx.fillStyle = "#6c7884"; mapCtx.font = "11px sans-serif";
+  mapCtx.fillText(`grid ${step} m`, 6, map.height - 6);
+}
+
+function polyline(points, style, width, dash) {
+  if (!points || points.length < 2) return;
+  mapCtx.strokeStyle = style; mapCtx.lineWidth = width; mapCtx.setLineDash(dash || []);
+  mapCtx.beginPath();
+  points.forEach(([x, y], i) => { const [px, py] = worldToCanvas(x, y); i ? mapCtx.lineTo(px, py) : mapCtx.moveTo(px, py); });
+  mapCtx.stroke(); mapCtx.setLineDash([]);
+}
+
+function drawGoal(g, style, dashed) {
+  const [px, py] = worldToCanvas(g.x, g.y);
+  mapCtx.strokeStyle = style; mapCtx.lineWidth = 2; mapCtx.setLineDash(dashed ? [4, 3] : []);
+  mapCtx.beginPath(); mapCtx.arc(px, py, 9, 0, 2 * Math.PI); mapCtx.stroke();
+  mapCtx.beginPath(); mapCtx.moveTo(px - 13, py); mapCtx.lineTo(px + 13, py); mapCtx.moveTo(px, py - 13); mapCtx.lineTo(px, py + 13); mapCtx.stroke();
+  mapCtx.setLineDash([]);
+}
+
+function drawMap() {
+  mapCtx.fillStyle = "#1b1f24"; mapCtx.fillRect(0, 0, map.width, map.height);
+  if (ui.bev && $("show-bev").checked) {
+    const h = ui.bev.header, res = h.resolution;
+    const [px, py] = worldToCanvas(h.origin_x - res / 2, h.origin_y - res / 2);
+    mapCtx.save(); mapCtx.translate(px, py); mapCtx.scale(res * ui.view.scale, -res * ui.view.scale);
+    mapCtx.imageSmoothingEnabled = false;
+    mapCtx.drawImage(ui.bev.bitmap, 0, 0, h.cols, h.rows);
+    mapCtx.restore();
+  }
+  drawGrid();
+  polyline(ui.trail, "#8fa3b8", 2);
+  if (ui.plan) {
+    if ($("show-rollouts").checked) {
+      const costs = ui.plan.costs || [];
+      const lo = Math.min(...costs), hi = Math.max(...costs);
+      ui.plan.rollouts.forEach((r, i) => {
+        const c = costs.length === ui.plan.rollouts.length && hi > lo ? (costs[i] - lo) / (hi - lo) : 0.5;
+        polyline(r, `rgba(${Math.round(90 + 150 * c)}, ${Math.round(170 - 90 * c)}, 230, 0.35)`, 1);
+      });
+    }
+    polyline(ui.plan.trajectory, "#4be08a", 3);
+  }
+  if (ui.goal && ui.goal.x !== null && ui.goal.x !== undefined) {
+    drawGoal(ui.goal, ui.goal.status === "active" ? "#ff6b5e" : "#a88", false);
+  }
+  if (ui.pendingGoal) drawGoal(ui.pendingGoal, "#ffd27a", true);
+  const s = ui.state;
+  if (s) {
+    const [px, py] = worldToCanvas(s.x, s.y);
+    ui.marker = { px, py, x: s.x, y: s.y };
+    map.dataset.robotPx = `${px.toFixed(1)},${py.toFixed(1)}`;
+    mapCtx.save(); mapCtx.translate(px, py); mapCtx.rotate(-s.yaw);
+    const l = Math.max(10, 0.6 * ui.view.scale), w = Math.max(7, 0.45 * ui.view.scale);
+    mapCtx.fillStyle = robotOnline() ? "#3fa9f5" : "#777";
+    mapCtx.beginPath(); mapCtx.moveTo(l, 0); mapCtx.lineTo(-l / 2, w); mapCtx.lineTo(-l / 2, -w); mapCtx.closePath(); mapCtx.fill();
+    mapCtx.restore();
+  }
+}
+
+map.addEventListener("click", async (ev) => {
+  const r = map.getBoundingClientRect();
+  const px = (ev.clientX - r.left) * map.width / r.width, py = (ev.clientY - r.top) * map.height / r.height;
+  const [x, y] = canvasToWorld(px, py);
+  ui.pendingGoal = { x, y };
+  const reply = await api("POST", "/api/goal", { x, y });
+  if (!reply.ok) ui.pendingGoal = null;
+  say(reply.ok ? `goal (${x.toFixed(2)}, ${y.toFixed(2)}) accepted` : `goal rejected: ${reply.reason || reply.error}`);
+  if (reply.status) showGoal(reply.status);
+});
+map.addEventListener("mousemove", (ev) => {
+  const r = map.getBoundingClientRect();
+  const [x, y] = canvasToWorld((ev.clientX - r.left) * map.width / r.width, (ev.clientY - r.top) * map.height / r.height);
+  $("cursor").textContent = `x ${x.toFixed(2)}  y ${y.toFixed(2)} m`;
+});
+map.addEventListener("wheel", (ev) => {
+  ev.preventDefault();
+  ui.view.scale = Math.min(400, Math.max(2, ui.view.scale * (ev.deltaY < 0 ? 1.2 : 1 / 1.2)));
+}, { passive: false });
+$("recenter").onclick = () => { if (ui.state) { ui.view.cx = ui.state.x; ui.view.cy = ui.state.y; } };
+
+// ------------------------------------------------------------------ camera
+function drawCamera() {
+  if (!ui.cameraBitmap) return;
+  if (cam.width !== ui.cameraBitmap.width || cam.height !== ui.cameraBitmap.height) {
+    cam.width = ui.cameraBitmap.width; cam.height = ui.cameraBitmap.height;
+  }
+  camCtx.drawImage(ui.cameraBitmap, 0, 0);
+  if (ui.overlayBitmap && $("show-overlay").checked) {
+    camCtx.globalAlpha = 0.55;
+    camCtx.drawImage(ui.overlayBitmap, 0, 0, cam.width, cam.height);
+    camCtx.globalAlpha = 1;
+  }
+}
+
+// ------------------------------------------------------------------ readouts
+const fmt = (v, d = 2) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+function robotOnline() { return ui.linkUp && Date.now() - ui.lastStateAt < ui.offlineAfterMs; }
+
+function showState(s) {
+  ui.state = s; ui.lastStateAt = Date.now();
+  const last = ui.trail[ui.trail.length - 1];
+  if (!last || Math.hypot(s.x - last[0], s.y - last[1]) > 0.05) {
+    ui.trail.push([s.x, s.y]);
+    if (ui.trail.length > 3000) ui.trail.shift();
+  }
+  keepRobotInView(s.x, s.y);
+  $("pose").textContent = `x ${fmt(s.x)}  y ${fmt(s.y)}  yaw ${fmt(s.yaw * 180 / Math.PI, 0)}°`;
+  $("speed").textContent = `${fmt(s.v)} m/s, ${fmt(s.omega)} rad/s`;
+  $("mu").textContent = fmt(s.mu); $("mu-bar").value = s.mu;
+  $("nu").textContent = fmt(s.nu); $("nu-bar").value = s.nu;
+  $("state-status").textContent = s.status;
+}
+
+function showGoal(g) {
+  ui.goal = { x: g.goal_x, y: g.goal_y, status: g.status };
+  if (g.status === "active" || g.status === "idle" || g.status === "canceled") ui.pendingGoal = null;
+  const where = g.goal_x !== null && g.goal_x !== undefined ? ` → (${fmt(g.goal_x)}, ${fmt(g.goal_y)})` : "";
+  const dist = g.distance !== null && g.distance !== undefined ? `, ${fmt(g.distance)} m to go` : "";
+  $("goal-status").textContent = `${g.status}${where}${dist}${g.detail ? " – " + g.detail : ""}`;
+  $("goal-status").dataset.status = g.status;
+}
+
+function showMeta(m) {
+  $("robot-name").textContent = m.robot;
+  const rec = m.recording;
+  $("record-state").textContent = rec.recording ? `recording ${rec.messages} msgs, ${rec.seconds} s` : "not recording";
+  $("record-state").className = "badge" + (rec.recording ? " bad" : "");
+  $("record").textContent = rec.recording ? "■ stop recording" : "● record";
+  $("record").classList.toggle("on", rec.recording);
+  $("record").dataset.recording = rec.recording;
+  const tbody = $("health").querySelector("tbody");
+  tbody.replaceChildren(...m.health.map((h) => {
+    const tr = document.createElement("tr");
+    const rates = Object.entries(h.rates_hz).filter(([k]) => k.startsWith("pub/")).map(([k, v]) => `${k.slice(4)} ${v} Hz`).join(", ");
+    tr.innerHTML = `<td class="${h.alive ? "alive" : "dead"}">●</td><td></td><td></td><td class="small"></td>`;
+    tr.children[1].textContent = h.service;
+    tr.children[2].textContent = h.alive ? h.status : "down";
+    tr.children[3].textContent = rates;
+    tr.dataset.service = h.service; tr.dataset.alive = h.alive;
+    return tr;
+  }));
+  $("commands").replaceChildren(...m.commands.slice().reverse().map((c) => {
+    const li = document.createElement("li");
+    li.textContent = `${c.time.slice(11, 19)} ${c.command} by ${c.client}: ${c.result}`;
+    return li;
+  }));
+}
+
+function showLink() {
+  $("link").textContent = ui.linkUp ? "connected" : "gateway disconnected, reconnecting…";
+  $("link").className = "badge " + (ui.linkUp ? "ok" : "bad");
+  const online = robotOnline();
+  $("robot-online").textContent = online ? "robot online" : "robot offline";
+  $("robot-online").className = "badge " + (online ? "ok" : "bad");
+  $("map-offline").classList.toggle("hidden", online);
+}
+
+function say(text) { $("message").textContent = `${new Date().toLocaleTimeString()}  ${text}`; }
+
+// ------------------------------------------------------------------ websocket, reconnecting
+function decodeFrame(buf) {
+  const n = new DataView(buf).getUint32(0);
+  const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
+  return [header, new Blob([new Uint8Array(buf, 4 + n)])];
+}
+
+async function onBinary(buf) {
+  const [h, blob] = decodeFrame(buf);
+  const bitmap = await createImageBitmap(blob);
+  ui.counts[h.type] = (ui.counts[h.type] || 0) + 1;
+  if (h.type === "camera") {
+    ui.cameraBitmap = bitmap;
+  } else if (h.type === "traversability") {
+    $("trav-info").textContent = `${h.model_id || "model ?"}: mean mu ${fmt(h.mean_mu)}, ${fmt(h.inference_ms, 0)} ms`;
+    if (h.kind === "bev") ui.bev = { bitmap, header: h };
+    else { ui.overlayBitmap = bitmap; ui.overlayHeader = h; }
+  }
+}
+
+function onText(text) {
+  const m = JSON.parse(text);
+  ui.counts[m.type] = (ui.counts[m.type] || 0) + 1;
+  switch (m.type) {
+    case "hello": ui.offlineAfterMs = 1000 * m.offline_after_s; $("robot-name").textContent = m.robot; break;
+    case "state": showState(m); break;
+    case "plan": ui.plan = m; $("plan-info").textContent = `${m.samples} samples, ${fmt(m.solve_ms, 1)} ms, cost ${fmt(m.cost_min)}`; break;
+    case "goal_status": showGoal(m); break;
+    case "estop":
+      $("estop-state").textContent = m.engaged ? `E-STOP engaged (${m.source})` : "e-stop released";
+      $("estop-state").className = "badge " + (m.engaged ? "bad" : "ok");
+      $("estop-state").dataset.engaged = m.engaged;
+      break;
+    case "meta": showMeta(m); break;
+  }
+}
+
+let retryMs = 500;
+function connect() {
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  ws.binaryType = "arraybuffer";
+  ws.onopen = () => { ui.linkUp = true; retryMs = 500; showLink(); };
+  ws.onmessage = (ev) => {
+    if (typeof ev.data === "string") onText(ev.data);
+    else onBinary(ev.data).catch((e) => console.warn("bad image frame", e));
+  };
+  ws.onclose = async () => {
+    ui.linkUp = false; showLink();
+    try {
+      const r = await fetch("/api/status");
+      if (r.status === 401) { say("session expired: open this page again with ?token=…"); }
+    } catch (e) { /* the gateway itself is down; keep retrying */ }
+    setTimeout(connect, retryMs);
+    retryMs = Math.min(5000, retryMs * 2);
+  };
+}
+
+// ------------------------------------------------------------------ commands
+async function api(method, path, body) {
+  try {
+    const init = { method, headers: {} };
+    if (body instanceof FormData) init.body = body;
+    else if (body !== undefined) { init.body = JSON.stringify(body); init.headers["Content-Type"] = "application/json"; }
+    const r = await fetch(path, init);
+    const text = await r.text();
+    try { return JSON.parse(text); } catch (e) { return { ok: false, error: `${r.status}: ${text}` }; }
+  } catch (e) { return { ok: false, error: String(e) }; }
+}
+
+$("estop").onclick = async () => { const r = await api("POST", "/api/estop", { engaged: true, reason: "operator (web)" }); say(r.ok ? "E-STOP sent" : `e-stop failed: ${r.error}`); };
+$("release").onclick = async () => { const r = await api("POST", "/api/estop", { engaged: false, reason: "operator (web)" }); say(r.ok ? "e-stop released" : `release failed: ${r.error}`); };
+$("cancel").onclick = async () => {
+  const r = await api("POST", "/api/goal/cancel");
+  ui.pendingGoal = null;
+  say(r.ok ? "goal canceled" : `cancel: ${r.reason || r.error}`);
+  if (r.status) showGoal(r.status);
+};
+$("record").onclick = async () => {
+  const want = $("record").dataset.recording !== "true";
+  const r = await api("POST", "/api/record", { recording: want });
+  say(r.recording ? `recording to ${r.path}` : r.path ? `recorded ${r.messages} messages to ${r.path}` : (r.error || "not recording"));
+};
+
+async function refreshModels() {
+  const r = await api("GET", "/api/models");
+  if (!r.ok) { say(`models: ${r.error}`); return; }
+  $("models").replaceChildren(...r.models.map((m) => { const o = document.createElement("option"); o.value = o.textContent = m.name; return o; }));
+  if (r.active) { $("models").value = r.active.name; $("active-model").textContent = `active: ${r.active.name}`; }
+}
+$("refresh-models").onclick = refreshModels;
+$("swap").onclick = async () => {
+  const name = $("models").value;
+  if (!name) return;
+  const r = await api("POST", "/api/models/swap", { name });
+  say(r.ok ? `model ${name} active` : `swap failed: ${r.error}`);
+  if (r.ok && r.active) $("active-model").textContent = `active: ${r.active.name}`;
+};
+$("upload-form").onsubmit = async (ev) => {
+  ev.preventDefault();
+  const file = $("checkpoint").files[0];
+  if (!file) { say("choose a checkpoint file first"); return; }
+  const form = new FormData(); form.append("checkpoint", file, file.name);
+  say(`uploading ${file.name} (${(file.size / 1e6).toFixed(1)} MB)…`);
+  const r = await api("POST", "/api/models/upload", form);
+  say(r.ok ? `checkpoint ${file.name} active` : `upload failed: ${r.error}`);
+  if (r.ok) refreshModels();
+};
+
+// ------------------------------------------------------------------ render loop
+function frameLoop() {
+  drawMap(); drawCamera(); showLink();
+  requestAnimationFrame(frameLoop);
+}
+connect();
+refreshModels();
+requestAnimationFrame(frameLoop);

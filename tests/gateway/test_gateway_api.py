@@ -1,0 +1,322 @@
+"""The gateway's HTTP API against real Zenoh nodes: auth, goals, e-stop, models, recording, bad input."""
+import asyncio
+import json
+import os
+import time
+
+import aiohttp
+import pytest
+
+from common.codec import decode
+from common.messages import State
+from services.gateway.auth import ENV_TOKEN, resolve_token
+from services.gateway.mcap_log import read_messages
+from gateway_helpers import TOKEN, FakeRobot, make_state, running_gateway, wait_until
+
+BEARER = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+@pytest.fixture
+def robot(listen):
+    r = FakeRobot(listen)
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def gateway(robot, connect, tmp_path):
+    with running_gateway(connect, tmp_path) as gw:
+        assert wait_until(lambda: any(h["service"] == "robot" and h["alive"] for h in gw.health()), timeout=10)
+        yield gw
+
+
+def base(gw):
+    return f"http://127.0.0.1:{gw.port}"
+
+
+def test_token_sources(tmp_path, monkeypatch):
+    monkeypatch.delenv(ENV_TOKEN, raising=False)
+    path = tmp_path / "state" / "token"
+    generated, fresh = resolve_token(None, str(path))
+    assert fresh and len(generated) >= 24 and path.read_text().strip() == generated
+    assert oct(path.stat().st_mode & 0o777) == "0o600"
+    assert resolve_token(None, str(path)) == (generated, False)  # the first start's token is kept
+    monkeypatch.setenv(ENV_TOKEN, "from-env")
+    assert resolve_token(None, str(path)) == ("from-env", False)
+    assert resolve_token("from-setting", str(path)) == ("from-setting", False)
+
+
+def test_auth_401_bearer_and_cookie(gateway):
+    async def go():
+        async with aiohttp.ClientSession() as http:
+            for path in ("/", "/api/status", "/static/app.js", "/ws"):
+                async with http.get(base(gateway) + path) as r:
+                    assert r.status == 401, path
+            async with http.get(base(gateway) + "/api/status", headers={"Authorization": "Bearer wrong"}) as r:
+                assert r.status == 401
+            async with http.get(base(gateway) + "/?token=wrong", allow_redirects=False) as r:
+                assert r.status == 401
+            async with http.get(base(gateway) + "/api/status", headers=BEARER) as r:
+                assert r.status == 200 and (await r.json())["robot"] == "wf1"
+            assert len(http.cookie_jar) == 0  # bearer clients get no cookie
+        # A browser keeps cookies for 127.0.0.1; aiohttp's client does so only when told.
+        async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as browser:
+            async with browser.get(base(gateway) + f"/?token={TOKEN}", allow_redirects=False) as r:
+                assert r.status == 302 and "token" not in r.headers["Location"]
+                assert "HttpOnly" in r.headers["Set-Cookie"] and "SameSite=Strict" in r.headers["Set-Cookie"]
+            async with browser.get(base(gateway) + "/") as r:  # the cookie alone now
+                assert r.status == 200 and "<canvas id=\"map\"" in await r.text()
+            async with browser.get(base(gateway) + "/static/app.js") as r:
+                assert r.status == 200
+            async with browser.ws_connect(base(gateway) + "/ws") as ws:
+                hello = json.loads((await ws.receive(timeout=5)).data)
+                assert hello["type"] == "hello" and hello["robot"] == "wf1"
+        async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as other:
+            other.cookie_jar.update_cookies({"wayfast_session": "forged"})
+            async with other.get(base(gateway) + "/api/status") as r:
+                assert r.status == 401
+
+    run(go())
+
+
+def test_goal_set_cancel_forwarded_to_the_robot(gateway, robot):
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.post(base(gateway) + "/api/goal", json={"x": 4.5, "y": -2.0}) as r:
+                reply = await r.json()
+                assert r.status == 200 and reply["ok"] and reply["status"]["status"] == "active"
+            async with http.post(base(gateway) + "/api/goal", json={"x": 5000.0, "y": 0.0}) as r:
+                reply = await r.json()
+                assert not reply["ok"] and "1 km" in reply["reason"]
+            async with http.get(base(gateway) + "/api/goal") as r:
+                assert (await r.json())["status"]["goal_x"] == 4.5
+            async with http.post(base(gateway) + "/api/goal/cancel") as r:
+                assert (await r.json())["status"]["status"] == "canceled"
+            async with http.get(base(gateway) + "/api/status") as r:
+                commands = (await r.json())["commands"]
+        return commands
+
+    commands = run(go())
+    assert [(q.action, q.x, q.y) for q in robot.requests] == [("set", 4.5, -2.0), ("set", 5000.0, 0.0), ("get", None, None), ("cancel", None, None)]
+    assert all("bearer" in q.client for q in robot.requests)  # the robot learns who asked
+    logged = [(c["command"], c["result"].split(":")[0]) for c in commands]
+    assert ("goal/set", "accepted") in logged and ("goal/set", "rejected") in logged and ("goal/cancel", "accepted") in logged
+    assert all(c["time"] and c["client"] for c in commands)
+    assert wait_until(lambda: gateway.goal_status.get() is not None and gateway.goal_status.get().status == "canceled")
+
+
+def test_bad_requests_are_refused_and_the_gateway_keeps_serving(gateway, robot):
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            for body in ({"x": "north", "y": 1}, {"x": 1}, [1, 2]):
+                async with http.post(base(gateway) + "/api/goal", json=body) as r:
+                    assert r.status == 400, body
+            async with http.post(base(gateway) + "/api/goal", data="x=1", headers={"Content-Type": "application/json"}) as r:
+                assert r.status == 400
+            async with http.post(base(gateway) + "/api/goal", data='{"x": NaN, "y": 1}', headers={"Content-Type": "application/json"}) as r:
+                assert r.status == 400
+            async with http.post(base(gateway) + "/api/estop", json={"engaged": "yes"}) as r:
+                assert r.status == 400
+            async with http.post(base(gateway) + "/api/models/upload", data={"name": "x"}) as r:
+                assert r.status == 400
+            async with http.get(base(gateway) + "/api/status") as r:
+                assert r.status == 200
+
+    run(go())
+    assert robot.requests == []
+
+
+def test_goal_without_a_robot_is_a_clear_error(connect, tmp_path):
+    with running_gateway(connect, tmp_path, query_timeout_s=0.5) as gw:
+        async def go():
+            async with aiohttp.ClientSession(headers=BEARER) as http:
+                async with http.post(base(gw) + "/api/goal", json={"x": 1, "y": 2}) as r:
+                    return r.status, await r.json()
+
+        status, reply = run(go())
+    assert status == 502 and not reply["ok"] and "goal" in reply["error"]
+
+
+def test_estop_and_release_are_published(gateway, robot):
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.post(base(gateway) + "/api/estop", json={"engaged": True, "reason": "person ahead"}) as r:
+                assert (await r.json())["ok"]
+            assert await asyncio.to_thread(wait_until, lambda: len(robot.estops) == 1)
+            async with http.post(base(gateway) + "/api/estop", json={"engaged": False}) as r:
+                assert (await r.json())["ok"]
+
+    run(go())
+    assert wait_until(lambda: len(robot.estops) == 2)
+    assert [e.engaged for e in robot.estops] == [True, False]
+    assert robot.estops[0].reason == "person ahead" and "gateway" in robot.estops[0].source
+    assert {c["command"] for c in gateway.commands} >= {"estop", "estop/release"}
+
+
+def test_model_list_swap_and_checkpoint_upload(gateway, robot):
+    checkpoint = os.urandom(300_000)
+
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.get(base(gateway) + "/api/models") as r:
+                listed = await r.json()
+                assert [m["name"] for m in listed["models"]] == ["geometric", "travnet"]
+            async with http.post(base(gateway) + "/api/models/swap", json={"name": "travnet"}) as r:
+                assert (await r.json())["active"]["name"] == "travnet"
+            async with http.post(base(gateway) + "/api/models/swap", json={"name": "nope"}) as r:
+                assert r.status == 502 and "nope" in (await r.json())["error"]
+            form = aiohttp.FormData()
+            form.add_field("checkpoint", checkpoint, filename="mine.pt", content_type="application/octet-stream")
+            async with http.post(base(gateway) + "/api/models/upload", data=form) as r:
+                reply = await r.json()
+                assert reply["ok"] and reply["active"]["name"] == "mine.pt"
+
+    run(go())
+    assert robot.model_requests[-1].checkpoint == checkpoint
+    swaps = [c for c in gateway.commands if c["command"] == "model/swap"]
+    assert len(swaps) == 3 and swaps[-1]["checkpoint_bytes"] == len(checkpoint)
+
+
+def test_record_button_records_to_mcap(gateway, robot):
+    async def go(recording):
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.post(base(gateway) + "/api/record", json={"recording": recording}) as r:
+                return await r.json()
+
+    started = run(go(True))
+    assert started["recording"]
+    assert wait_until(lambda: robot.state_pub._pub.matching_status.matching)
+    for i in range(25):
+        robot.state_pub.put(make_state(x=0.2 * i))
+        time.sleep(0.01)
+    assert wait_until(lambda: gateway.recorder.counts.get(robot.node.keys.state, 0) == 25)
+    stopped = run(go(False))
+    assert not stopped["recording"] and stopped["path"] == started["path"]
+    states = [r for r in read_messages(stopped["path"]) if r.key == robot.node.keys.state]
+    assert [decode(r.payload, State, r.encoding).pose.x for r in states] == pytest.approx([0.2 * i for i in range(25)])
+
+
+def test_websocket_pushes_state_camera_and_overlay(gateway, robot):
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import CameraInfo, RgbdFrame, TraversabilityMap
+
+    rgbd_pub = robot.node.publisher(K.RGBD, RgbdFrame)
+    trav_pub = robot.node.publisher(K.TRAVERSABILITY, TraversabilityMap)
+    cam = CameraInfo(fx=200, fy=200, cx=211.5, cy=119.5, width=424, height=240)
+    rng = np.random.default_rng(0)
+
+    async def go():
+        got = {}
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.ws_connect(base(gateway) + "/ws") as ws:
+                deadline = time.monotonic() + 10
+                i = 0
+                while time.monotonic() < deadline and not ({"state", "camera", "traversability"} <= set(got)
+                                                           and got.get("meta", {}).get("online")):
+                    robot.state_pub.put(make_state(x=0.1 * i, mu=0.42))
+                    rgbd_pub.put(RgbdFrame(rgb=rng.integers(0, 255, (240, 424, 3), dtype=np.uint8),
+                                           depth=np.full((240, 424), 2000, np.uint16), camera=cam, T_base_camera=np.eye(4)))
+                    trav_pub.put(TraversabilityMap(kind="image", mu=np.full((60, 106), 0.3, np.float32), camera=cam, model_id="m1"))
+                    i += 1
+                    try:
+                        msg = await ws.receive(timeout=0.2)
+                    except asyncio.TimeoutError:
+                        continue
+                    if msg.type == aiohttp.WSMsgType.TEXT:
+                        m = json.loads(msg.data)
+                        got[m["type"]] = m
+                    elif msg.type == aiohttp.WSMsgType.BINARY:
+                        n = int.from_bytes(msg.data[:4], "big")
+                        header = json.loads(msg.data[4:4 + n])
+                        got[header["type"]] = (header, msg.data[4 + n:])
+        return got
+
+    got = run(go())
+    assert got["state"]["mu"] == pytest.approx(0.42)
+    header, jpg = got["camera"]
+    assert jpg[:2] == b"\xff\xd8" and (header["width"], header["height"]) == (424, 240)
+    header, png = got["traversability"]
+    assert png[:4] == b"\x89PNG" and header["model_id"] == "m1" and header["mean_mu"] == pytest.approx(0.3)
+    assert got["meta"]["online"] is True
+
+
+def test_a_stalled_browser_never_stalls_the_zenoh_side(gateway, robot):
+    """A websocket client that stops reading: the gateway still takes every sample, and others stay live."""
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import CameraInfo, RgbdFrame
+
+    rgbd_pub = robot.node.publisher(K.RGBD, RgbdFrame)
+    cam = CameraInfo(fx=200, fy=200, cx=211.5, cy=119.5, width=424, height=240)
+    noise = np.random.default_rng(1).integers(0, 255, (240, 424, 3), dtype=np.uint8)  # JPEG-hostile
+
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as stalled_http, aiohttp.ClientSession(headers=BEARER) as live_http:
+            stalled = await stalled_http.ws_connect(base(gateway) + "/ws")  # connected, never read
+            async with live_http.ws_connect(base(gateway) + "/ws") as live:
+                cameras_before = gateway.topics["camera"].version
+
+                def publish():
+                    for i in range(120):
+                        rgbd_pub.put(RgbdFrame(rgb=noise, depth=np.zeros((240, 424), np.uint16), camera=cam,
+                                               T_base_camera=np.eye(4)))
+                        robot.state_pub.put(make_state(x=float(i)))
+                        time.sleep(0.01)
+
+                publishing = asyncio.get_running_loop().run_in_executor(None, publish)
+                last_x = None
+                while not publishing.done() or last_x != 119.0:
+                    msg = await live.receive(timeout=10)
+                    if msg.type == aiohttp.WSMsgType.TEXT and json.loads(msg.data)["type"] == "state":
+                        last_x = json.loads(msg.data)["x"]
+                await publishing
+                await stalled.close()
+                return gateway.topics["camera"].version - cameras_before, gateway.topics["state"].version
+
+    cameras, states = run(go())
+    assert cameras == 120 and states == 120  # every sample reached the gateway despite the stalled client
+
+
+def test_the_robots_operator_image_is_forwarded_as_is(robot, connect, tmp_path):
+    import cv2
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import OperatorImage
+
+    ok, jpg = cv2.imencode(".jpg", np.full((120, 212, 3), 90, np.uint8))
+    ok2, overlay = cv2.imencode(".jpg", np.full((120, 212, 3), 200, np.uint8))
+    pub = robot.node.publisher(K.OPERATOR_IMAGE, OperatorImage)
+    with running_gateway(connect, tmp_path, subscribe_rgbd=False) as gw:
+        assert gw.camera is None
+
+        async def go():
+            got = {}
+            async with aiohttp.ClientSession(headers=BEARER) as http:
+                async with http.ws_connect(base(gw) + "/ws") as ws:
+                    deadline = time.monotonic() + 10
+                    while time.monotonic() < deadline and len(got) < 2:
+                        pub.put(OperatorImage(jpeg=jpg.tobytes(), overlay_jpeg=overlay.tobytes(), width=212, height=120,
+                                              model_id="travnet"))
+                        try:
+                            msg = await ws.receive(timeout=0.2)
+                        except asyncio.TimeoutError:
+                            continue
+                        if msg.type == aiohttp.WSMsgType.BINARY:
+                            n = int.from_bytes(msg.data[:4], "big")
+                            header = json.loads(msg.data[4:4 + n])
+                            got[header["type"]] = (header, msg.data[4 + n:])
+            return got
+
+        got = run(go())
+    header, data = got["camera"]
+    assert data == jpg.tobytes() and header["source"] == "operator/image" and header["width"] == 212
+    header, data = got["traversability"]
+    assert data == overlay.tobytes() and header["kind"] == "image" and header["model_id"] == "travnet"

@@ -1,0 +1,194 @@
+"""End to end in the simulation: the whole stack as processes, the gateway and recorder in this one.
+
+Started as `python -m services.<name> --profile sim zenoh.connect=[...]` around a router on a
+free port, like `wayfast up` does.
+"""
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.codec import decode
+from common.config import ServiceSettings
+from common.messages import Diagnostics
+from common.session import open_session
+from common.testing import connect_zenoh, endpoint, free_port
+from gateway_helpers import TOKEN, running_gateway, wait_until
+
+REPO = Path(__file__).resolve().parents[2]
+STACK = ["sim", "estimator", "perception", "controller"]
+# Small enough for a shared CPU; the stack's behaviour, not its speed, is under test.
+LIGHT = {"controller": ["samples=256", "device=cpu", "cpu_threads=1"], "perception": ["device=cpu", "torch_threads=1"]}
+
+pytestmark = pytest.mark.slow
+
+
+def missing_services():
+    return [s for s in STACK if importlib.util.find_spec(f"services.{s}.__main__") is None]
+
+
+class Stack:
+    def __init__(self, tmp_path: Path, port: int, services: list[str]):
+        self.port, self.logs, self.procs, self.services = port, tmp_path / "logs", {}, services
+        self.logs.mkdir(exist_ok=True)
+
+    def start(self, name: str, module: str, *overrides: str) -> None:
+        log = open(self.logs / f"{name}.log", "w")
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1"}
+        self.procs[name] = (subprocess.Popen([sys.executable, "-m", module, "--profile", "sim", *overrides],
+                                             cwd=REPO, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                             start_new_session=True), log)
+
+    def up(self) -> None:
+        self.start("router", "deploy.router", f"zenoh.listen=[{endpoint(self.port)}]")
+        time.sleep(0.5)
+        for s in self.services:
+            self.start(s, f"services.{s}", f"zenoh.connect=[{endpoint(self.port)}]", *LIGHT.get(s, []))
+
+    def check_alive(self) -> None:
+        dead = {n: p.returncode for n, (p, _) in self.procs.items() if p.poll() is not None}
+        assert not dead, f"services exited: {dead}; logs: {self.tails()}"
+
+    def tails(self) -> str:
+        return "\n".join(f"--- {f.name}\n" + "".join(f.read_text().splitlines(True)[-15:]) for f in self.logs.glob("*.log"))
+
+    def down(self) -> None:
+        for proc, _ in self.procs.values():
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 8
+        for proc, log in self.procs.values():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+            log.close()
+
+
+def run_stack(tmp_path, services):
+    s = Stack(tmp_path, free_port(), services)
+    s.up()
+    return s
+
+
+@pytest.fixture
+def stack(tmp_path):
+    """The whole stack: sim, estimator, perception and controller."""
+    missing = missing_services()
+    if missing:
+        pytest.skip(f"services not written yet: {missing}")
+    s = run_stack(tmp_path, STACK)
+    try:
+        yield s
+    finally:
+        s.down()
+
+
+@pytest.fixture
+def recorded_stack(tmp_path):
+    """What a recording needs: the sim and the estimator; perception and controller when they exist."""
+    missing = missing_services()
+    if {"sim", "estimator"} & set(missing):
+        pytest.skip(f"services not written yet: {missing}")
+    s = run_stack(tmp_path, [n for n in STACK if n not in missing])
+    try:
+        yield s
+    finally:
+        s.down()
+
+
+def wait_alive(gw, services, timeout):
+    return wait_until(lambda: all(any(h["service"] == s and h["alive"] for h in gw.health()) for s in services),
+                      timeout=timeout, period=0.2)
+
+
+def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
+    from test_gateway_ui import CHROMIUM, CHROMIUM_ARGS
+    from playwright.sync_api import sync_playwright
+
+    with running_gateway(connect_zenoh(stack.port), tmp_path, clock="sim", offline_after_s=3.0) as gw:
+        assert wait_alive(gw, STACK, 90), stack.tails()
+        assert wait_until(lambda: gw.state.get() is not None, timeout=60, period=0.2), f"no state\n{stack.tails()}"
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": 1300, "height": 900})
+                assert page.goto(f"http://127.0.0.1:{gw.port}/").status == 401
+                assert page.goto(f"http://127.0.0.1:{gw.port}/?token={TOKEN}").status == 200
+                page.wait_for_selector("#robot-online:text('robot online')", timeout=30_000)
+                start = page.evaluate("({...window.wayfast.marker})")
+                # A goal 3 m ahead of the robot, clicked on the top-down view.
+                px, py = page.evaluate(
+                    """() => { const s = window.wayfast.state, m = document.getElementById('map'), r = m.getBoundingClientRect();
+                               const [cx, cy] = window.wayfast.worldToCanvas(s.x + 3 * Math.cos(s.yaw), s.y + 3 * Math.sin(s.yaw));
+                               return [cx * r.width / m.width, cy * r.height / m.height]; }""")
+                page.locator("#map").click(position={"x": px, "y": py})
+                page.wait_for_selector("#goal-status[data-status=active]", timeout=30_000)
+                moved = (f"Math.hypot(window.wayfast.state.x - {start['x']}, window.wayfast.state.y - {start['y']}) > 0.5")
+                page.wait_for_function(moved, timeout=90_000)
+                page.screenshot(path=str(tmp_path / "sim_operator.png"))
+            finally:
+                browser.close()
+        stack.check_alive()
+
+
+def test_recording_30s_matches_the_publishers_diagnostics(recorded_stack, tmp_path):
+    from services.gateway.mcap_log import read_messages
+    from services.gateway.recorder import Recorder
+    from services.gateway import operator
+    from common.messages import GoalRequest
+
+    stack = recorded_stack
+    path = tmp_path / "sim30.mcap"
+    session = open_session(ServiceSettings(zenoh=connect_zenoh(stack.port)).zenoh)
+    try:
+        with running_gateway(connect_zenoh(stack.port), tmp_path, clock="sim") as gw:
+            assert wait_alive(gw, stack.services, 90), stack.tails()
+            assert wait_until(lambda: gw.state.get() is not None, timeout=60, period=0.2), stack.tails()
+            if "controller" in stack.services:  # a moving robot
+                s = gw.state.get().pose
+                operator.goal(session, "wf1", GoalRequest(action="set", x=s.x + 4.0, y=s.y, client="test"), timeout=10)
+        recorder = Recorder(session, "wf1", str(path), chunk_size=256 * 1024)
+        time.sleep(30.0)
+        recorder.close()
+        stack.check_alive()
+    finally:
+        session.close()
+
+    by_key: dict[str, list] = {}
+    for r in read_messages(path):
+        by_key.setdefault(r.key, []).append(r)
+    assert not any("/truth/" in k for k in by_key)
+    diags: dict[str, list[tuple[int, Diagnostics]]] = {}
+    for key, recs in by_key.items():
+        if "/diagnostics/" in key:
+            for r in recs:
+                d = decode(r.payload, Diagnostics, r.encoding)
+                diags.setdefault(d.service, []).append((r.log_time_ns, d))
+
+    rows, checked = [], 0
+    for service, snaps in diags.items():
+        for rate_name in sorted({k for _, d in snaps for k in d.rates_hz if k.startswith("pub/")}):
+            relative = rate_name[len("pub/"):]
+            if relative.startswith("diagnostics/") or relative.startswith("truth/"):
+                continue
+            key = f"wayfast/wf1/{relative}"
+            # Each snapshot's rate covers the time since the one before it.
+            expected = sum(d.rates_hz.get(rate_name, 0.0) * (t - t_prev) / 1e9
+                           for (t_prev, _), (t, d) in zip(snaps, snaps[1:]))
+            window = [r for r in by_key.get(key, []) if snaps[0][0] < r.log_time_ns <= snaps[-1][0]]
+            seqs = [r.sequence for r in by_key.get(key, [])]
+            rows.append((key, len(window), expected, len(seqs), seqs[-1] - seqs[0] + 1 if seqs else 0))
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{key}: the recorder lost messages"
+            assert abs(len(window) - expected) <= max(3.0, 0.03 * expected), rows[-1]
+            checked += 1
+    print("\nkey, recorded in diagnostics window, from diagnostics, recorded total, publisher seq span")
+    for row in rows:
+        print(*row)
+    assert checked >= 5, rows  # the sim's clock and sensors, the estimator's state, (perception's map, the controller's cmd_vel and plan)

@@ -1,0 +1,161 @@
+"""The operator page in headless Chromium (Debian's chromium, driven by Playwright) against real Zenoh nodes."""
+import threading
+import time
+
+import pytest
+
+from gateway_helpers import TOKEN, FakeRobot, make_state, running_gateway, wait_until
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+@pytest.fixture
+def browser():
+    import os
+
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} missing: apt-get install -y chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def publish_views(robot: FakeRobot):
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import CameraInfo, Plan, RgbdFrame, TraversabilityMap
+
+    cam = CameraInfo(fx=200, fy=200, cx=211.5, cy=119.5, width=424, height=240)
+    t = np.linspace(0, 2, 20, dtype=np.float32)
+    trajectory = np.stack([t, 0.5 + 0.2 * t, np.zeros_like(t)], axis=1)
+    rollouts = np.stack([np.stack([t, 0.5 + k * 0.1 * t, np.zeros_like(t)], axis=1) for k in range(-5, 6)])
+    robot.node.publisher(K.PLAN, Plan).put(Plan(
+        trajectory=trajectory, controls=np.zeros((20, 2), np.float32), rollouts=rollouts.astype(np.float32),
+        rollout_costs=np.arange(11, dtype=np.float32), solve_ms=12.0, samples=512))
+    robot.node.publisher(K.RGBD, RgbdFrame).put(RgbdFrame(
+        rgb=np.full((240, 424, 3), 128, np.uint8), depth=np.full((240, 424), 2000, np.uint16), camera=cam,
+        T_base_camera=np.eye(4)))
+    trav = robot.node.publisher(K.TRAVERSABILITY, TraversabilityMap)
+    trav.put(TraversabilityMap(kind="bev", mu=np.linspace(0, 1, 400, dtype=np.float32).reshape(20, 20),
+                               origin_x=0.0, origin_y=-1.0, resolution=0.1, model_id="bev"))
+    time.sleep(0.3)  # one push period apart: the page sees both maps
+    trav.put(TraversabilityMap(kind="image", mu=np.full((60, 106), 0.2, np.float32), camera=cam, model_id="img"))
+
+
+class Driver:
+    """Publishes the robot's state at 20 Hz along +x while `moving` is set."""
+
+    def __init__(self, robot: FakeRobot):
+        self.robot, self.x = robot, 0.0
+        self.moving = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            if self.moving.is_set():
+                self.robot.state_pub.put(make_state(x=self.x, y=0.5, yaw=0.3, mu=0.61, nu=0.77))
+                self.x += 0.05
+            time.sleep(0.05)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join()
+
+
+def test_operator_page(browser, listen, connect, tmp_path):
+    robot = FakeRobot(listen)
+    driver = Driver(robot)
+    try:
+        with running_gateway(connect, tmp_path, offline_after_s=1.0) as gw:
+            base = f"http://127.0.0.1:{gw.port}"
+            page = browser.new_page(viewport={"width": 1300, "height": 900})
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+
+            assert page.goto(base + "/").status == 401  # no token, no page
+            assert page.goto(base + f"/?token={TOKEN}").status == 200
+            assert "token" not in page.url  # traded for a cookie
+            page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=10_000)
+
+            # State updates move the robot marker; mu and nu are shown.
+            driver.moving.set()
+            page.wait_for_function("window.wayfast.marker !== null", timeout=10_000)
+            first = page.evaluate("({...window.wayfast.marker})")
+            page.wait_for_function(f"window.wayfast.marker.px > {first['px'] + 15}", timeout=10_000)
+            assert page.text_content("#mu") == "0.61" and page.text_content("#nu") == "0.77"
+            page.wait_for_selector("#robot-online:text('robot online')")
+            page.wait_for_function("document.querySelector('#health tr[data-service=robot]')?.dataset.alive === 'true'")
+
+            # The robot stops publishing: offline; it comes back: online again.
+            driver.moving.clear()
+            page.wait_for_selector("#robot-online:text('robot offline')", timeout=5_000)
+            assert page.is_visible("#map-offline")
+            driver.moving.set()
+            page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
+            driver.moving.clear()
+
+            # Click a goal on the top-down view: the robot gets it, goal/status turns active.
+            box = page.locator("#map").bounding_box()
+            click = {"x": box["width"] * 0.75, "y": box["height"] * 0.25}
+            expected = page.evaluate(
+                """([cx, cy]) => { const m = document.getElementById('map'), r = m.getBoundingClientRect();
+                     return window.wayfast.canvasToWorld(cx * m.width / r.width, cy * m.height / r.height); }""",
+                [click["x"], click["y"]])
+            page.locator("#map").click(position=click)
+            assert wait_until(lambda: any(q.action == "set" for q in robot.requests), timeout=10)
+            sent = [q for q in robot.requests if q.action == "set"][-1]
+            # Within a pixel or two: the page's layout box sits at fractional CSS pixels.
+            pixel = 1.0 / page.evaluate("window.wayfast.view.scale")
+            assert sent.x == pytest.approx(expected[0], abs=2 * pixel) and sent.y == pytest.approx(expected[1], abs=2 * pixel)
+            assert "browser" in sent.client
+            page.wait_for_selector("#goal-status[data-status=active]", timeout=10_000)
+
+            # E-stop and release from the page reach the robot.
+            page.click("#estop")
+            assert wait_until(lambda: [e.engaged for e in robot.estops] == [True])
+            page.wait_for_selector("#estop-state[data-engaged=true]", timeout=5_000)
+            page.click("#release")
+            assert wait_until(lambda: [e.engaged for e in robot.estops] == [True, False])
+
+            # Cancel from the page.
+            page.click("#cancel")
+            page.wait_for_selector("#goal-status[data-status=canceled]", timeout=10_000)
+            page.wait_for_selector("#commands li:has-text('goal/cancel')", timeout=5_000)
+
+            # Plan with rollouts, camera image and both kinds of traversability map reach the page.
+            publish_views(robot)
+            page.wait_for_function("['plan', 'camera', 'traversability'].every(k => window.wayfast.counts[k] > 0)"
+                                   " && window.wayfast.bev !== null && window.wayfast.overlayBitmap !== null", timeout=10_000)
+            # The camera canvas shows the (mid-grey) image under the red-ish overlay of mu = 0.2.
+            r, g, b, _ = page.evaluate("Array.from(document.getElementById('camera').getContext('2d')"
+                                       ".getImageData(200, 120, 1, 1).data)")
+            assert r > g and r > 100
+
+            # The model list came from perception/model.
+            page.wait_for_function("document.getElementById('models').options.length === 2")
+            page.screenshot(path=str(tmp_path / "operator.png"))
+            port = gw.port
+
+        # The gateway goes away and comes back on the same port: the page reconnects by itself,
+        # and its cookie still holds (signed with the same token).
+        page.wait_for_selector("#link:text('reconnecting')", timeout=5_000)
+        with running_gateway(connect, tmp_path, port=port, offline_after_s=1.0):
+            page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=15_000)
+            count = page.evaluate("window.wayfast.counts.state || 0")
+            driver.moving.set()
+            page.wait_for_function(f"(window.wayfast.counts.state || 0) > {count + 3}", timeout=10_000)
+            page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
+        assert errors == []
+    finally:
+        driver.close()
+        robot.close()
