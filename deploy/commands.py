@@ -90,7 +90,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     print(f"{'service':<12} {'health':<6} {'status':<12} rates / counters")
     for name, s in report.items():
         rates = ", ".join(f"{k} {v:.1f} Hz" for k, v in sorted(s["rates_hz"].items()))
-        counters = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items()) if v)
+        counters = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items())
+                             if v and not k.startswith("published/"))
         print(f"{name:<12} {'up' if s['up'] else 'DOWN':<6} {s['status'] or '-':<12} {rates}"
               + (f" | {counters}" if counters else ""))
     if args.json_path:
