@@ -1,0 +1,156 @@
+"""The sim service over real Zenoh on loopback: rates in sim time, episodes, stale commands."""
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys as K
+from common.codec import decode, encode, encoding_for
+from common.config import ZenohSettings
+from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame,
+                             TraversabilityMap, TruthPose, TruthTraction, WheelSpeeds)
+from common.node import Node, query
+from common.session import open_session
+from common.testing import connect_zenoh, free_port, listen_zenoh
+from services.sim.node import SimService
+from services.sim.settings import SimSettings
+
+ROBOT = "simtest"
+
+
+@pytest.fixture
+def sim():
+    started = []
+
+    def start(**overrides):
+        port = free_port()
+        settings = SimSettings(robot=ROBOT, zenoh=listen_zenoh(port), **overrides)
+        node = Node("sim", settings)
+        service = SimService(node)
+        client = open_session(ZenohSettings(**connect_zenoh(port)))
+        started.append((node, client))
+        assert service.ready.wait(30), "the sim did not start"
+        return service, client
+
+    yield start
+    for node, client in started:
+        node.close()
+        client.close()
+
+
+class Recorder:
+    """Stamps of every message on a few keys, decoded as their schema."""
+
+    def __init__(self, session, classes: dict[str, type]):
+        self.stamps = defaultdict(list)
+        self.last = {}
+        self._subs = []
+        keys = K.Keys(ROBOT)
+        for rel, cls in classes.items():
+            self._subs.append(session.declare_subscriber(keys(rel), self._handler(rel, cls)))
+
+    def _handler(self, rel, cls):
+        def on_sample(sample):
+            msg = decode(sample.payload.to_bytes(), cls, str(sample.encoding))
+            self.stamps[rel].append(msg.header.stamp)
+            self.last[rel] = msg
+        return on_sample
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+def wait_for(predicate, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_sensor_rates_in_sim_time(sim):
+    service, client = sim(fast=True, clock="sim", scenario="snowfield", seed=1)
+    s = service.settings
+    rec = Recorder(client, {K.CLOCK: Clock, K.IMU: Imu, K.GNSS: GnssFix, K.RGBD: RgbdFrame, K.WHEELS: WheelSpeeds,
+                            K.TRUTH_POSE: TruthPose, K.TRUTH_TRACTION: TruthTraction})
+    try:
+        t0 = max(service.world.time, 0.0) + 0.5
+        t1 = t0 + 2.0
+        assert wait_for(lambda: rec.stamps[K.CLOCK] and rec.stamps[K.CLOCK][-1] > t1 + 0.2, timeout=60)
+        expected = {K.CLOCK: s.clock_hz, K.IMU: s.imu_hz, K.GNSS: s.gnss_hz, K.RGBD: s.rgbd_hz, K.WHEELS: s.wheels_hz,
+                    K.TRUTH_POSE: s.truth_hz, K.TRUTH_TRACTION: s.truth_hz}
+        for rel, hz in expected.items():
+            stamps = np.array(rec.stamps[rel])
+            rate = ((stamps >= t0) & (stamps < t1)).sum() / (t1 - t0)
+            assert rate == pytest.approx(hz, rel=0.1), rel
+        frame = rec.last[K.RGBD]
+        assert frame.rgb.shape == (240, 424, 3) and frame.camera.width == 424
+    finally:
+        rec.close()
+
+
+def test_episode_reset_through_the_queryable(sim):
+    service, client = sim(fast=True, render=False, scenario="mixed", seed=0)
+    keys = K.Keys(ROBOT)
+    rec = Recorder(client, {K.TRUTH_POSE: TruthPose, K.TRUTH_MAP: TraversabilityMap})
+    try:
+        status = query(client, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply)
+        assert status.ok and status.scenario == "mixed" and status.world_size >= 40
+        start = Pose3(x=1.0, y=2.0, yaw=0.5)
+        reply = query(client, keys(K.SIM_EPISODE),
+                      EpisodeRequest(action="reset", scenario="uniform:sand", seed=4, start=start, goal_x=10.0, goal_y=-3.0),
+                      EpisodeReply, timeout=30)
+        assert reply.ok, reply.error
+        assert reply.scenario == "uniform:sand" and reply.seed == 4
+        assert reply.goal_x == 10.0 and reply.goal_y == -3.0 and reply.collisions == 0 and not reply.stuck
+        assert reply.sim_time < 0.1
+        assert wait_for(lambda: K.TRUTH_POSE in rec.last and rec.stamps[K.TRUTH_POSE][-1] < 5.0
+                        and abs(rec.last[K.TRUTH_POSE].pose.x - 1.0) < 0.05)
+        pose = rec.last[K.TRUTH_POSE].pose
+        assert pose.y == pytest.approx(2.0, abs=0.05) and pose.yaw == pytest.approx(0.5, abs=0.02)
+        assert wait_for(lambda: K.TRUTH_MAP in rec.last and np.allclose(rec.last[K.TRUTH_MAP].mu, rec.last[K.TRUTH_MAP].mu[0, 0]))
+        assert rec.last[K.TRUTH_MAP].kind == "bev"
+        bad = query(client, keys(K.SIM_EPISODE), EpisodeRequest(action="reset", scenario="moon"), EpisodeReply, timeout=30)
+        assert not bad.ok and "unknown scenario" in bad.error
+        outside = query(client, keys(K.SIM_EPISODE), EpisodeRequest(action="reset", start=Pose3(x=500.0)),
+                        EpisodeReply, timeout=30)
+        assert not outside.ok and "outside" in outside.error
+    finally:
+        rec.close()
+
+
+def test_stale_command_stops_the_robot(sim):
+    service, client = sim(render=False, scenario="uniform:grass", realtime_factor=1.0)
+    keys = K.Keys(ROBOT)
+    rec = Recorder(client, {K.TRUTH_POSE: TruthPose, K.TRUTH_TRACTION: TruthTraction})
+    pub = client.declare_publisher(keys(K.CMD_VEL), encoding=zenoh.Encoding(encoding_for(CmdVel)))
+    try:
+        driving = threading.Event()
+        driving.set()
+
+        def drive():
+            while driving.is_set():
+                pub.put(encode(CmdVel(v=0.8, omega=0.0)))
+                time.sleep(0.05)
+
+        t = threading.Thread(target=drive, daemon=True)
+        t.start()
+        assert wait_for(lambda: K.TRUTH_POSE in rec.last and rec.last[K.TRUTH_POSE].v > 0.7, timeout=10)
+        assert rec.last[K.TRUTH_TRACTION].commanded_v == pytest.approx(0.8)
+        driving.clear()
+        t.join()
+        stop_at = service.world.time
+        assert wait_for(lambda: rec.stamps[K.TRUTH_POSE][-1] > stop_at + service.settings.cmd_timeout + 1.0, timeout=10)
+        assert abs(rec.last[K.TRUTH_POSE].v) < 0.05
+        assert rec.last[K.TRUTH_TRACTION].commanded_v == 0.0
+        # garbage on cmd_vel is counted and never moves the robot
+        pub.put(b"\x00garbage")
+        assert wait_for(lambda: service.node.stats.counters.get(f"rejected/{K.CMD_VEL}", 0) >= 1, timeout=5)
+    finally:
+        pub.undeclare()
+        rec.close()

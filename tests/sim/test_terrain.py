@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from services.sim.terrain import CLASS_ID, CLASS_NAMES, GROUND_CLASSES, SCENARIOS, make_scenario
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_scenarios_are_seeded_and_large_enough(name):
+    a, b, c = make_scenario(name, 3), make_scenario(name, 3), make_scenario(name, 4)
+    assert a.size >= 40 and a.classes.shape == (40, 40)
+    assert np.array_equal(a.classes, b.classes) and a.obstacles == b.obstacles
+    assert not (np.array_equal(a.classes, c.classes) and a.obstacles == c.obstacles)
+    # start and goal stand on firm, clear ground
+    for x, y in (a.start[:2], a.goal):
+        assert a.terrain_at(x, y) == "grass"
+        assert all(np.hypot(o.x - x, o.y - y) > o.bounding_radius() + 1.0 for o in a.obstacles)
+
+
+def test_scenarios_hold_their_terrain():
+    assert (make_scenario("snowfield", 3).classes == GROUND_CLASSES.index("snow")).mean() > 0.3
+    assert (make_scenario("tallgrass", 3).classes == GROUND_CLASSES.index("tallgrass")).mean() > 0.2
+    assert any(o.kind == "building" for o in make_scenario("urban", 3).obstacles)
+    assert sum(o.kind == "tree" for o in make_scenario("forest", 3).obstacles) > 30
+    mixed = make_scenario("mixed", 3)
+    assert set(np.unique(mixed.classes)) == set(range(len(GROUND_CLASSES)))
+
+
+def test_terrain_lookup_and_truth_grid_agree():
+    sc = make_scenario("forest", 1)
+    tree = next(o for o in sc.obstacles if o.kind == "tree")
+    assert sc.terrain_at(tree.x, tree.y) == "tree"
+    grid = sc.class_grid(0.1)
+    mu = sc.traversability_grid(0.1)
+    assert grid.shape == mu.shape == (400, 400) and mu.dtype == np.float32
+    col = int((tree.x - sc.origin) / 0.1)
+    row = int((tree.y - sc.origin) / 0.1)
+    assert grid[row, col] == CLASS_ID["tree"] and mu[row, col] == 0.0
+    rng = np.random.default_rng(0)
+    for r, c in rng.integers(0, 400, size=(300, 2)):  # the grid samples cell centres
+        x, y = sc.origin + (c + 0.5) * 0.1, sc.origin + (r + 0.5) * 0.1
+        assert sc.terrain_at(x, y) == CLASS_NAMES[grid[r, c]]
+
+
+def test_ground_rectangles_cover_the_grid_exactly():
+    sc = make_scenario("mixed", 2)
+    rects = sc.ground_rectangles()
+    cover = np.full(sc.classes.shape, 255)
+    for cls, x0, y0, x1, y1 in rects:
+        c0, c1 = int(round(x0 - sc.origin)), int(round(x1 - sc.origin))
+        r0, r1 = int(round(y0 - sc.origin)), int(round(y1 - sc.origin))
+        assert (cover[r0:r1, c0:c1] == 255).all()
+        cover[r0:r1, c0:c1] = cls
+    assert np.array_equal(cover, sc.classes)
+    assert len(rects) < sc.classes.size / 4
+
+
+def test_unknown_scenario_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown scenario"):
+        make_scenario("moon", 0)
+    with pytest.raises(ValueError, match="ground class"):
+        make_scenario("uniform:lava", 0)

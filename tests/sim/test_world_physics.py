@@ -1,0 +1,160 @@
+"""Traction from the physics: straight runs at 1 m/s on uniform worlds (no rendering)."""
+import math
+
+import numpy as np
+import pytest
+
+from common.messages import Pose3
+from services.sim.settings import SimSettings
+from services.sim.terrain import GROUND_CLASSES, NOMINAL_MU, Obstacle, make_scenario
+from services.sim.world import SimWorld
+
+
+def steady_speed(world: SimWorld, v: float = 1.0, settle: float = 3.0, window: float = 2.0) -> float:
+    world.apply_command(v, 0.0)
+    world.step(settle)
+    p0 = world.pose()
+    world.step(window)
+    p1 = world.pose()
+    return math.hypot(p1.x - p0.x, p1.y - p0.y) / window
+
+
+@pytest.fixture
+def settings():
+    return SimSettings(render=False)
+
+
+def test_grass_keeps_commanded_speed(settings):
+    world = SimWorld("uniform:grass", 0, settings)
+    assert steady_speed(world) >= 0.9
+    mu, _ = world.traction()
+    assert mu >= 0.9
+
+
+def test_snow_and_mud_slip_with_wheels_spinning(settings):
+    for ground in ("snow", "mud"):
+        world = SimWorld(f"uniform:{ground}", 0, settings)
+        speed = steady_speed(world)
+        assert speed <= 0.4, ground
+        assert speed > 0.05, ground  # bogged down, not stopped
+        wheels = world.wheels()
+        # the wheels turn at (nearly) the commanded rate: the robot slips, it is not torque-starved
+        assert np.all(wheels.measured >= 0.9 * wheels.commanded), ground
+        assert world.traction()[0] <= 0.45
+
+
+def test_sand_gives_partial_traction(settings):
+    assert 0.5 <= steady_speed(SimWorld("uniform:sand", 0, settings)) <= 0.7
+
+
+def test_tall_grass_is_passable(settings):
+    world = SimWorld("uniform:tallgrass", 0, settings)
+    speed = steady_speed(world)
+    assert 0.7 <= speed < 0.98  # it drags, mildly
+
+
+def test_driving_into_a_tree_stops(settings):
+    scenario = make_scenario("uniform:grass", 0)
+    start_x = scenario.start[0]
+    tree = Obstacle("tree", start_x + 2.0, 0.0, height=4.0, radius=0.2)
+    scenario.obstacles.append(tree)
+    world = SimWorld(scenario, 0, settings)
+    world.apply_command(1.0, 0.0)
+    world.step(5.0)
+    p0 = world.pose()
+    world.step(1.0)
+    p1 = world.pose()
+    assert math.hypot(p1.x - p0.x, p1.y - p0.y) < 0.05
+    assert p1.x < tree.x - tree.radius - 0.2  # the front bumper is against the trunk
+    assert world.episode.collisions >= 1
+    assert world.traction()[0] < 0.1
+
+
+def test_turning_on_grass_follows_the_command(settings):
+    world = SimWorld("uniform:grass", 0, settings)
+    world.apply_command(0.5, 0.5)
+    world.step(2.0)
+    yaw0 = world.pose().yaw
+    world.step(2.0)
+    rate = (world.pose().yaw - yaw0) / 2.0
+    assert 0.3 <= rate <= 0.55
+
+
+def test_stuck_is_reported_without_progress(settings):
+    settings.stuck_time = 2.0
+    scenario = make_scenario("uniform:grass", 0)
+    scenario.obstacles.append(Obstacle("wall", scenario.start[0] + 1.0, 0.0, height=1.0, half_x=0.1, half_y=2.0))
+    world = SimWorld(scenario, 0, settings)
+    world.apply_command(0.8, 0.0)
+    world.step(1.0)
+    assert not world.episode.stuck
+    world.step(3.0)
+    assert world.episode.stuck
+    world.reset()
+    assert not world.episode.stuck and world.episode.collisions == 0 and world.time == 0.0
+
+
+@pytest.mark.parametrize("ground", GROUND_CLASSES)
+def test_oracle_mu_matches_the_physics(settings, ground):
+    """The truth map's mu per class is what the physics gives at 1 m/s."""
+    assert steady_speed(SimWorld(f"uniform:{ground}", 0, settings)) == pytest.approx(NOMINAL_MU[ground], abs=0.05)
+
+
+def test_sensors_follow_the_robot(settings):
+    settings.compass_offset = 0.2
+    world = SimWorld("uniform:grass", 0, settings)
+    world.apply_command(0.6, 0.4)
+    world.step(3.0)
+    pose = world.pose()
+    fixes = [world.gnss().position for _ in range(50)]
+    assert np.allclose(np.mean(fixes, axis=0)[:2], (pose.x, pose.y), atol=0.02)
+    assert 0.005 < np.std(np.array(fixes)[:, 0]) < 0.04  # sigma 2 cm
+    imu = world.imu()
+    assert math.remainder(imu.compass_yaw - pose.yaw - 0.2, 2 * math.pi) == pytest.approx(0.0, abs=0.05)
+    assert imu.linear_acceleration[2] == pytest.approx(9.81, abs=0.5)  # gravity included
+    assert imu.angular_velocity[2] == pytest.approx(world.body_velocity()[1], abs=0.05)
+    wheels = world.wheels()
+    assert wheels.commanded[1] > wheels.commanded[0]  # turning left: right wheels faster
+    assert np.allclose(wheels.measured, wheels.commanded, atol=1.5)
+
+
+def test_gnss_dropouts(settings):
+    settings.gnss_dropout_rate = 0.5
+    settings.gnss_dropout_duration = 1.0
+    world = SimWorld("uniform:grass", 0, settings)
+    fixes = []
+    for _ in range(300):
+        world.step(0.1)
+        fixes.append(world.gnss() is not None)
+    assert 0.2 < 1 - np.mean(fixes) < 0.5  # about rate * duration / (1 + rate * duration) of the time
+
+
+def test_reset_rejects_a_start_inside_an_obstacle_or_outside(settings):
+    scenario = make_scenario("forest", 1)
+    world = SimWorld(scenario, 1, settings)
+    tree = next(o for o in scenario.obstacles if o.kind == "tree")
+    with pytest.raises(ValueError, match="inside an obstacle"):
+        world.reset(scenario, start=Pose3(x=tree.x, y=tree.y))
+    with pytest.raises(ValueError, match="outside"):
+        world.reset(scenario, start=Pose3(x=30.0, y=0.0))
+    world.reset(scenario, start=Pose3(x=scenario.start[0], y=scenario.start[1], yaw=1.0))
+    assert world.pose().yaw == pytest.approx(1.0, abs=0.01)
+
+
+def test_commands_are_clamped_and_non_finite_ones_stop(settings):
+    world = SimWorld("uniform:grass", 0, settings)
+    rob = settings.vehicle
+    assert world.apply_command(10.0, -10.0) == (rob.max_speed, -rob.max_yaw_rate)
+    assert world.apply_command(float("nan"), 0.3) == (0.0, 0.0)
+    world.apply_command(1.0, 0.0)
+    world.step(0.1)
+    # the motor drivers ramp: no jump to full speed in 0.1 s
+    assert world.body_velocity()[0] < 2 * rob.max_acceleration * 0.1 < 0.5
+
+
+def test_terrain_parameters_are_settings_and_drive_the_physics():
+    firm_snow = SimSettings(render=False, terrain={"snow": {"friction": 0.9, "shear_slip": 0.02, "rolling_resistance": 0.04}})
+    assert firm_snow.terrain["mud"].friction == SimSettings().terrain["mud"].friction  # the rest keep their defaults
+    assert steady_speed(SimWorld("uniform:snow", 0, firm_snow)) > 0.9
+    with pytest.raises(ValueError, match="unknown ground class"):
+        SimSettings(terrain={"lava": {"friction": 0.1}})
