@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "services.log", "w")
-    launcher = Launcher("sim", overrides=[f"sim.real_time_factor={args.rtf}"] if args.rtf else None,
+    launcher = Launcher("sim", overrides=[f"sim.realtime_factor={args.rtf}"] if args.rtf else None,
                         log_dir=out / "logs", console=log)
     launcher.start()
     settings = client_settings(argparse.Namespace(profile="sim", connect=None, robot=None))

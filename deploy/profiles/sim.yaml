@@ -7,3 +7,10 @@ zenoh:
 services: [router, sim, estimator, perception, controller, gateway]
 router:
   zenoh: {mode: router, listen: ["tcp/127.0.0.1:7447"], connect: []}
+sim:
+  scenario: mixed
+  seed: 0
+  realtime_factor: 1.0
+gateway:
+  host: 127.0.0.1
+  port: 8080
