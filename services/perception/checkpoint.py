@@ -1,0 +1,159 @@
+"""TravNet checkpoints: one torch.save'd dict of weights and a model card, validated on load.
+
+Layout (format version 1):
+    {"format": "wayfast.travnet", "format_version": 1, "card": {...}, "state_dict": {name: tensor}}
+The card says what the weights are and how they were made: architecture, variant, outputs,
+input size, input normalization, training data summary, validation metrics, creation time and
+the dtype the weights were stored in (float16 ships at half the size; loading gives float32).
+Loading uses torch.load(weights_only=True), so a checkpoint cannot run code, and every failure
+(truncated, corrupt, wrong file, wrong card, wrong keys or shapes, non-finite weights) raises
+CheckpointError with a reason a person can act on.
+"""
+from __future__ import annotations
+
+import io
+import math
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Optional
+
+import torch
+
+from services.perception.travnet import INPUT_HEIGHT, INPUT_WIDTH, Normalization, TravNet
+
+FORMAT = "wayfast.travnet"
+FORMAT_VERSION = 1
+ARCHITECTURE = "travnet-resnet18"
+CARD_FIELDS = {
+    "architecture": str, "variant": str, "outputs": list, "input_size": list, "normalization": dict,
+    "training_data": dict, "validation": dict, "created": str, "format_version": int, "dtype": str,
+}
+NORMALIZATION_FIELDS = ("rgb_mean", "rgb_std", "depth_mean", "depth_std", "max_depth")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used, with the reason."""
+
+
+def make_card(model: TravNet, training_data: Optional[dict] = None, validation: Optional[dict] = None,
+              dtype: str = "float32") -> dict[str, Any]:
+    return {
+        "architecture": ARCHITECTURE,
+        "variant": model.variant,
+        "outputs": ["mu", "nu"][: model.out_channels],
+        "input_size": [INPUT_WIDTH, INPUT_HEIGHT],
+        "normalization": model.normalization.as_dict(),
+        "training_data": dict(training_data or {}),
+        "validation": dict(validation or {}),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "format_version": FORMAT_VERSION,
+        "dtype": dtype,
+    }
+
+
+def to_bytes(model: TravNet, training_data: Optional[dict] = None, validation: Optional[dict] = None,
+             half: bool = False) -> bytes:
+    """The checkpoint file's bytes; `half` stores floating-point weights as float16."""
+    dtype = "float16" if half else "float32"
+    state = {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu()
+        state[k] = v.half() if half and v.is_floating_point() else v.float() if v.is_floating_point() else v
+        if state[k].is_floating_point() and not torch.isfinite(state[k]).all():
+            raise CheckpointError(f"weight {k} is not finite{' in float16: save in float32' if half else ''}")
+    blob = {"format": FORMAT, "format_version": FORMAT_VERSION,
+            "card": make_card(model, training_data, validation, dtype), "state_dict": state}
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    return buf.getvalue()
+
+
+def save(model: TravNet, path: str | os.PathLike, training_data: Optional[dict] = None,
+         validation: Optional[dict] = None, half: bool = False) -> Path:
+    """Write atomically (temp file + rename), so a reader never sees half a checkpoint."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(to_bytes(model, training_data, validation, half))
+    os.replace(tmp, path)
+    return path
+
+
+def _check_card(card: Any) -> dict:
+    if not isinstance(card, dict):
+        raise CheckpointError("the model card is missing or not a mapping")
+    for name, kind in CARD_FIELDS.items():
+        if name not in card:
+            raise CheckpointError(f"model card lacks {name!r}")
+        if not isinstance(card[name], kind):
+            raise CheckpointError(f"model card field {name!r} is a {type(card[name]).__name__}, not {kind.__name__}")
+    if card["architecture"] != ARCHITECTURE:
+        raise CheckpointError(f"architecture {card['architecture']!r} is not {ARCHITECTURE!r}")
+    if card["variant"] not in ("rgbd", "rgb"):
+        raise CheckpointError(f"variant {card['variant']!r} is not 'rgbd' or 'rgb'")
+    if card["outputs"] not in (["mu"], ["mu", "nu"]):
+        raise CheckpointError(f"outputs {card['outputs']!r} are not ['mu'] or ['mu', 'nu']")
+    if card["input_size"] != [INPUT_WIDTH, INPUT_HEIGHT]:
+        raise CheckpointError(f"input size {card['input_size']} is not [{INPUT_WIDTH}, {INPUT_HEIGHT}]")
+    if card["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(f"card format version {card['format_version']} is not {FORMAT_VERSION}")
+    if card["dtype"] not in ("float32", "float16"):
+        raise CheckpointError(f"weights dtype {card['dtype']!r} is not float32 or float16")
+    norm = card["normalization"]
+    missing = [f for f in NORMALIZATION_FIELDS if f not in norm]
+    if missing:
+        raise CheckpointError(f"normalization lacks {missing}")
+    try:
+        n = Normalization.from_dict(norm)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"normalization is malformed: {exc}") from exc
+    values = [*n.rgb_mean, *n.rgb_std, n.depth_mean, n.depth_std, n.max_depth]
+    if len(n.rgb_mean) != 3 or len(n.rgb_std) != 3 or not all(math.isfinite(v) for v in values):
+        raise CheckpointError("normalization needs 3 finite RGB means and stds and finite depth stats")
+    if min(*n.rgb_std, n.depth_std, n.max_depth) <= 0:
+        raise CheckpointError("normalization stds and max_depth must be positive")
+    return card
+
+
+def load_bytes(data: bytes, device: str | torch.device = "cpu") -> tuple[TravNet, dict]:
+    """Checkpoint bytes -> (float32 TravNet in eval mode, card); CheckpointError on anything wrong."""
+    if not data:
+        raise CheckpointError("empty checkpoint")
+    try:
+        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, garbage, pickle with forbidden globals, ...
+        raise CheckpointError(f"not a readable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from exc
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"not a {FORMAT} checkpoint (no 'format': {FORMAT!r} entry)")
+    if blob.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint format version {blob.get('format_version')!r}, this build reads {FORMAT_VERSION}")
+    card = _check_card(blob.get("card"))
+    state = blob.get("state_dict")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError("the checkpoint has no state_dict of tensors")
+    model = TravNet(card["variant"], len(card["outputs"]), Normalization.from_dict(card["normalization"]))
+    expected = model.state_dict()
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(f"weights do not match the {card['variant']} TravNet: "
+                              f"missing {missing[:3]}{'...' if len(missing) > 3 else ''}, "
+                              f"unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''}")
+    for k, v in expected.items():
+        if tuple(state[k].shape) != tuple(v.shape):
+            raise CheckpointError(f"weight {k} has shape {tuple(state[k].shape)}, expected {tuple(v.shape)}")
+        if state[k].is_floating_point() and not torch.isfinite(state[k]).all():
+            raise CheckpointError(f"weight {k} holds NaN or inf")
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    return model.eval().to(device), card
+
+
+def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[TravNet, dict]:
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from exc
+    try:
+        return load_bytes(data, device)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path.name}: {exc}") from exc

@@ -1,0 +1,213 @@
+"""Perception node: latest RGB-D frame -> active model -> `traversability`; live model swap on `perception/model`.
+
+Frames are taken latest-only by one inference thread: a frame that arrives while the model runs
+replaces the waiting one (counted as `frames/overwritten`), and a frame older than
+max_frame_age_s when its turn comes is dropped (`frames/stale`), so the map never lags behind a
+queue. The pose published with each map is the estimator's pose interpolated at the frame's
+stamp. A swap request loads and checks the new model on the query thread (a test forward pass
+with finite outputs in [0, 1]) and then replaces one reference, which the inference thread reads
+once per frame: frames run wholly on the old model or wholly on the new one.
+"""
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from common import keys as K
+from common.geometry import PinholeCamera
+from common.messages import CameraInfo, ModelInfo, ModelReply, ModelRequest, Pose3, RgbdFrame, State, TraversabilityMap
+from common.node import Node
+from services.perception import checkpoint as ckpt
+from services.perception.geometric import GeometricParams
+from services.perception.models import BUILTINS, Model, ModelCheckError, TravNetModel, builtin, check_model
+from services.perception.pose_history import PoseHistory
+from services.perception.settings import PerceptionSettings
+
+
+class ModelCatalog:
+    """Models by name: built-ins, the configured checkpoint, checkpoints in model_dir, and uploads."""
+
+    def __init__(self, settings: PerceptionSettings, params: GeometricParams, device: str):
+        self.settings, self.params, self.device = settings, params, device
+        self.uploads: dict[str, bytes] = {}
+
+    def files(self) -> dict[str, Path]:
+        out = {}
+        if self.settings.model_dir and Path(self.settings.model_dir).is_dir():
+            out.update({p.stem: p for p in sorted(Path(self.settings.model_dir).glob("*.pt"))})
+        if self.settings.checkpoint:
+            out["travnet"] = Path(self.settings.checkpoint)
+        return out
+
+    def names(self) -> list[str]:
+        return [*BUILTINS, *self.files(), *self.uploads]
+
+    def build(self, name: str) -> Model:
+        if name in BUILTINS:
+            return builtin(name, self.params)
+        if name in self.uploads:
+            return TravNetModel.from_bytes(self.uploads[name], name, self.device)
+        files = self.files()
+        if name in files:
+            net, card = ckpt.load(files[name])
+            return TravNetModel(net, card, name, self.device)
+        raise KeyError(f"no model named {name!r}; known: {', '.join(self.names())}")
+
+    def upload(self, data: bytes, name: Optional[str]) -> Model:
+        name = name or f"upload-{hashlib.sha256(data).hexdigest()[:8]}"
+        if name in BUILTINS:
+            raise ValueError(f"{name!r} is a built-in model; push the checkpoint under another name")
+        model = TravNetModel.from_bytes(data, name, self.device)
+        check_model(model)
+        self.uploads[name] = data
+        return model
+
+
+def info(model: Model) -> ModelInfo:
+    return ModelInfo(name=model.name, kind=model.kind, card=model.card)
+
+
+def resolve_device(setting: str) -> str:
+    if setting == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return setting
+
+
+class PerceptionApp:
+    def __init__(self, node: Node, settings: PerceptionSettings):
+        self.node, self.settings = node, settings
+        torch.set_num_threads(settings.torch_threads)
+        self.device = resolve_device(settings.device)
+        params = GeometricParams(max_range=settings.max_range_m, step_height=settings.step_height_m,
+                                 ground_band=settings.ground_band_m, discontinuity_ratio=settings.discontinuity_ratio)
+        self.catalog = ModelCatalog(settings, params, self.device)
+        self._swap_lock = threading.Lock()
+        self.active: Model = self._initial_model(settings.model)
+        self.poses = PoseHistory(settings.pose_history_s, settings.max_pose_gap_s)
+        self._taken = self._received = 0
+        self.frames = node.latest(K.RGBD, RgbdFrame, on_update=self._on_frame)
+        node.subscribe(K.STATE, State, lambda s: self.poses.add(s.stamp, s.pose))
+        self.maps = node.publisher(K.TRAVERSABILITY, TraversabilityMap, drop_when_congested=True)
+        node.queryable(K.PERCEPTION_MODEL, ModelRequest, self.handle_model_request)
+        node.set_status("ok", model=self.active.name, device=self.device)
+        node.thread(self._run, name="inference")
+
+    def _initial_model(self, name: str) -> Model:
+        try:
+            model = self.catalog.build(name)
+            check_model(model)
+            return model
+        except Exception as exc:  # a bad configured checkpoint must not keep the service down
+            self.node.log.error("model %r unusable (%s); starting with 'geometric'", name, exc)
+            self.node.set_status("degraded", model_error=f"{name}: {exc}")
+            return self.catalog.build("geometric")
+
+    # ------------------------------------------------------------------ inference
+    def _on_frame(self, _frame: RgbdFrame) -> None:
+        self._received += 1
+
+    def _run(self) -> None:
+        while not self.node.stopping.is_set():
+            frame = self.frames.take(timeout=0.2)
+            if frame is None:
+                continue
+            received, overwritten = self._received, self._received - self._taken - 1
+            self._taken = received
+            if overwritten > 0:  # frames replaced in the latest-only box while the model ran
+                self.node.stats.count("frames/overwritten", overwritten)
+            try:
+                self.process(frame)
+            except Exception:
+                self.node.stats.count("errors/inference")
+                self.node.log.exception("inference failed")
+
+    def process(self, frame: RgbdFrame) -> Optional[TraversabilityMap]:
+        node, s = self.node, self.settings
+        if node.clock.now() - frame.stamp > s.max_frame_age_s:
+            node.stats.count("frames/stale")
+            return None
+        pose = self.poses.at(frame.stamp)
+        if pose is None:
+            node.stats.count("frames/no_pose")
+            if s.require_pose:
+                node.set_status("degraded", pose="no estimator pose at the frame stamp")
+                return None
+            pose = Pose3()
+        c = frame.camera
+        camera = PinholeCamera(c.fx, c.fy, c.cx, c.cy, c.width, c.height)
+        if frame.rgb.shape[:2] != frame.depth.shape or (c.width, c.height) != frame.depth.shape[::-1]:
+            node.reject(K.RGBD, f"rgb {frame.rgb.shape[:2]}, depth {frame.depth.shape}, camera {c.width}x{c.height} disagree")
+            return None
+        depth_m = frame.depth.astype(np.float32) * np.float32(frame.depth_scale)
+        model = self.active  # one read: the whole frame runs on one model even if a swap lands now
+        t0 = time.perf_counter()
+        pred = model.predict(frame.rgb, depth_m, camera, frame.T_base_camera)
+        ms = 1e3 * (time.perf_counter() - t0)
+        if not np.isfinite(pred.mu).all() or (pred.nu is not None and not np.isfinite(pred.nu).all()):
+            node.stats.count("errors/non_finite_output")
+            return None
+        pc = pred.camera
+        msg = TraversabilityMap(
+            kind="image", mu=np.clip(pred.mu, 0, 1).astype(np.float32),
+            nu=None if pred.nu is None else np.clip(pred.nu, 0, 1).astype(np.float32),
+            source_stamp=frame.stamp, pose=pose,
+            camera=CameraInfo(fx=pc.fx, fy=pc.fy, cx=pc.cx, cy=pc.cy, width=pc.width, height=pc.height),
+            T_base_camera=np.asarray(frame.T_base_camera, np.float64), max_range=s.max_range_m,
+            model_id=model.name, inference_ms=ms)
+        self.maps.put(msg)
+        node.stats.event("inference", ms)
+        if node.status == "degraded" and "pose" in node.detail:
+            node.detail.pop("pose")
+            node.set_status("ok" if "model_error" not in node.detail else "degraded")
+        return msg
+
+    # ------------------------------------------------------------------ model management
+    def handle_model_request(self, req: ModelRequest) -> ModelReply:
+        if req.action == "get":
+            return ModelReply(ok=True, active=info(self.active))
+        if req.action == "list":
+            models = [info(self.active) if n == self.active.name else ModelInfo(name=n, kind=self._kind(n))
+                      for n in self.catalog.names()]
+            return ModelReply(ok=True, active=info(self.active), models=models)
+        return self.swap(req)
+
+    def _kind(self, name: str) -> str:
+        return "builtin" if name in BUILTINS else "checkpoint"
+
+    def swap(self, req: ModelRequest) -> ModelReply:
+        limit = int(self.settings.max_upload_mb * 2**20)
+        if req.checkpoint is None and not req.name:
+            return self._refused("swap needs a model name or checkpoint bytes")
+        if req.checkpoint is not None and len(req.checkpoint) > limit:
+            return self._refused(f"checkpoint of {len(req.checkpoint)} bytes exceeds {limit}")
+        with self._swap_lock:
+            try:
+                if req.checkpoint is not None:
+                    model = self.catalog.upload(req.checkpoint, req.name)
+                else:
+                    model = self.catalog.build(req.name)
+                    check_model(model)
+            except (ckpt.CheckpointError, ModelCheckError, KeyError, ValueError, RuntimeError) as exc:
+                reason = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+                return self._refused(f"model rejected: {reason}")
+            previous, self.active = self.active, model
+        self.node.stats.count("model/swaps")
+        self.node.detail.pop("model_error", None)
+        self.node.set_status("ok" if "pose" not in self.node.detail else "degraded", model=model.name)
+        self.node.log.info("model %s -> %s (client %s)", previous.name, model.name, req.client or "?")
+        return ModelReply(ok=True, active=info(model))
+
+    def _refused(self, reason: str) -> ModelReply:
+        self.node.stats.count("model/rejected")
+        self.node.log.warning("swap refused: %s", reason)
+        return ModelReply(ok=False, error=reason, active=info(self.active))
+
+
+def build(node: Node) -> PerceptionApp:
+    return PerceptionApp(node, node.settings)

@@ -1,0 +1,25 @@
+"""Every tunable of the perception service (profile section `perception:`)."""
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import Field
+
+from common.config import ServiceSettings
+
+
+class PerceptionSettings(ServiceSettings):
+    model: str = "geometric"  # the model active at start: a built-in name or the name of a checkpoint
+    checkpoint: Optional[str] = None  # TravNet checkpoint file offered as the model `travnet`
+    model_dir: Optional[str] = None  # more checkpoints (*.pt), offered under their file stem
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    torch_threads: int = Field(2, ge=1)
+    max_frame_age_s: float = Field(0.5, gt=0)  # frames older than this (node clock) are dropped, not run
+    pose_history_s: float = Field(2.0, gt=0)  # state messages kept to interpolate the pose at a frame stamp
+    max_pose_gap_s: float = Field(0.2, gt=0)  # a frame stamp further than this from any state gets no pose
+    require_pose: bool = True  # skip frames without an estimator pose (a map in an unknown frame is unusable)
+    max_range_m: float = Field(5.0, gt=0)  # beyond this (horizontal, from the base) a map says nothing
+    step_height_m: float = Field(0.15, gt=0)
+    ground_band_m: float = Field(0.5, gt=0)
+    discontinuity_ratio: float = Field(0.1, gt=0)
+    max_upload_mb: float = Field(200.0, gt=0)

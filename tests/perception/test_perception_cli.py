@@ -1,0 +1,107 @@
+"""The service as its own process, driven by `wayfast model ...` from another process over Zenoh."""
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+from test_perception_node import make_frame
+
+from common import keys as K
+from common.config import ServiceSettings
+from common.messages import Pose3, RgbdFrame, State
+from common.node import Node
+from common.testing import connect_zenoh
+
+from common.testing import endpoint, free_port
+from services.perception import checkpoint as ckpt
+from services.perception.travnet import TravNet
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def wayfast(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture()
+def service(tmp_path):
+    port = free_port()
+    torch.manual_seed(0)
+    ckpt.save(TravNet("rgb"), tmp_path / "shipped.pt", validation={"mae": 0.1}, half=True)
+    proc = subprocess.Popen([sys.executable, "-m", "services.perception", f"zenoh.listen=[{endpoint(port)}]",
+                             "zenoh.connect=[]", f"model_dir={tmp_path}", "device=cpu", "log_level=WARNING"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        yield port, tmp_path, proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)
+
+
+def test_model_commands_over_the_network(service):
+    port, tmp_path, proc = service
+    net = ["--connect", endpoint(port)]
+    deadline = time.monotonic() + 60
+    while (out := wayfast("model", "list", *net, "--timeout", "2")).returncode != 0:
+        assert proc.poll() is None and time.monotonic() < deadline, out.stderr
+    lines = out.stdout.splitlines()
+    assert any(line.startswith("* geometric") for line in lines)
+    assert {line.split()[-2] for line in lines} >= {"geometric", "blind", "shipped"}
+
+    out = wayfast("model", "use", "shipped", *net)
+    assert out.returncode == 0 and "active: shipped" in out.stdout and "variant=rgb" in out.stdout, out.stderr
+
+    torch.manual_seed(1)
+    ckpt.save(TravNet("rgbd", 2), tmp_path / "new.ckpt")
+    out = wayfast("model", "push", str(tmp_path / "new.ckpt"), *net)
+    assert out.returncode == 0 and "active: new" in out.stdout, out.stderr
+
+    corrupt = tmp_path / "corrupt.ckpt"
+    corrupt.write_bytes((tmp_path / "new.ckpt").read_bytes()[:5000])
+    out = wayfast("model", "push", str(corrupt), *net)
+    assert out.returncode == 1 and "not a readable checkpoint" in out.stderr
+    out = wayfast("model", "use", "no-such-model", *net)
+    assert out.returncode == 1 and "no model named" in out.stderr and "still running new" in out.stderr
+    assert "active: new" in wayfast("model", "get", *net).stdout
+
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(15) == 0
+
+
+def test_snapshot_writes_the_next_map_as_png(service):
+    port, tmp_path, proc = service
+    client = Node("tester", ServiceSettings(zenoh=connect_zenoh(port)))
+    stop = threading.Event()
+    frame, _ = make_frame()
+
+    def feed():
+        states, frames = client.publisher(K.STATE, State), client.publisher(K.RGBD, RgbdFrame)
+        while not stop.wait(0.2):
+            now = time.time()
+            states.put(State(pose=Pose3(), covariance=np.eye(6)), stamp=now)
+            frames.put(frame, stamp=now)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        out = wayfast("model", "snapshot", "--connect", endpoint(port), "--out", str(tmp_path / "map.png"),
+                      "--timeout", "60")
+    finally:
+        stop.set()
+        feeder.join(5)
+        client.close()
+    assert out.returncode == 0 and "geometric" in out.stdout, out.stderr
+    assert (tmp_path / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_no_service_is_a_clear_error():
+    out = wayfast("model", "list", "--connect", endpoint(free_port()), "--timeout", "1")
+    assert out.returncode == 2 and "no reply" in out.stderr

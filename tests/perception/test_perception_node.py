@@ -1,0 +1,202 @@
+"""The perception node over real Zenoh (loopback): frames in, maps out; live model swap via the queryable."""
+import time
+
+import numpy as np
+import pytest
+import torch
+from perception_scenes import CAMERA, T_BASE_CAMERA, render_box_scene
+
+from common import keys as K
+from common.config import ServiceSettings
+from common.messages import CameraInfo, ModelReply, ModelRequest, Pose3, RgbdFrame, State, TraversabilityMap
+from common.node import Node, QueryError
+from common.testing import connect_zenoh, free_port, listen_zenoh
+from services.perception import checkpoint as ckpt
+from services.perception.node import build
+from services.perception.settings import PerceptionSettings
+from services.perception.travnet import TravNet
+
+
+def make_frame():
+    depth, on_box = render_box_scene()
+    rgb = np.full((240, 424, 3), 90, np.uint8)
+    rgb[on_box] = (200, 40, 40)
+    cam = CameraInfo(fx=CAMERA.fx, fy=CAMERA.fy, cx=CAMERA.cx, cy=CAMERA.cy, width=424, height=240)
+    msg = RgbdFrame(rgb=rgb, depth=np.round(depth * 1000).astype(np.uint16), camera=cam, T_base_camera=T_BASE_CAMERA)
+    return msg, on_box
+
+
+def pose_at(t, t0):
+    """The estimator's (made-up) trajectory: 2 m/s along +x while turning at 0.5 rad/s."""
+    return Pose3(x=2.0 * (t - t0), y=1.0, yaw=0.5 * (t - t0))
+
+
+@pytest.fixture()
+def stack():
+    port = free_port()
+    settings = PerceptionSettings(zenoh=listen_zenoh(port), model="geometric", device="cpu")
+    server = Node("perception", settings)
+    client = None
+    try:
+        app = build(server)
+        client = Node("tester", ServiceSettings(zenoh=connect_zenoh(port)))
+        maps = []
+        client.subscribe(K.TRAVERSABILITY, TraversabilityMap, maps.append)
+        yield app, server, client, maps
+    finally:
+        if client is not None:
+            client.close()
+        server.close()
+
+
+def wait_for(cond, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def publish_states(client, start, until, origin):
+    states = client.publisher(K.STATE, State)
+    t = start
+    while t <= until:
+        states.put(State(pose=pose_at(t, origin), covariance=np.eye(6)), stamp=t)
+        t += 0.05
+
+
+def test_frames_in_maps_out_with_stamp_pose_and_model(stack):
+    app, server, client, maps = stack
+    frames = client.publisher(K.RGBD, RgbdFrame)
+    frame, on_box = make_frame()
+    t0 = time.time()
+    # Connection setup: keep publishing until the node answers, then check one frame precisely.
+    assert wait_for(lambda: (publish_states(client, t0 - 1.0, time.time() + 0.2, t0), frames.put(frame), maps)[-1])
+    maps.clear()
+    now = time.time()
+    publish_states(client, now - 1.0, now + 0.2, t0)
+    stamp = now - 0.123  # between two states 50 ms apart
+    frames.put(frame, stamp=stamp)
+    assert wait_for(lambda: any(m.source_stamp == stamp for m in maps))
+    m = next(m for m in maps if m.source_stamp == stamp)
+    expected = pose_at(stamp, t0)
+    assert m.kind == "image" and m.model_id == "geometric" and m.mu.shape == (240, 424) and m.mu.dtype == np.float32
+    assert abs(m.pose.x - expected.x) < 1e-6 and abs(m.pose.yaw - expected.yaw) < 1e-6 and m.pose.y == 1.0
+    assert m.camera.width == 424 and m.camera.fx == pytest.approx(CAMERA.fx)
+    np.testing.assert_allclose(m.T_base_camera, T_BASE_CAMERA)
+    assert m.inference_ms > 0 and m.header.stamp >= stamp
+    assert m.mu[on_box].mean() < 0.6 and m.mu[200:, :].mean() > 0.9
+
+
+def test_stale_frames_are_dropped_and_frames_without_pose_are_skipped(stack):
+    app, server, client, maps = stack
+    frames = client.publisher(K.RGBD, RgbdFrame)
+    frame, _ = make_frame()
+    assert wait_for(lambda: (frames.put(frame, stamp=time.time() - 5.0),
+                             server.stats.counters.get("frames/stale", 0) > 0)[-1])
+    assert wait_for(lambda: (frames.put(frame), server.stats.counters.get("frames/no_pose", 0) > 0)[-1])
+    assert server.status == "degraded" and not maps
+
+
+def query_model(client, **kw):
+    return client.query(K.PERCEPTION_MODEL, ModelRequest(**kw), ModelReply, timeout=30.0)
+
+
+def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
+    app, server, client, maps = stack
+    assert wait_for(lambda: _reachable(client))
+    listing = query_model(client, action="list")
+    assert listing.ok and listing.active.name == "geometric"
+    assert {"geometric", "blind"} <= {m.name for m in listing.models}
+
+    torch.manual_seed(0)
+    good = ckpt.to_bytes(TravNet("rgbd"), training_data={"frames": 0}, half=True)
+    reply = query_model(client, action="swap", name="tiny", checkpoint=good)
+    assert reply.ok, reply.error
+    assert reply.active.name == "tiny" and reply.active.card["variant"] == "rgbd"
+    assert query_model(client, action="get").active.name == "tiny"
+
+    frames = client.publisher(K.RGBD, RgbdFrame)
+    frame, _ = make_frame()
+    t0 = time.time()
+
+    def one_map():
+        publish_states(client, time.time() - 0.3, time.time(), t0)
+        frames.put(frame, stamp=time.time() - 0.1)
+        return maps and maps[-1]
+
+    assert wait_for(lambda: one_map() and maps[-1].model_id == "tiny")
+    mu = maps[-1].mu
+    assert np.isfinite(mu).all() and 0 <= mu.min() and mu.max() <= 1
+
+    for bad, why in [(good[: len(good) // 3], "not a readable checkpoint"), (b"\x00" * 1000, "not a readable"),
+                     (ckpt.to_bytes(TravNet("rgb"))[:-100], "not a readable")]:
+        reply = query_model(client, action="swap", name="broken", checkpoint=bad)
+        assert not reply.ok and why in reply.error and reply.active.name == "tiny"
+    reply = query_model(client, action="swap", name="nonexistent")
+    assert not reply.ok and "no model named" in reply.error
+    maps.clear()
+    assert wait_for(lambda: one_map())
+    assert all(m.model_id == "tiny" for m in maps)  # the old model kept serving
+    assert server.stats.counters["model/rejected"] == 4
+
+    assert query_model(client, action="swap", name="blind").ok
+    maps.clear()
+    assert wait_for(lambda: one_map() and maps[-1].model_id == "blind")
+    names = {m.name for m in query_model(client, action="list").models}
+    assert names == {"geometric", "blind", "tiny"}
+    assert time.time() - t0 < 120
+
+
+def _reachable(client):
+    try:
+        query_model(client, action="get")
+        return True
+    except QueryError:
+        return False
+
+
+def test_other_frame_sizes_are_resized_and_inconsistent_frames_rejected(stack):
+    app, server, client, maps = stack
+    frames = client.publisher(K.RGBD, RgbdFrame)
+    small, _ = make_frame()
+    big = RgbdFrame(rgb=np.repeat(np.repeat(small.rgb, 2, 0), 2, 1), depth=np.repeat(np.repeat(small.depth, 2, 0), 2, 1),
+                    camera=CameraInfo(fx=2 * CAMERA.fx, fy=2 * CAMERA.fy, cx=2 * CAMERA.cx + 0.5, cy=2 * CAMERA.cy + 0.5,
+                                      width=848, height=480), T_base_camera=T_BASE_CAMERA)
+    bad = RgbdFrame(rgb=small.rgb, depth=small.depth, camera=big.camera, T_base_camera=T_BASE_CAMERA)
+    t0 = time.time()
+
+    def send(frame):
+        publish_states(client, time.time() - 0.3, time.time(), t0)
+        frames.put(frame, stamp=time.time() - 0.05)
+
+    assert wait_for(lambda: (send(bad), server.stats.counters.get("rejected/sensors/rgbd", 0) > 0)[-1])
+    assert not maps
+    assert wait_for(lambda: (send(big), maps)[-1])
+    m = maps[-1]
+    assert m.mu.shape == (240, 424) and m.camera.width == 424
+    assert m.camera.fx == pytest.approx(CAMERA.fx) and m.camera.cx == pytest.approx(CAMERA.cx)
+    assert m.mu[200:].mean() > 0.9
+
+
+def test_a_burst_of_frames_is_not_queued_the_newest_wins(stack):
+    app, server, client, maps = stack
+    app.settings.max_frame_age_s = 5.0  # a loaded test machine must not turn the burst's tail stale
+    frames = client.publisher(K.RGBD, RgbdFrame)
+    frame, _ = make_frame()
+    t0 = time.time()
+    assert wait_for(lambda: (publish_states(client, time.time() - 0.3, time.time() + 1.0, t0),
+                             frames.put(frame, stamp=time.time() - 0.05), maps)[-1])
+    time.sleep(0.5)
+    maps.clear()
+    now = time.time()
+    publish_states(client, now - 0.5, now + 1.0, t0)
+    stamps = [now - 0.3 + 0.001 * i for i in range(40)]
+    for stamp in stamps:
+        frames.put(frame, stamp=stamp)
+    assert wait_for(lambda: any(m.source_stamp == stamps[-1] for m in maps))
+    time.sleep(0.3)
+    assert len(maps) < len(stamps) / 2  # the ones that arrived mid-inference were replaced, not queued
+    assert [m.source_stamp for m in maps] == sorted(m.source_stamp for m in maps)
+    assert server.stats.counters.get("frames/overwritten", 0) >= len(stamps) - len(maps) - 1
