@@ -14,3 +14,7 @@ sim:
 gateway:
   host: 127.0.0.1
   port: 8080
+perception:
+  model: geometric
+  device: auto
+  torch_threads: 2
