@@ -89,6 +89,10 @@ class TypedPublisher(Generic[M]):
         self.node.stats.event(f"pub/{self.relative}")
         self.node.stats.count(f"published/{self.relative}")  # a running total, to compare with recordings
 
+    def has_subscribers(self) -> bool:
+        """Whether anyone on the network subscribes: costly products are made only when wanted."""
+        return self._pub.matching_status.matching
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 

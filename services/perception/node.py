@@ -16,12 +16,14 @@ import time
 from pathlib import Path
 from typing import Optional
 
+import cv2
 import numpy as np
 import torch
 
 from common import keys as K
 from common.geometry import PinholeCamera
-from common.messages import CameraInfo, ModelInfo, ModelReply, ModelRequest, Pose3, RgbdFrame, State, TraversabilityMap
+from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
+                             TraversabilityMap)
 from common.node import Node
 from services.perception import checkpoint as ckpt
 from services.perception.geometric import GeometricParams
@@ -94,6 +96,8 @@ class PerceptionApp:
         self.frames = node.latest(K.RGBD, RgbdFrame, on_update=self._on_frame)
         node.subscribe(K.STATE, State, lambda s: self.poses.add(s.stamp, s.pose))
         self.maps = node.publisher(K.TRAVERSABILITY, TraversabilityMap, drop_when_congested=True)
+        self.operator_view = node.publisher(K.OPERATOR_IMAGE, OperatorImage, drop_when_congested=True)
+        self._last_view = -float("inf")
         node.queryable(K.PERCEPTION_MODEL, ModelRequest, self.handle_model_request)
         node.set_status("ok", model=self.active.name, device=self.device)
         node.thread(self._run, name="inference")
@@ -162,10 +166,20 @@ class PerceptionApp:
             model_id=model.name, inference_ms=ms)
         self.maps.put(msg)
         node.stats.event("inference", ms)
+        self._publish_operator_view(frame, msg)
         if node.status == "degraded" and "pose" in node.detail:
             node.detail.pop("pose")
             node.set_status("ok" if "model_error" not in node.detail else "degraded")
         return msg
+
+    def _publish_operator_view(self, frame: RgbdFrame, tmap: TraversabilityMap) -> None:
+        s = self.settings
+        now = self.node.clock.now()
+        if now - self._last_view < 1.0 / s.operator_view_hz or not self.operator_view.has_subscribers():
+            return
+        self._last_view = now
+        self.operator_view.put(operator_image(frame.rgb, tmap.mu, s.operator_view_width, s.operator_jpeg_quality,
+                                              frame.stamp, tmap.model_id))
 
     # ------------------------------------------------------------------ model management
     def handle_model_request(self, req: ModelRequest) -> ModelReply:
@@ -207,6 +221,24 @@ class PerceptionApp:
         self.node.stats.count("model/rejected")
         self.node.log.warning("swap refused: %s", reason)
         return ModelReply(ok=False, error=reason, active=info(self.active))
+
+
+def operator_image(rgb: np.ndarray, mu: np.ndarray, width: int, quality: int, stamp: float,
+                   model_id: str) -> OperatorImage:
+    """Camera and traversability overlay (red = mu 0, green = mu 1) as small JPEGs."""
+    h, w = rgb.shape[:2]
+    size = (width, max(1, round(h * width / w)))
+    small = cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
+    mu_small = cv2.resize(np.ascontiguousarray(mu, np.float32), size, interpolation=cv2.INTER_AREA)
+    tint = np.stack([255 * (1 - mu_small), 255 * mu_small, np.zeros_like(mu_small)], axis=-1)
+    overlay = (0.55 * small + 0.45 * tint).astype(np.uint8)
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality]
+    ok1, jpeg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), params)
+    ok2, ov = cv2.imencode(".jpg", cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR), params)
+    if not (ok1 and ok2):
+        raise RuntimeError("JPEG encoding failed")
+    return OperatorImage(jpeg=jpeg.tobytes(), overlay_jpeg=ov.tobytes(), width=size[0], height=size[1],
+                         source_stamp=stamp, model_id=model_id)
 
 
 def build(node: Node) -> PerceptionApp:

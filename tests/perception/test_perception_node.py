@@ -200,3 +200,32 @@ def test_a_burst_of_frames_is_not_queued_the_newest_wins(stack):
     assert len(maps) < len(stamps) / 2  # the ones that arrived mid-inference were replaced, not queued
     assert [m.source_stamp for m in maps] == sorted(m.source_stamp for m in maps)
     assert server.stats.counters.get("frames/overwritten", 0) >= len(stamps) - len(maps) - 1
+
+
+def test_operator_view_is_small_rate_limited_and_only_made_when_wanted(stack):
+    import cv2
+
+    from common.messages import OperatorImage
+
+    app, server, client, maps = stack
+    frames = client.publisher(K.RGBD, RgbdFrame)
+    frame, _ = make_frame()
+    t0 = time.time()
+    assert wait_for(lambda: (publish_states(client, t0 - 1.0, time.time() + 0.2, t0), frames.put(frame), maps)[-1])
+    assert not app.operator_view.has_subscribers()
+    views = []
+    client.subscribe(K.OPERATOR_IMAGE, OperatorImage, views.append)
+    assert wait_for(lambda: app.operator_view.has_subscribers(), 5)
+    start = time.time()
+    while time.time() - start < 2.5:
+        now = time.time()
+        publish_states(client, now - 0.5, now + 0.1, t0)
+        frames.put(frame)
+        time.sleep(0.05)
+    assert 2 <= len(views) <= 8  # 2 Hz, not the camera rate
+    v = views[-1]
+    image = cv2.imdecode(np.frombuffer(v.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    overlay = cv2.imdecode(np.frombuffer(v.overlay_jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape == overlay.shape == (120, 212, 3) and (v.width, v.height) == (212, 120)
+    assert len(v.jpeg) + len(v.overlay_jpeg) < frame.rgb.nbytes / 10
+    assert v.model_id == "geometric"
