@@ -60,7 +60,9 @@ def write_profiles(secrets: str | Path, robot_address: str, out: str | Path | No
     laptop = {"robot": robot_name, "clock": "sim",
               "zenoh": {"mode": "peer", "connect": [f"tls/{robot_address}:{port}"], **tls, "tls_verify_name": True,
                         "user": "operator", "password_file": str(secrets / "credentials.txt")},
-              "services": ["gateway"]}
+              "services": ["gateway"],
+              "gateway": {"subscribe_rgbd": False,
+                          "record_keys": ["state", "plan", "goal/**", "estop", "operator/image", "diagnostics/**"]}}
     robot_path, laptop_path = out / "robot-field.yaml", out / "laptop-field.yaml"
     robot_path.write_text("# made by `wayfast certs --profiles`\n" + yaml.safe_dump(robot, sort_keys=False))
     laptop_path.write_text("# made by `wayfast certs --profiles`\n" + yaml.safe_dump(laptop, sort_keys=False))

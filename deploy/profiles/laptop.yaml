@@ -6,3 +6,8 @@ zenoh:
   mode: peer
   connect: ["tcp/127.0.0.1:7447"]
 services: [gateway]
+gateway:
+  host: 127.0.0.1        # 0.0.0.0 to serve other machines
+  port: 8080
+  subscribe_rgbd: false  # across the field link: the robot's small operator/image, not full frames and maps
+  record_keys: [state, plan, "goal/**", estop, operator/image, "diagnostics/**", "health/**"]

@@ -120,7 +120,8 @@ class Gateway:
         self.state = node.latest(K.STATE, State, t["state"].bump)
         self.plan = node.latest(K.PLAN, Plan, t["plan"].bump)
         self.goal_status = node.latest(K.GOAL_STATUS, GoalStatus, t["goal_status"].bump)
-        self.traversability = node.latest(K.TRAVERSABILITY, TraversabilityMap, t["traversability"].bump)
+        self.traversability = (node.latest(K.TRAVERSABILITY, TraversabilityMap, t["traversability"].bump)
+                               if settings.subscribe_rgbd else None)
         # The camera: the robot's compressed operator view when it sends one, else full frames (LAN only).
         self.operator_image = node.latest(K.OPERATOR_IMAGE, OperatorImage, t["operator_image"].bump)
         self.camera = node.latest(K.RGBD, RgbdFrame, t["camera"].bump) if settings.subscribe_rgbd else None
@@ -482,7 +483,7 @@ class Gateway:
             self.node.stats.event("push/camera")
             return {"camera": frame({"type": "camera", "stamp": m.header.stamp, "width": w, "height": h,
                                      "source": "sensors/rgbd"}, jpg)}
-        if name == "traversability" and (m := self.traversability.get()) is not None:
+        if name == "traversability" and self.traversability is not None and (m := self.traversability.get()) is not None:
             png = await self._blocking(mu_overlay_png, m.mu)
             rows, cols = m.mu.shape
             header = {"type": "traversability", "kind": m.kind, "stamp": m.header.stamp, "model_id": m.model_id,

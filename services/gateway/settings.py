@@ -18,8 +18,9 @@ class GatewaySettings(ServiceSettings):
     session_ttl_s: float = Field(12 * 3600.0, gt=0)  # browser session cookie lifetime
     push_rate_hz: float = Field(15.0, gt=0, le=100)  # state/plan/camera updates to each browser
     offline_after_s: float = Field(1.5, gt=0)  # no state for this long (wall time): robot offline
-    # Full camera frames (sensors/rgbd, ~0.5 MB each) are fine on one machine or a LAN; across a field
-    # link turn this off and let the robot send its JPEG `operator/image` (always used when it arrives).
+    # Full camera frames (sensors/rgbd, ~0.5 MB each) and maps (traversability) are fine on one machine
+    # or a LAN; across a field link turn this off and let the robot send its JPEG `operator/image`
+    # (always used when it arrives).
     subscribe_rgbd: bool = True
     jpeg_quality: int = Field(75, ge=10, le=100)
     camera_max_width: int = Field(640, ge=64)  # larger frames are downscaled before JPEG
