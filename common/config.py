@@ -48,7 +48,8 @@ class ZenohSettings(BaseModel):
 class ServiceSettings(BaseSettings):
     """Settings every service shares; services subclass it and add their own fields."""
 
-    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", validate_default=True)
+    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__", validate_default=True,
+                                      env_prefix="WAYFAST_")
 
     robot: str = "wf1"
     clock: Literal["wall", "sim"] = "wall"

@@ -1,0 +1,1 @@
+"""Controller service: MPPI over predicted traversability (see optimizer.py, behaviour.py, node.py)."""

@@ -1,0 +1,205 @@
+"""Goal and mode management around the optimizer: when to track, turn, recover, stop, and what to report.
+
+Modes (CmdVel.mode): `tracking` (MPPI drives), `recovery` (rotating in place: toward a goal the
+camera cannot see, or looking around when no rollout is feasible), `stopped` (zero command: no
+goal, goal reached, estop, stale or lost inputs). Goal statuses: idle, active, reached, failed,
+canceled. Plain Python: the node feeds it inputs and the clock; tests drive it directly.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from common.messages import GoalReply, GoalRequest, GoalStatus, State
+from common.robot_model import wrap_angle
+from services.controller.maps import VALID, MuMap
+from services.controller.optimizer import MppiOptimizer, PlanResult
+from services.controller.settings import ControllerSettings
+
+
+@dataclass
+class Goal:
+    x: float
+    y: float
+    tolerance: float
+
+
+@dataclass
+class Decision:
+    v: float
+    omega: float
+    mode: str  # tracking | recovery | stopped
+    plan: Optional[PlanResult] = None
+    reason: str = ""
+    status_changed: bool = False
+
+
+@dataclass
+class _Recovery:
+    direction: float  # of rotation, +1 counter-clockwise
+
+
+class Navigator:
+    def __init__(self, settings: ControllerSettings, optimizer: MppiOptimizer):
+        self.settings, self.optimizer = settings, optimizer
+        self._lock = threading.RLock()
+        self.goal: Optional[Goal] = None
+        self.status = "idle"
+        self.detail = ""
+        self.distance: Optional[float] = None
+        self._state: Optional[State] = None
+        self._turning = False
+        self._recovery: Optional[_Recovery] = None
+        self._changed = False
+        self._stopped = True
+        self._progress: Optional[tuple[float, float]] = None  # (best distance to the goal, when reached)
+
+    # ------------------------------------------------------------------ goals
+    def request(self, req: GoalRequest, state: Optional[State]) -> GoalReply:
+        """Handle a GoalRequest (set / cancel / get) against the latest state estimate."""
+        with self._lock:
+            if req.action == "get":
+                return GoalReply(accepted=True, status=self.goal_status())
+            if req.action == "cancel":
+                if self.status != "active":
+                    return GoalReply(accepted=False, reason=f"no active goal to cancel (status {self.status})",
+                                     status=self.goal_status())
+                self._set_status("canceled", f"canceled by {req.client or 'a client'}")
+                return GoalReply(accepted=True, status=self.goal_status())
+            reason = self._reject_reason(req, state)
+            if reason:
+                return GoalReply(accepted=False, reason=reason, status=self.goal_status())
+            tolerance = req.tolerance if req.tolerance is not None else self.settings.goal_tolerance
+            self.goal = Goal(float(req.x), float(req.y), float(tolerance))
+            self.distance = math.hypot(req.x - state.pose.x, req.y - state.pose.y)
+            self._turning, self._recovery, self._progress = False, None, None
+            self.optimizer.reset(self._last_command())
+            self._set_status("active", f"goal from {req.client or 'a client'}")
+            return GoalReply(accepted=True, status=self.goal_status())
+
+    def _reject_reason(self, req: GoalRequest, state: Optional[State]) -> str:
+        if req.x is None or req.y is None:
+            return "set needs x and y"
+        if not (math.isfinite(req.x) and math.isfinite(req.y)):
+            return "goal coordinates must be finite"
+        if req.tolerance is not None and not (math.isfinite(req.tolerance) and req.tolerance > 0):
+            return "tolerance must be finite and positive"
+        if state is None:
+            return "no state estimate yet: cannot check the goal's distance"
+        distance = math.hypot(req.x - state.pose.x, req.y - state.pose.y)
+        if distance > self.settings.max_goal_distance:
+            return (f"goal is {distance:.1f} m away, beyond max_goal_distance "
+                    f"{self.settings.max_goal_distance:.1f} m")
+        return ""
+
+    def goal_status(self) -> GoalStatus:
+        with self._lock:
+            g = self.goal
+            return GoalStatus(status=self.status, goal_x=g.x if g else None, goal_y=g.y if g else None,
+                              distance=self.distance, detail=self.detail)
+
+    def take_changed(self) -> bool:
+        """Whether the status changed since the last call (for publishing on change)."""
+        with self._lock:
+            changed, self._changed = self._changed, False
+            return changed
+
+    def _set_status(self, status: str, detail: str) -> None:
+        if (status, detail) != (self.status, self.detail):
+            self.status, self.detail, self._changed = status, detail, True
+
+    # ------------------------------------------------------------------ control
+    def tick(self, now: float, state: Optional[State], state_age: float, mu_map: Optional[MuMap], map_age: float,
+             estop: bool) -> Decision:
+        """One control period: the command to send, its mode, the plan (when MPPI ran) and why."""
+        s = self.settings
+        with self._lock:
+            decision = self._decide(now, state, state_age, mu_map, map_age, estop, s)
+            self._stopped = decision.mode == "stopped"
+            if decision.mode != "tracking":
+                self.optimizer.set_last_command(decision.v, decision.omega)
+            decision.status_changed, self._changed = self._changed, False
+            return decision
+
+    def _decide(self, now, state, state_age, mu_map, map_age, estop, s: ControllerSettings) -> Decision:
+        if estop:
+            return self._stop("estop engaged")
+        if self.status != "active" or self.goal is None:
+            return self._stop(f"no active goal ({self.status})")
+        if state is None or state_age > s.stale_after_s:
+            return self._stop("state stale or missing")
+        if state.status == "initializing" or (state.status == "degraded" and not s.drive_when_degraded):
+            return self._stop(f"estimator {state.status}")
+        g, p = self.goal, state.pose
+        self.distance = math.hypot(g.x - p.x, g.y - p.y)
+        if self.distance <= g.tolerance:
+            self._set_status("reached", f"within {g.tolerance:.2f} m")
+            return self._stop("goal reached")
+        if mu_map is None or map_age > s.stale_after_s:
+            return self._stop("traversability map stale or missing")
+        # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
+        if self._progress is None or self.distance < self._progress[0] - s.progress_step:
+            self._progress = (self.distance, now)
+        elif now - self._progress[1] > s.recovery_timeout_s:
+            self._recovery = None
+            self._set_status("failed", f"no progress toward the goal for {s.recovery_timeout_s:.0f} s")
+            return self._stop("no progress")
+
+        bearing = float(wrap_angle(math.atan2(g.y - p.y, g.x - p.x) - p.yaw))
+        if self._recovery is None:
+            # A goal far off the camera's axis over ground the map has not seen (mu = 0 there, so
+            # every rollout toward it stalls): face it first. Seen ground (remembered) is left to MPPI.
+            if abs(bearing) > s.turn_in_place_angle and not self._seen_toward_goal(mu_map, p):
+                self._turning = True
+            elif abs(bearing) < s.turn_in_place_done_angle:
+                self._turning = False
+            if self._turning:
+                self._set_status("active", "turning toward the goal")
+                return Decision(0.0, math.copysign(s.recovery_omega, bearing), "recovery", reason="goal outside view")
+
+        (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu)
+        if self._feasible(plan, state):
+            if self._recovery is not None:
+                self._recovery = None
+                self.optimizer.reset(self._last_command())
+                (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu)
+            self._set_status("active", "tracking")
+            return Decision(v, omega, "tracking", plan, "tracking")
+
+        # No feasible rollout: sweep the view around the goal bearing (the watchdog above gives up).
+        if self._recovery is None:
+            self._recovery = _Recovery(math.copysign(1.0, bearing) if bearing else 1.0)
+        if bearing * self._recovery.direction < -s.turn_in_place_angle:
+            self._recovery.direction = -self._recovery.direction
+        self._set_status("active", "recovering: no feasible rollout")
+        return Decision(0.0, self._recovery.direction * s.recovery_omega, "recovery", plan, "no feasible rollout")
+
+    def _seen_toward_goal(self, mu_map: MuMap, pose) -> bool:
+        """Whether the map saw the ground 1 to 2 m from the robot toward the goal."""
+        g = self.goal
+        heading = math.atan2(g.y - pose.y, g.x - pose.x)
+        reach = np.minimum(np.array([1.0, 1.5, 2.0]), max(self.distance, 0.5))
+        points = np.stack([pose.x + reach * math.cos(heading), pose.y + reach * math.sin(heading)], -1)
+        return float(mu_map.sample(points)[VALID].mean()) > 0.5
+
+    def _feasible(self, plan: PlanResult, state: State) -> bool:
+        """Feasible: the best rollout stays on traversable ground and gets closer to the goal."""
+        if not plan.feasible:
+            return False
+        g, start, end = self.goal, plan.trajectory[0], plan.trajectory[-1]
+        before = math.hypot(g.x - start[0], g.y - start[1])
+        after = math.hypot(g.x - end[0], g.y - end[1])
+        return after <= g.tolerance or before - after >= self.settings.min_progress
+
+    def _stop(self, reason: str) -> Decision:
+        self._progress = None  # time spent stopped (estop, stale inputs) is no lack of progress
+        if not self._stopped:
+            self.optimizer.reset()
+        return Decision(0.0, 0.0, "stopped", reason=reason)
+
+    def _last_command(self):
+        return tuple(float(a) for a in self.optimizer.u_last.cpu())

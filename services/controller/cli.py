@@ -1,0 +1,33 @@
+"""`wayfast controller ...` and `wayfast bench mppi`."""
+from __future__ import annotations
+
+
+def register(commands, benches) -> None:
+    bench = benches.add_parser("mppi", help="ms per MPPI iteration (K = 1024/4096/16384) and pytorch_mppi on the same problem")
+    bench.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    bench.add_argument("--iterations", type=int, default=20, help="timed iterations per configuration")
+    bench.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    bench.add_argument("--png", metavar="PATH", help="also plot the plan and rollouts over the bench map")
+    bench.set_defaults(func=_bench)
+
+    run = commands.add_parser("controller", help="run the controller service (same as python -m services.controller)")
+    run.add_argument("--profile", default=None)
+    run.add_argument("overrides", nargs="*", help="setting overrides, field=value")
+    run.set_defaults(func=_run)
+
+
+def _bench(args) -> int:
+    from services.controller.bench import run
+
+    run(args.json, args.iterations, args.threads, args.png)
+    return 0
+
+
+def _run(args) -> int:
+    from common.node import service_main
+    from services.controller.node import build
+    from services.controller.settings import ControllerSettings
+
+    argv = (["--profile", args.profile] if args.profile else []) + list(args.overrides)
+    service_main("controller", ControllerSettings, build, argv)
+    return 0

@@ -1,0 +1,108 @@
+"""Cost terms of the MPPI objective, each small and separately weighted (as Nav2's critics).
+
+Every critic maps a batch of rollouts to a cost per sample [K], summed over the states 1..T:
+  GoalTracking   sum ||x_i - x_i^r||^2_Q   (position, and heading toward the goal)
+  ControlEffort  sum ||u_i||^2_R
+  Terminal       ||x_N - x_N^r||^2_Q_N
+  Traversability W * sum F_mu,  F_mu = 1 - mean mu over the footprint points of a state
+  Clearance      penalty for any footprint point on obstacle-like ground (mu below a threshold)
+(the footprint statistics come with the rollouts: services.controller.maps precomputes them per texel)
+Sums over time are written as reductions and matrix-vector products over [T, K] planes, with no
+per-step Python.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+import torch
+
+from services.controller.motion import Rollouts
+from services.controller.settings import ControllerSettings
+
+
+@dataclass
+class Reference:
+    """The line toward the goal, relative to the rollouts' origin: xy [T + 1, 2], its heading, goal distance."""
+
+    xy: torch.Tensor
+    yaw: float
+    goal_distance: float
+
+    @staticmethod
+    def toward(goal_local, steps: int, dt: float, speed: float, device, dtype=torch.float32) -> "Reference":
+        gx, gy = float(goal_local[0]), float(goal_local[1])
+        dist = math.hypot(gx, gy)
+        direction = (gx / dist, gy / dist) if dist > 1e-9 else (0.0, 0.0)
+        s = torch.clamp(torch.arange(steps + 1, device=device, dtype=dtype) * (speed * dt), max=dist)
+        xy = torch.stack((s * direction[0], s * direction[1]), -1)
+        return Reference(xy, math.atan2(gy, gx), dist)
+
+
+@dataclass
+class CriticInput:
+    rollouts: Rollouts
+    controls: torch.Tensor  # [2, T, K]
+    reference: Reference
+
+
+class GoalTracking:
+    def __init__(self, q_position: float, q_yaw: float, yaw_fade_distance: float):
+        self.q_position, self.q_yaw, self.fade = q_position, q_yaw, yaw_fade_distance
+
+    def __call__(self, c: CriticInput) -> torch.Tensor:
+        r, ref = c.rollouts, c.reference
+        x, y, rx, ry = r.x[1:], r.y[1:], ref.xy[1:, 0], ref.xy[1:, 1]
+        # sum_t |p_t - r_t|^2 expanded, so the per-step reference enters as one matrix-vector product.
+        cross = torch.mm(rx.unsqueeze(0), x).addmm_(ry.unsqueeze(0), y)[0]
+        position = torch.addcmul(x * x, y, y).sum(0).add_(cross, alpha=-2.0).add_((rx * rx + ry * ry).sum())
+        # sum_t 2 (1 - cos(yaw_t - yaw_ref)), fading out at the goal where the heading means nothing.
+        q_yaw = self.q_yaw * min(1.0, ref.goal_distance / self.fade)
+        heading = 2.0 * (x.shape[0] - math.cos(ref.yaw) * r.cos[1:].sum(0) - math.sin(ref.yaw) * r.sin[1:].sum(0))
+        return self.q_position * position + q_yaw * heading
+
+
+class Terminal:
+    def __init__(self, q_terminal: float):
+        self.q = q_terminal
+
+    def __call__(self, c: CriticInput) -> torch.Tensor:
+        r, end = c.rollouts, c.reference.xy[-1]
+        return self.q * ((r.x[-1] - end[0]) ** 2 + (r.y[-1] - end[1]) ** 2)
+
+
+class ControlEffort:
+    def __init__(self, r_v: float, r_omega: float):
+        self.r_v, self.r_omega = r_v, r_omega
+
+    def __call__(self, c: CriticInput) -> torch.Tensor:
+        v, omega = c.controls[0], c.controls[1]
+        return self.r_v * (v * v).sum(0) + self.r_omega * (omega * omega).sum(0)
+
+
+class Traversability:
+    def __init__(self, weight: float):
+        self.weight = weight
+
+    def __call__(self, c: CriticInput) -> torch.Tensor:
+        fp = c.rollouts.footprint_mu[1:]
+        return self.weight * (fp.shape[0] - fp.sum(0))
+
+
+class Clearance:
+    """Penalizes footprints touching obstacle-like ground (mu < clearance_mu, a property of the map's texture)."""
+
+    def __init__(self, weight: float):
+        self.weight = weight
+
+    def __call__(self, c: CriticInput) -> torch.Tensor:
+        return self.weight * c.rollouts.footprint_deficit[1:].sum(0)
+
+
+def build_critics(s: ControllerSettings) -> list:
+    return [
+        GoalTracking(s.q_position, s.q_yaw, s.q_yaw_fade_distance),
+        Terminal(s.q_terminal),
+        ControlEffort(s.r_v, s.r_omega),
+        Traversability(s.w_traversability),
+        Clearance(s.w_clearance),
+    ]

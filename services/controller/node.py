@@ -1,0 +1,116 @@
+"""Wires the optimizer and navigator to Zenoh: state, traversability and estop in; cmd_vel, plan and goal status out."""
+from __future__ import annotations
+
+import threading
+from typing import Optional
+
+import numpy as np
+import torch
+
+from common import keys
+from common.messages import CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, Plan, State, TraversabilityMap
+from common.node import Node
+from services.controller.behaviour import Navigator
+from services.controller.maps import MuMap
+from services.controller.optimizer import MppiOptimizer, PlanResult
+from services.controller.settings import ControllerSettings
+
+
+def plan_message(p: PlanResult) -> Plan:
+    return Plan(trajectory=p.trajectory.astype(np.float32), controls=p.controls.astype(np.float32),
+                rollouts=p.rollouts.astype(np.float32), rollout_costs=p.rollout_costs.astype(np.float32),
+                cost_min=p.cost_min, cost_mean=p.cost_mean, solve_ms=p.solve_ms, samples=p.samples)
+
+
+class ControllerApp:
+    def __init__(self, node: Node):
+        s: ControllerSettings = node.settings
+        self.node, self.settings = node, s
+        torch.set_num_threads(s.cpu_threads)
+        self.optimizer = MppiOptimizer(s)
+        self.navigator = Navigator(s, self.optimizer)
+        self._map: Optional[MuMap] = None
+        self._map_stamp = float("-inf")  # header stamp of the map in use (node clock)
+        self._estop = False
+        self._estop_lock = threading.Lock()
+
+        self.cmd = node.publisher(keys.CMD_VEL, CmdVel, express=True)
+        self.plan = node.publisher(keys.PLAN, Plan, drop_when_congested=True)
+        self.goal_status = node.publisher(keys.GOAL_STATUS, GoalStatus)
+        self.state = node.latest(keys.STATE, State)
+        self.map_inbox = node.latest(keys.TRAVERSABILITY, TraversabilityMap)
+        node.subscribe(keys.ESTOP, Estop, self._on_estop)
+        node.queryable(keys.GOAL, GoalRequest, self._on_goal)
+        node.thread(self._prepare_maps, name="maps")
+        node.every(1.0 / s.control_rate_hz, self._control, name="control")
+        node.every(1.0 / s.status_rate_hz, self._publish_status, name="goal_status")
+        node.log.info("MPPI on %s: K=%d T=%d dt=%.2f", self.optimizer.device, self.optimizer.K, s.horizon, s.dt)
+
+    # ------------------------------------------------------------------ inputs
+    def _prepare_maps(self) -> None:
+        """Turn each new traversability message into a lookup off the control thread (it takes milliseconds)."""
+        while not self.node.stopping.is_set():
+            msg = self.map_inbox.take(timeout=0.2)
+            if msg is None:
+                continue
+            try:
+                mu_map = self.optimizer.prepare_map(msg)
+            except ValueError as exc:
+                self.node.reject(keys.TRAVERSABILITY, str(exc))
+                continue
+            self._map, self._map_stamp = mu_map, msg.header.stamp
+
+    def _on_estop(self, msg: Estop) -> None:
+        with self._estop_lock:
+            changed = self._estop != msg.engaged
+            self._estop = msg.engaged
+        if changed:
+            self.node.log.warning("estop %s by %s: %s", "ENGAGED" if msg.engaged else "released",
+                                  msg.source or "?", msg.reason)
+        if msg.engaged:
+            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+
+    def _on_goal(self, req: GoalRequest) -> GoalReply:
+        reply = self.navigator.request(req, self.state.get())
+        if not reply.accepted and req.action == "set":
+            self.node.stats.count("goal/rejected")
+            self.node.log.info("goal rejected: %s", reply.reason)
+        self._publish_status(only_if_changed=True)
+        return reply
+
+    # ------------------------------------------------------------------ outputs
+    def _control(self) -> None:
+        now = self.node.clock.now()
+        with self._estop_lock:
+            estop = self._estop
+        try:
+            d = self.navigator.tick(now, self.state.get(), self.state.age(), self._map, now - self._map_stamp, estop)
+        except Exception:
+            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))  # never leave the last command standing
+            raise
+        self.cmd.put(CmdVel(v=d.v, omega=d.omega, mode=d.mode))
+        if d.plan is not None:
+            self.plan.put(plan_message(d.plan))
+            self.node.stats.event("solve", latency_ms=d.plan.solve_ms)
+        if d.mode == "stopped" and self.navigator.status == "active":
+            self.node.set_status("degraded", reason=d.reason)
+        else:
+            self.node.set_status("ok", reason=d.reason)
+        if d.status_changed:
+            self._publish_status()
+
+    def _publish_status(self, only_if_changed: bool = False) -> None:
+        if only_if_changed and not self.navigator.take_changed():
+            return
+        self.goal_status.put(self.navigator.goal_status())
+
+    def close(self) -> None:
+        """Leave the robot with a zero command when the service goes down."""
+        try:
+            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+        except Exception:  # the session may already be closed
+            pass
+
+
+def build(node: Node) -> ControllerApp:
+    return ControllerApp(node)

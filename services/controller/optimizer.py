@@ -1,0 +1,186 @@
+"""MPPI over the traversability-aware robot model: sample, roll out, score, average, smooth.
+
+Usable without Zenoh:
+
+    opt = MppiOptimizer(ControllerSettings(samples=4096))
+    command, plan = opt.step((x, y, yaw), mu_map_or_None, (goal_x, goal_y), nu)
+
+The whole update is `step`; samples are a batch dimension everywhere (no Python loop over them).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+from scipy.signal import savgol_filter
+
+from services.controller.critics import CriticInput, Reference, build_critics
+from services.controller.maps import MapMemory, MuMap, footprint_ring, map_from_message
+from services.controller.motion import Rollouts, limit_controls, rollout
+from services.controller.settings import ControllerSettings
+
+
+@dataclass
+class PlanResult:
+    trajectory: np.ndarray  # [T + 1, 3] optimal (x, y, yaw), world frame
+    controls: np.ndarray  # [T, 2] optimal (v, omega)
+    rollouts: np.ndarray  # [n, T + 1, 3] a subsample of the sampled rollouts, world frame
+    rollout_costs: np.ndarray  # [n]
+    cost_min: float
+    cost_mean: float
+    best_mean_mu: float  # mean mu along the lowest-cost rollout
+    feasible: bool  # best_mean_mu >= feasible_mu
+    solve_ms: float
+    samples: int
+
+
+def _interpolation_matrix(steps: int, every: int) -> np.ndarray:
+    """[knots, steps] weights that interpolate knot values linearly onto every step."""
+    knots = math.ceil((steps - 1) / every) + 1
+    W = np.zeros((knots, steps))
+    for t in range(steps):
+        k, frac = divmod(t, every)
+        if k + 1 < knots:
+            W[k, t], W[k + 1, t] = 1.0 - frac / every, frac / every
+        else:
+            W[k, t] = 1.0
+    return W
+
+
+def _savgol_matrix(steps: int, window: int, order: int) -> Optional[np.ndarray]:
+    """S with S @ x == savgol_filter(x) for sequences of `steps` samples (None: no smoothing)."""
+    window = min(window, steps if steps % 2 else steps - 1)
+    if window <= order or window < 3:
+        return None
+    return savgol_filter(np.eye(steps), window, order, axis=0, mode="interp")
+
+
+def _pose_of(state) -> tuple[float, float, float, float]:
+    """(x, y, yaw, mu) from a common.messages.State or an (x, y, yaw) sequence."""
+    if hasattr(state, "pose"):
+        return state.pose.x, state.pose.y, state.pose.yaw, state.mu
+    x, y, yaw = (float(v) for v in state)
+    return x, y, yaw, 1.0
+
+
+class MppiOptimizer:
+    def __init__(self, settings: ControllerSettings, device: Optional[str] = None):
+        s = self.settings = settings
+        self.device = torch.device(device or settings.resolved_device())
+        self.K, self.T, self.dt = settings.resolved_samples(str(self.device)), settings.horizon, settings.dt
+        f32 = dict(device=self.device, dtype=torch.float32)
+        self.sigma = torch.tensor([s.sigma_v, s.sigma_omega], **f32).view(2, 1, 1)
+        self.knots_to_steps = torch.tensor(_interpolation_matrix(self.T, s.noise_knot_every), **f32)
+        S = _savgol_matrix(self.T, s.savgol_window, s.savgol_order)
+        self.smoother = None if S is None else torch.tensor(S.T, **f32)
+        self.dv = None if s.accel_max is None else s.accel_max * s.dt
+        self.domega = None if s.alpha_max is None else s.alpha_max * s.dt
+        self.v_bound = max(abs(s.v_min), s.v_max)
+        self.footprint = footprint_ring(s.footprint_radius, s.footprint_ring_points)
+        self.critics = build_critics(s)
+        self.generator = torch.Generator(self.device).manual_seed(s.seed)
+        self.memory: Optional[MapMemory] = None
+        self.reset()
+
+    def prepare_map(self, msg) -> MuMap:
+        """A received TraversabilityMap as this optimizer's lookup (its footprint, clearance and device).
+
+        Image-space maps are folded into the map memory (when memory_s > 0) and the memory is returned."""
+        s = self.settings
+        if msg.kind == "image" and s.memory_s > 0:
+            latest = map_from_message(msg, device=self.device)
+            if self.memory is None:
+                self.memory = MapMemory(s.memory_size, s.memory_resolution, s.memory_s, self.footprint,
+                                        s.clearance_mu, self.device)
+            return self.memory.update(latest, (msg.pose.x, msg.pose.y), msg.source_stamp or msg.header.stamp)
+        return map_from_message(msg, self.footprint, s.clearance_mu, self.device)
+
+    def reset(self, last_command=(0.0, 0.0)) -> None:
+        """Forget the warm start (new goal, after a stop); the next samples start from `last_command`."""
+        self.U = torch.zeros(2, self.T, device=self.device)
+        self.set_last_command(*last_command)
+
+    def set_last_command(self, v: float, omega: float) -> None:
+        """The command actually sent, when something other than the optimizer chose it (recovery, stop)."""
+        self.u_last = torch.tensor([v, omega], device=self.device)
+
+    def step(self, state, mu_map: Optional[MuMap], goal, nu: float = 1.0, *, plan: bool = True):
+        """One MPPI iteration from `state` toward `goal` (x, y) -> ((v, omega), PlanResult or None)."""
+        s, K, T = self.settings, self.K, self.T
+        t0 = time.perf_counter()
+        x0, y0, yaw0, mu_now = _pose_of(state)
+        origin = (x0, y0)
+        nu = float(min(max(nu, 0.0), 1.0))
+
+        # Warm start: shift the previous optimum by one step, repeating its last control.
+        U = torch.cat((self.U[:, 1:], self.U[:, -1:]), 1)
+        # Smooth noise: Gaussian knots every few steps, linearly interpolated: [2, T, K].
+        knots = torch.randn(2, self.knots_to_steps.shape[0], K, device=self.device, generator=self.generator)
+        eps = (knots if s.noise_knot_every == 1 else torch.matmul(self.knots_to_steps.T, knots)).mul_(self.sigma)
+        V = limit_controls(eps.add_(U.unsqueeze(-1)), self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
+        eps = V - U.unsqueeze(-1)  # the noise that survived the limits
+
+        r = rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
+        reference = Reference.toward((goal[0] - x0, goal[1] - y0), T, self.dt, s.reference_speed or s.v_max,
+                                     self.device)
+        inputs = CriticInput(r, V, reference)
+        cost = self.critics[0](inputs)
+        for critic in self.critics[1:]:
+            cost += critic(inputs)
+        if s.control_cost_gamma > 0:
+            precision_weighted = (U / self.sigma[:, :, 0] ** 2).view(1, 2 * T)
+            cost.add_(torch.mm(precision_weighted, eps.view(2 * T, K))[0], alpha=s.control_cost_gamma)
+
+        best = int(torch.argmin(cost))
+        weights = torch.softmax((cost[best] - cost) / s.temperature, 0)
+        U = (V.view(2 * T, K) @ weights).view(2, T)
+        if self.smoother is not None:
+            U = U @ self.smoother
+        U[0].clamp_(s.v_min, s.v_max)
+        U[1].clamp_(-s.omega_max, s.omega_max)
+        self.U = U
+        command = self._limited(U[:, 0])
+        self.u_last = torch.tensor(command, device=self.device)
+
+        result = None
+        if plan:
+            result = self._plan(r, cost, best, U, origin, yaw0, mu_map, nu, mu_now, t0)
+        return command, result
+
+    def _limited(self, u: torch.Tensor) -> tuple[float, float]:
+        """First control of the plan within the acceleration limits from the last command (smoothing may nudge it)."""
+        v, omega = (float(a) for a in u.cpu())
+        v_last, omega_last = (float(a) for a in self.u_last.cpu())
+        if self.dv is not None:
+            v = min(max(v, v_last - self.dv), v_last + self.dv)
+        if self.domega is not None:
+            omega = min(max(omega, omega_last - self.domega), omega_last + self.domega)
+        return v, omega
+
+    def _plan(self, r: Rollouts, cost, best, U, origin, yaw0, mu_map, nu, mu_now, t0) -> PlanResult:
+        s = self.settings
+        optimal = rollout(U.unsqueeze(-1), yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
+        n = min(s.rollouts_published, self.K)
+        pick = torch.linspace(0, self.K - 1, n, device=self.device).long() if n else torch.zeros(0, dtype=torch.long)
+
+        def world(ro: Rollouts, idx) -> np.ndarray:
+            states = torch.stack((ro.x[:, idx] + origin[0], ro.y[:, idx] + origin[1], ro.yaw[:, idx]), -1)
+            return states.permute(1, 0, 2).cpu().numpy()
+
+        best_mean_mu = float(r.mu[1:, best].mean())
+        return PlanResult(
+            trajectory=world(optimal, [0])[0],
+            controls=U.T.cpu().numpy(),
+            rollouts=world(r, pick),
+            rollout_costs=cost[pick].cpu().numpy(),
+            cost_min=float(cost[best]),
+            cost_mean=float(cost.mean()),
+            best_mean_mu=best_mean_mu,
+            feasible=best_mean_mu >= s.feasible_mu,
+            solve_ms=1e3 * (time.perf_counter() - t0),
+            samples=self.K,
+        )

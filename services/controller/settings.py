@@ -1,0 +1,80 @@
+"""Every tunable of the controller, declared once (profile section `controller:`)."""
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import Field
+
+from common.config import ServiceSettings
+
+
+class ControllerSettings(ServiceSettings):
+    # ---------------------------------------------------------------- optimizer
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    samples: Optional[int] = Field(None, gt=0)  # K; None: samples_cpu or samples_cuda by device
+    samples_cpu: int = Field(2048, gt=0)
+    samples_cuda: int = Field(8192, gt=0)
+    horizon: int = Field(30, ge=2)  # T steps
+    dt: float = Field(0.1, gt=0)  # s per step
+    temperature: float = Field(0.3, gt=0)  # lambda
+    control_cost_gamma: float = Field(0.015, ge=0)  # weight of the MPPI term u^T Sigma^-1 eps
+    sigma_v: float = Field(0.3, gt=0)  # m/s
+    sigma_omega: float = Field(0.6, gt=0)  # rad/s
+    noise_knot_every: int = Field(3, ge=1)  # smooth noise: one Gaussian knot every n steps, linear between
+    savgol_window: int = Field(9, ge=0)  # odd window of the Savitzky-Golay smoother on U; 0 = off
+    savgol_order: int = Field(2, ge=0)
+    v_min: float = -0.2  # m/s (negative: may back up)
+    v_max: float = Field(1.0, gt=0)
+    omega_max: float = Field(1.5, gt=0)  # rad/s
+    accel_max: Optional[float] = Field(1.5, gt=0)  # m/s^2; None: no limit
+    alpha_max: Optional[float] = Field(3.0, gt=0)  # rad/s^2; None: no limit
+    seed: int = 0
+    rollouts_published: int = Field(32, ge=0)  # subsample of rollouts in `plan`
+
+    # ---------------------------------------------------------------- critics
+    reference_speed: Optional[float] = Field(None, gt=0)  # m/s of the reference along the line to the goal; None: v_max
+    q_position: float = Field(1.0, ge=0)  # Q on (x, y) per step
+    q_yaw: float = Field(1.0, ge=0)  # Q on heading to the goal per step, 2(1 - cos err) ~ err^2
+    q_yaw_fade_distance: float = Field(0.5, gt=0)  # m: the heading term fades out nearer the goal
+    q_terminal: float = Field(8.0, ge=0)  # Q_N on (x, y) at the last step
+    r_v: float = Field(0.05, ge=0)  # R on v^2 per step
+    r_omega: float = Field(0.05, ge=0)  # R on omega^2 per step
+    w_traversability: float = Field(15.0, ge=0)  # W on F_mu = 1 - mean footprint mu, per step
+    w_clearance: float = Field(30.0, ge=0)  # per step on relu(clearance_mu - min footprint mu) / clearance_mu
+    clearance_mu: float = Field(0.3, ge=0, le=1)  # footprint points below this mu count as obstacle-like
+    footprint_radius: float = Field(0.35, ge=0)  # m, circle of points around each state sampled for F_mu
+    footprint_ring_points: int = Field(8, ge=0)  # points on that circle (plus the centre)
+    memory_s: float = Field(8.0, ge=0)  # s an image map's ground is remembered on a BEV grid; 0 = use each map alone
+    memory_size: float = Field(12.0, gt=0)  # m, side of that grid around the robot
+    memory_resolution: float = Field(0.1, gt=0)  # m per cell
+    near_field_radius: float = Field(1.2, ge=0)  # m: never-seen ground this close to the robot gets the estimator's mu
+
+    # ---------------------------------------------------------------- behaviour
+    goal_tolerance: float = Field(0.3, gt=0)  # m, default when a request gives none
+    max_goal_distance: float = Field(200.0, gt=0)  # m from the robot
+    feasible_mu: float = Field(0.25, ge=0, le=1)  # best rollout's mean mu below this: no feasible rollout
+    min_progress: float = Field(0.1, ge=0)  # m closer to the goal the optimal plan must get, else it is stuck
+    turn_in_place_angle: float = Field(0.7, gt=0)  # rad: goal bearing beyond this (camera half-FOV) -> rotate first
+    turn_in_place_done_angle: float = Field(0.3, gt=0)  # rad: ... until within this
+    recovery_omega: float = Field(0.8, gt=0)  # rad/s rotating in place
+    recovery_timeout_s: float = Field(30.0, gt=0)  # no progress_step closer to the goal for this long -> failed
+    progress_step: float = Field(0.25, gt=0)  # m
+    stale_after_s: float = Field(0.5, gt=0)  # state or map older than this (node clock) -> stop
+    drive_when_degraded: bool = True  # an estimator reporting `degraded` still drives; `initializing` never does
+
+    # ---------------------------------------------------------------- node
+    control_rate_hz: float = Field(10.0, ge=10, le=20)
+    status_rate_hz: float = Field(2.0, gt=0)
+    cpu_threads: int = Field(2, ge=1)
+
+    def resolved_samples(self, device: str) -> int:
+        if self.samples is not None:
+            return self.samples
+        return self.samples_cuda if device.startswith("cuda") else self.samples_cpu
+
+    def resolved_device(self) -> str:
+        if self.device != "auto":
+            return self.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"

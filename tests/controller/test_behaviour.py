@@ -1,0 +1,69 @@
+"""Navigator decisions without Zenoh: validation, stops on bad inputs, the progress watchdog."""
+import numpy as np
+import pytest
+
+from common.messages import GoalRequest
+from controller_sim import bev_message, make_state
+from services.controller.behaviour import Navigator
+from services.controller.optimizer import MppiOptimizer
+from services.controller.settings import ControllerSettings
+
+
+@pytest.fixture
+def nav():
+    s = ControllerSettings(samples=128, device="cpu", max_goal_distance=20.0, recovery_timeout_s=2.0)
+    return Navigator(s, MppiOptimizer(s, "cpu"))
+
+
+@pytest.fixture
+def open_map(nav):
+    return nav.optimizer.prepare_map(bev_message(lambda x, y: np.ones_like(x, np.float32)))
+
+
+def test_goal_validation_reasons(nav):
+    here = make_state(0.0, 0.0, 0.0)
+    assert "no state" in nav.request(GoalRequest(action="set", x=1.0, y=0.0), None).reason
+    assert "max_goal_distance" in nav.request(GoalRequest(action="set", x=30.0, y=0.0), here).reason
+    assert "x and y" in nav.request(GoalRequest(action="set", y=1.0), here).reason
+    assert nav.status == "idle"
+    reply = nav.request(GoalRequest(action="set", x=3.0, y=4.0), here)
+    assert reply.accepted and reply.status.distance == pytest.approx(5.0)
+    assert reply.status.status == "active" and nav.goal.tolerance == nav.settings.goal_tolerance
+
+
+@pytest.mark.parametrize("case", ["estop", "stale state", "stale map", "no map", "initializing"])
+def test_bad_inputs_stop_the_robot(nav, open_map, case):
+    state = make_state(0.0, 0.0, 0.0)
+    assert nav.request(GoalRequest(action="set", x=4.0, y=0.0), state).accepted
+    assert nav.tick(0.0, state, 0.0, open_map, 0.0, False).mode == "tracking"
+    if case == "initializing":
+        state.status = "initializing"
+    d = nav.tick(0.1, state, 0.9 if case == "stale state" else 0.0, None if case == "no map" else open_map,
+                 0.9 if case == "stale map" else 0.0, case == "estop")
+    assert (d.v, d.omega, d.mode) == (0.0, 0.0, "stopped")
+    assert nav.status == "active"  # the goal stays; driving resumes when inputs are back
+    assert nav.tick(0.2, make_state(0.0, 0.0, 0.0), 0.0, open_map, 0.0, False).mode == "tracking"
+
+
+def test_no_progress_fails_but_stopped_time_does_not_count(nav, open_map):
+    state = make_state(0.0, 0.0, 0.0)  # never moves
+    assert nav.request(GoalRequest(action="set", x=4.0, y=0.0), state).accepted
+    for k in range(15):
+        nav.tick(0.1 * k, state, 0.0, open_map, 0.0, False)
+    nav.tick(10.0, state, 0.0, open_map, 0.0, True)  # a long estop
+    nav.tick(10.1, state, 0.0, open_map, 0.0, False)
+    assert nav.status == "active"
+    for k in range(25):
+        d = nav.tick(10.2 + 0.1 * k, state, 0.0, open_map, 0.0, False)
+    assert nav.status == "failed" and d.mode == "stopped"
+
+
+def test_reached_and_cancel(nav, open_map):
+    state = make_state(0.0, 0.0, 0.0)
+    assert nav.request(GoalRequest(action="set", x=0.1, y=0.0, tolerance=0.2), state).accepted
+    d = nav.tick(0.0, state, 0.0, open_map, 0.0, False)
+    assert d.mode == "stopped" and nav.status == "reached" and d.status_changed
+    assert not nav.request(GoalRequest(action="cancel"), state).accepted
+    assert nav.request(GoalRequest(action="set", x=2.0, y=0.0), state).accepted
+    assert nav.request(GoalRequest(action="cancel", client="op"), state).status.status == "canceled"
+    assert nav.tick(0.1, state, 0.0, open_map, 0.0, False).mode == "stopped"

@@ -1,0 +1,144 @@
+"""The controller node over real Zenoh on loopback: goals, stale inputs, estop latching."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import keys
+from common.config import ServiceSettings, ZenohSettings
+from common.messages import CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, Plan, Pose3, State
+from common.messages import TraversabilityMap
+from common.node import Node, QueryError
+from common.testing import connect_zenoh, free_port, listen_zenoh
+from controller_sim import bev_message, image_message
+from services.controller.node import build
+from services.controller.settings import ControllerSettings
+
+
+class Peer:
+    """The rest of the stack as seen by the controller: publishes state and maps, records commands."""
+
+    def __init__(self, port: int):
+        self.node = Node("testpeer", ServiceSettings(zenoh=ZenohSettings(**connect_zenoh(port))))
+        self.state = self.node.publisher(keys.STATE, State)
+        self.map = self.node.publisher(keys.TRAVERSABILITY, TraversabilityMap)
+        self.estop = self.node.publisher(keys.ESTOP, Estop)
+        self.cmds: list[tuple[float, CmdVel]] = []
+        self.plans: list[Plan] = []
+        self.statuses: list[GoalStatus] = []
+        self.node.subscribe(keys.CMD_VEL, CmdVel, lambda m: self.cmds.append((time.time(), m)))
+        self.node.subscribe(keys.PLAN, Plan, self.plans.append)
+        self.node.subscribe(keys.GOAL_STATUS, GoalStatus, self.statuses.append)
+        self.feeding = threading.Event()
+        self.feeding.set()
+        self.last_state_sent = 0.0
+        self.traversability = bev_message(lambda x, y: np.ones_like(x, np.float32))
+        self.node.every(0.05, self._feed, name="feed", wall=True)
+
+    def _feed(self):
+        if self.feeding.is_set():
+            self.state.put(State(pose=Pose3(x=0.0, y=0.0, yaw=0.0), covariance=np.eye(6)))
+            self.map.put(self.traversability)
+            self.last_state_sent = time.time()
+
+    def goal(self, **kw) -> GoalReply:
+        return self.node.query(keys.GOAL, GoalRequest(**kw), GoalReply, timeout=3.0)
+
+    def wait_for(self, predicate, timeout=5.0):
+        end = time.time() + timeout
+        while time.time() < end:
+            if predicate():
+                return True
+            time.sleep(0.02)
+        return False
+
+    def close(self):
+        self.node.close()
+
+
+@pytest.fixture
+def stack():
+    port = free_port()
+    settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), samples=256, device="cpu",
+                                  control_rate_hz=20.0, max_goal_distance=50.0)
+    node = Node("controller", settings)
+    app = build(node)
+    peer = Peer(port)
+    try:
+        assert peer.wait_for(lambda: len(peer.cmds) > 3 and app.state.get() is not None)
+        yield app, peer
+    finally:
+        peer.close()
+        app.close()
+        node.close()
+
+
+def moving(peer) -> bool:
+    return bool(peer.cmds) and peer.cmds[-1][1].v > 0.05 and peer.cmds[-1][1].mode == "tracking"
+
+
+def stopped(peer) -> bool:
+    return bool(peer.cmds) and peer.cmds[-1][1].v == 0.0 and peer.cmds[-1][1].omega == 0.0
+
+
+def test_goal_requests_are_validated_and_answered(stack):
+    app, peer = stack
+    far = peer.goal(action="set", x=500.0, y=0.0)
+    assert not far.accepted and "max_goal_distance" in far.reason
+    missing = peer.goal(action="set", x=1.0)
+    assert not missing.accepted and "x and y" in missing.reason
+    assert not peer.goal(action="cancel").accepted  # nothing to cancel yet
+    ok = peer.goal(action="set", x=4.0, y=1.0, tolerance=0.2, client="test")
+    assert ok.accepted and ok.status.status == "active" and ok.status.goal_x == 4.0
+    assert peer.goal(action="get").status.status == "active"
+    assert peer.wait_for(lambda: any(s.status == "active" for s in peer.statuses))
+    canceled = peer.goal(action="cancel")
+    assert canceled.accepted and canceled.status.status == "canceled"
+    assert peer.wait_for(lambda: stopped(peer))
+    # Undecodable requests get an error reply; the service keeps serving.
+    reply = peer.node.session.get(peer.node.keys(keys.GOAL), payload=b"\x00garbage", timeout=3.0)
+    errors = [r for r in reply if r.err is not None]
+    assert errors and "rejected" in errors[0].err.payload.to_string()
+    with pytest.raises(QueryError):
+        peer.node.query(keys.GOAL, State(pose=Pose3(), covariance=np.eye(6)), GoalReply, timeout=3.0)
+    assert peer.goal(action="get").accepted
+
+
+def test_tracks_then_stops_within_a_period_of_stale_state(stack):
+    app, peer = stack
+    assert peer.goal(action="set", x=5.0, y=0.0).accepted
+    assert peer.wait_for(lambda: moving(peer)), peer.cmds[-1]
+    assert peer.wait_for(lambda: len(peer.plans) > 2)
+    plan = peer.plans[-1]
+    assert plan.trajectory.shape == (31, 3) and plan.samples == 256 and plan.solve_ms > 0
+    peer.feeding.clear()
+    last = peer.last_state_sent
+    assert peer.wait_for(lambda: stopped(peer), timeout=3.0)
+    first_zero = next(t for t, c in peer.cmds if t > last and c.v == 0.0 and c.omega == 0.0)
+    # stale_after_s (0.5 s) plus one control period (0.05 s), with margin for a loaded test machine
+    assert first_zero - last < 0.5 + 0.05 + 0.25, first_zero - last
+    assert peer.cmds[-1][1].mode == "stopped"
+    peer.feeding.set()
+    assert peer.wait_for(lambda: moving(peer))  # fresh inputs again: drives again
+
+
+def test_tracks_on_image_space_maps(stack):
+    app, peer = stack
+    peer.traversability = image_message(lambda x, y: np.ones_like(x, np.float32), Pose3())
+    time.sleep(0.3)
+    assert peer.goal(action="set", x=5.0, y=0.0).accepted
+    assert peer.wait_for(lambda: moving(peer)), peer.cmds[-1]
+    assert app.optimizer.memory is not None  # image maps went through the map memory
+
+
+def test_estop_latches_until_released(stack):
+    app, peer = stack
+    assert peer.goal(action="set", x=5.0, y=0.0).accepted
+    assert peer.wait_for(lambda: moving(peer)), (peer.cmds[-3:], app.navigator.detail)
+    peer.estop.put(Estop(engaged=True, source="test", reason="button"))
+    assert peer.wait_for(lambda: stopped(peer), timeout=0.5)
+    time.sleep(0.5)  # inputs stay fresh and no further estop arrives: still stopped
+    assert all(c.v == 0.0 and c.omega == 0.0 for t, c in peer.cmds[-5:])
+    peer.estop.put(Estop(engaged=False, source="test"))
+    assert peer.wait_for(lambda: moving(peer))
