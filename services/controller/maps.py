@@ -188,6 +188,9 @@ class MapMemory:
             return
         shift = np.round((target - self.origin) / self.resolution).astype(int)  # cells, (x, y)
         mu, seen = np.zeros_like(self.mu), np.full_like(self.seen_at, -np.inf)
+        if np.any(np.abs(shift) >= self.n):  # a jump beyond the grid (a reset, a relocalization): start over
+            self.mu, self.seen_at, self.origin = mu, seen, target
+            return
         sx, sy = shift
         src_c, dst_c = slice(max(sx, 0), self.n + min(sx, 0)), slice(max(-sx, 0), self.n + min(-sx, 0))
         src_r, dst_r = slice(max(sy, 0), self.n + min(sy, 0)), slice(max(-sy, 0), self.n + min(-sy, 0))

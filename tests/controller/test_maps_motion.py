@@ -128,6 +128,10 @@ def test_map_memory_keeps_what_left_the_view_and_forgets_it_later():
     assert moved.sample(np.array([[3.0, 0.0]]))[MU, 0] == pytest.approx(0.8, abs=0.05)
     forgot = memory.update(away, (3.0, 0.5), stamp=3.5)
     assert forgot.sample(np.array([[3.0, 0.0]]))[VALID, 0] == 0.0
+    # A jump beyond the grid (an episode reset) starts a fresh grid around the new pose.
+    jumped = memory.update(away, (-17.0, 30.0), stamp=4.0)
+    assert jumped.sample(np.array([[-17.0, 30.0]]))[VALID, 0] == 0.0
+    assert jumped.sample(np.array([[3.0, 0.0]]))[VALID, 0] == 0.0
 
 
 def test_smoothing_and_noise_interpolation_matrices():
