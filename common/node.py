@@ -263,8 +263,8 @@ class Node:
                 if not clock.sleep_until(next_t, self._stop):
                     break
                 now = clock.now()
-                next_t = next_t + period if now - next_t < period else now + period
-                if next_t < now - 10 * period:  # clock reset: restart the schedule
+                next_t += period
+                if next_t <= now or next_t > now + period:  # fell behind, or the clock went back (a sim reset)
                     next_t = now + period
                 try:
                     fn()

@@ -158,3 +158,31 @@ def test_timers_run_and_stop_cleanly(two_nodes):
     time.sleep(0.1)
     assert len(ticks) == n
     assert not [t for t in threading.enumerate() if t.name.startswith("alpha:")]
+
+
+def test_timers_on_the_sim_clock_survive_a_reset_to_an_earlier_time():
+    port = free_port()
+    sim = Node("simclock", ServiceSettings(robot="t2", zenoh=listen_zenoh(port)))
+    svc = Node("svc", ServiceSettings(robot="t2", clock="sim", zenoh=connect_zenoh(port)))
+    ticks = []
+    try:
+        svc.every(0.1, lambda: ticks.append(svc.clock.now()), name="tick")
+        clock = sim.publisher(K.CLOCK, m.Clock)
+        time.sleep(0.5)
+
+        def run(t0, seconds):
+            t = t0
+            while t < t0 + seconds:
+                clock.put(m.Clock(time=t), stamp=t)
+                t += 0.01
+                time.sleep(0.002)
+
+        run(100.0, 2.0)
+        before = len(ticks)
+        assert before >= 5
+        run(0.0, 2.0)  # the sim was reset: time starts again from 0
+        after = [t for t in ticks[before:] if t < 50]
+        assert len(after) >= 5, ticks[before:]
+    finally:
+        svc.close()
+        sim.close()
