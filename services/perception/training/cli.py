@@ -1,0 +1,195 @@
+"""`wayfast collect | dataset build | train | eval | learn`: self-supervised learning of TravNet."""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import os
+from pathlib import Path
+
+
+def register(commands, benches) -> None:
+    collect = commands.add_parser("collect", help="drive the sim robot autonomously and record frames + state to MCAP")
+    collect.add_argument("--scenario", default="mixed")
+    collect.add_argument("--minutes", type=float, default=10.0, help="sim minutes of driving")
+    collect.add_argument("--seeds", default="1,2,3,4,5", help="comma-separated world seeds to drive in")
+    collect.add_argument("--episode-s", type=float, default=60.0, help="sim seconds per episode")
+    collect.add_argument("--explore", type=float, default=0.5, help="fraction of episodes aimed across hard terrain")
+    collect.add_argument("--model", choices=("geometric", "blind"), default="geometric")
+    collect.add_argument("--driver", choices=("auto", "controller", "teleop"), default="auto",
+                         help="controller: MPPI to each goal; teleop: steer straight at it; auto: MPPI if up")
+    collect.add_argument("--realtime-factor", type=float, default=1.0, help="sim seconds per wall second")
+    collect.add_argument("--log-dir", default="logs")
+    collect.add_argument("-o", "--out", default="runs")
+    collect.set_defaults(func=cmd_collect)
+
+    ds = commands.add_parser("dataset", help="build a labeled dataset from recordings")
+    actions = ds.add_subparsers(dest="dataset_action", required=True, metavar="ACTION")
+    build = actions.add_parser("build", help="recordings (MCAP) -> frames, labels, masks, manifest, preview")
+    build.add_argument("recordings", nargs="+", help="MCAP files (globs are expanded)")
+    build.add_argument("-o", "--out", default="data")
+    build.add_argument("--fps", type=float, default=2.0)
+    build.add_argument("--horizon", type=float, default=8.0, help="seconds of future path per frame")
+    build.add_argument("--quiet", action="store_true")
+    build.set_defaults(func=cmd_dataset_build)
+
+    train = commands.add_parser("train", help="train TravNet on a dataset; writes a checkpoint with its model card")
+    train.add_argument("data")
+    train.add_argument("-o", "--out", default="model.pt")
+    add_train_args(train)
+    train.add_argument("--resume", action="store_true", help="continue from OUT.state (optimizer, epoch)")
+    train.set_defaults(func=cmd_train)
+
+    ev = commands.add_parser("eval", help="evaluate a model on dataset labels and/or a fresh sim world")
+    ev.add_argument("model", help="checkpoint path, 'default' (the shipped checkpoint), 'geometric' or 'blind'")
+    ev.add_argument("--data", help="dataset folder (masked MAE, AUROC, baselines)")
+    ev.add_argument("--split", choices=("val", "all"), default="val",
+                    help="val: recordings the checkpoint did not train on")
+    ev.add_argument("--max-frames", type=int)
+    ev.add_argument("--scenario", help="also evaluate on a fresh sim world of this scenario")
+    ev.add_argument("--seed", type=int, default=100, help="sim world seed (use one not trained on)")
+    ev.add_argument("--frames", type=int, default=30)
+    ev.add_argument("--json", dest="json_path")
+    ev.add_argument("--report", default="eval_report", help="folder for report.md and example PNGs")
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+
+    learn = commands.add_parser("learn", help="collect, build, train, evaluate and push to the running perception")
+    learn.add_argument("--preset", choices=("quick", "paper"), default="quick")
+    learn.add_argument("--work", default="learn", help="folder for runs/, data/, the model and reports")
+    learn.add_argument("--minutes", type=float, help="override the preset's sim minutes of driving")
+    learn.add_argument("--epochs", type=int, help="override the preset's epochs")
+    learn.add_argument("--skip-collect", action="store_true", help="reuse WORK/runs/*.mcap")
+    learn.add_argument("--no-push", action="store_true")
+    learn.add_argument("--ship", action="store_true", help="also copy the model to the shipped default checkpoint")
+    learn.add_argument("--driver", choices=("auto", "controller", "teleop"),
+                       help="how collect drives (default: quick teleop, paper auto; see `wayfast collect --help`)")
+    learn.add_argument("--profile", default="sim")
+    learn.set_defaults(func=cmd_learn)
+
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--epochs", type=int, default=50)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--width", type=int, default=424, help="training resolution (the model still runs at 424x240)")
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--workers", type=int, default=0, help="data loader processes")
+    p.add_argument("--variant", choices=("rgbd", "rgb"), default="rgbd")
+    p.add_argument("--outputs", type=int, choices=(1, 2), default=1, help="1: mu, 2: mu and nu")
+    p.add_argument("--pretrained", help="local ImageNet ResNet-18 weights for the encoder")
+    p.add_argument("--full-precision", action="store_true", help="store float32 weights (default float16)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+
+
+def expand(patterns: list[str]) -> list[str]:
+    out = []
+    for p in patterns:
+        matches = sorted(glob.glob(p))
+        out.extend(matches or [p])
+    return out
+
+
+def cmd_dataset_build(args) -> int:
+    from services.perception.training.dataset import build
+    from services.perception.training.settings import DatasetSettings, LabelSettings
+
+    paths = expand(args.recordings)
+    missing = [p for p in paths if not Path(p).is_file()]
+    if missing:
+        print(f"no such recording: {', '.join(missing)}")
+        return 2
+    settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon))
+    m = build(paths, args.out, settings, progress=not args.quiet)
+    print(f"{len(m['frames'])} labeled frames from {len(paths)} recording(s), {m['labeled_pixels']} labeled pixels "
+          f"(skipped {m['skipped']}); mu histogram {m['mu_histogram']} -> {args.out}/manifest.json, preview.png")
+    return 0 if m["frames"] else 1
+
+
+def train_settings(args):
+    from services.perception.training.settings import TrainSettings
+
+    return TrainSettings(epochs=args.epochs, batch_size=args.batch_size, width=args.width, height=args.height,
+                         lr=args.lr, workers=args.workers, variant=args.variant, outputs=args.outputs,
+                         pretrained=args.pretrained, half=not args.full_precision, seed=args.seed)
+
+
+def cmd_train(args) -> int:
+    from services.perception.training.train import curves_path, train
+
+    try:
+        result = train(args.data, args.out, train_settings(args), resume=args.resume, device=args.device,
+                       progress=not args.quiet, threads=args.threads)
+    except ValueError as exc:  # not a dataset, no frames
+        print(f"cannot train: {exc}")
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, one report
+        print(f"checkpoint {args.out}: validation {result['validation']}; curves {curves_path(Path(args.out))}")
+    return 0
+
+
+def _json_safe(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def cmd_eval(args) -> int:
+    from services.perception.training.evaluate import evaluate
+
+    if not args.data and not args.scenario:
+        print("give --data and/or --scenario")
+        return 2
+    from services.perception.checkpoint import CheckpointError
+
+    try:
+        result = evaluate(args.model, args.data, args.scenario, args.seed, args.frames, args.report, args.max_frames,
+                          args.split, args.device, progress=not args.quiet)
+    except (FileNotFoundError, CheckpointError, ValueError) as exc:
+        print(f"cannot evaluate: {exc}")
+        return 2
+    print_summary(result)
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(_json_safe(result), indent=2))
+    return 0
+
+
+def print_summary(result: dict) -> None:
+    if "masked_mae" in result:
+        print(f"{'model':<12} {'masked MAE':>10} {'AUROC mu<0.5':>13} {'pixels':>9}")
+        for name, r in [(result["model"], result), *result.get("baselines", {}).items()]:
+            if "masked_mae" in r:
+                print(f"{name:<12} {r['masked_mae']:>10.4f} {r['auroc_mu_lt_0_5']:>13.3f} {r['pixels']:>9}")
+    if "mean_mu_by_terrain" in result:
+        print("mean predicted mu by terrain: " + ", ".join(f"{k} {v:.2f}" for k, v in result["mean_mu_by_terrain"].items()))
+    for k, v in result.get("acceptance", {}).items():
+        print(f"  {k}: {'PASS' if v else 'FAIL'}")
+
+
+def cmd_collect(args) -> int:
+    from services.perception.training.collect import collect
+    from services.perception.training.settings import CollectSettings
+
+    settings = CollectSettings(scenario=args.scenario, minutes=args.minutes,
+                               seeds=[int(s) for s in args.seeds.split(",") if s.strip()], episode_s=args.episode_s,
+                               explore_fraction=args.explore, model=args.model, driver=args.driver,
+                               realtime_factor=args.realtime_factor)
+    paths = collect(settings, args.out, log_dir=args.log_dir)
+    print(f"{len(paths)} recording(s) in {args.out}")
+    return 0 if paths else 1
+
+
+def cmd_learn(args) -> int:
+    from services.perception.training.learn import learn
+
+    return learn(args.preset, args.work, minutes=args.minutes, epochs=args.epochs, skip_collect=args.skip_collect,
+                 push=not args.no_push, ship=args.ship, profile=args.profile, driver=args.driver)

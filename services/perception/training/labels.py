@@ -1,0 +1,213 @@
+"""Self-supervised labels: the robot's future path, with the estimator's mu and nu, seen in a camera frame.
+
+For a frame taken at time t, the robot's estimated poses over (t, t + horizon] sweep its footprint
+over the ground. Each pixel's depth return is lifted to a world point (camera model, T_base_camera
+and the estimated pose at t); the pixel is labeled when that point lies in the swept volume: inside
+a future footprint and between just below the path's ground and the robot's height. So the label is
+what the robot felt where it later drove, a point hidden behind something nearer is never labeled
+(the nearer surface is what the pixel sees), and a surface the robot pushed into (an obstacle it hit
+or got stuck against, tall grass it drove through) is labeled with the mu measured there.
+Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
+from that ground point (the path keeps going where the depth camera no longer reaches).
+Only `state` (the estimator) is used; never truth.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from common.geometry import PinholeCamera, pixels_to_ground, pose_to_matrix, transform_points
+from common.messages import CameraInfo, RgbdFrame, State
+from common.robot_model import wrap_angle
+from services.perception.training.settings import LabelSettings
+
+STUCK_MU = 0.2  # poses slower than this are against something: their footprint reaches a little ahead
+
+
+@dataclass
+class Track:
+    """One continuous stretch of estimator states (no clock reset, no pose jump), sorted by stamp."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    roll: np.ndarray
+    pitch: np.ndarray
+    yaw: np.ndarray  # unwrapped, so it interpolates linearly
+    mu: np.ndarray
+    nu: np.ndarray
+    log_start_ns: int = 0
+    log_end_ns: int = 0
+
+    @staticmethod
+    def from_states(states: list[State], log_times: Optional[list[int]] = None) -> "Track":
+        cols = np.array([(s.stamp, s.pose.x, s.pose.y, s.pose.z, s.pose.roll, s.pose.pitch, s.pose.yaw, s.mu, s.nu)
+                         for s in states], np.float64).reshape(-1, 9)
+        order = np.argsort(cols[:, 0], kind="stable")
+        cols = cols[order]
+        yaw = np.unwrap(cols[:, 6]) if len(cols) else cols[:, 6]
+        lt = log_times or [0]
+        return Track(cols[:, 0], cols[:, 1], cols[:, 2], cols[:, 3], cols[:, 4], cols[:, 5], yaw,
+                     np.clip(cols[:, 7], 0, 1), np.clip(cols[:, 8], 0, 1), int(min(lt)), int(max(lt)))
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def start(self) -> float:
+        return float(self.t[0])
+
+    @property
+    def end(self) -> float:
+        return float(self.t[-1])
+
+    def sample(self, stamps: np.ndarray) -> dict[str, np.ndarray]:
+        """Linear interpolation of every column at `stamps` (inside the track's time span)."""
+        return {name: np.interp(stamps, self.t, getattr(self, name))
+                for name in ("x", "y", "z", "roll", "pitch", "yaw", "mu", "nu")}
+
+    def gap_at(self, stamp: float) -> float:
+        """Time to the nearest state (how far the pose at `stamp` is from a measurement)."""
+        i = int(np.searchsorted(self.t, stamp))
+        near = [abs(self.t[j] - stamp) for j in (i - 1, i) if 0 <= j < len(self.t)]
+        return min(near) if near else math.inf
+
+
+def split_tracks(states: list[tuple[int, State]], max_jump_m: float) -> list[Track]:
+    """States in log-time order -> tracks, cut where the clock goes back or the pose jumps (a reset)."""
+    tracks, current, times = [], [], []
+    for log_ns, s in states:
+        if s.status == "initializing":
+            continue
+        if current:
+            prev = current[-1]
+            jump = math.hypot(s.pose.x - prev.pose.x, s.pose.y - prev.pose.y)
+            if s.stamp <= prev.stamp - 1e-9 or jump > max_jump_m:
+                tracks.append(Track.from_states(current, times))
+                current, times = [], []
+        current.append(s)
+        times.append(log_ns)
+    if current:
+        tracks.append(Track.from_states(current, times))
+    return [t for t in tracks if len(t) >= 2]
+
+
+def camera_of(info: CameraInfo) -> PinholeCamera:
+    return PinholeCamera(info.fx, info.fy, info.cx, info.cy, info.width, info.height)
+
+
+@dataclass
+class SweptGrid:
+    """Mean mu, nu and path height over the cells the robot's footprint covered (a local world grid)."""
+
+    origin_x: float
+    origin_y: float
+    resolution: float
+    mu_sum: np.ndarray
+    nu_sum: np.ndarray
+    z_sum: np.ndarray
+    count: np.ndarray
+
+    def lookup(self, xs: np.ndarray, ys: np.ndarray):
+        """(covered mask, mu, nu, path z) at world points."""
+        cols = np.floor((xs - self.origin_x) / self.resolution).astype(np.int64)
+        rows = np.floor((ys - self.origin_y) / self.resolution).astype(np.int64)
+        h, w = self.count.shape
+        inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+        r, c = np.where(inside, rows, 0), np.where(inside, cols, 0)
+        n = np.where(inside, self.count[r, c], 0)
+        covered = n > 0
+        safe = np.maximum(n, 1)
+        return covered, self.mu_sum[r, c] / safe, self.nu_sum[r, c] / safe, self.z_sum[r, c] / safe
+
+
+def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> SweptGrid:
+    """Rasterize the footprint of every path pose; cells keep the mean of the poses that covered them."""
+    half_l, half_w = settings.footprint_length_m / 2, settings.footprint_width_m / 2
+    margin = math.hypot(half_l, half_w) + 0.2
+    res = settings.grid_resolution_m
+    x0, y0 = path["x"].min() - margin, path["y"].min() - margin
+    w = int(math.ceil((path["x"].max() + margin - x0) / res))
+    h = int(math.ceil((path["y"].max() + margin - y0) / res))
+    mu_sum, nu_sum, z_sum = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
+    count = np.zeros((h, w), np.int32)
+    reach = int(math.ceil(margin / res))
+    offsets = np.arange(-reach, reach + 1)
+    for x, y, z, yaw, mu, nu in zip(path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
+        ci, ri = int((x - x0) / res), int((y - y0) / res)
+        cols, rows = np.clip(ci + offsets, 0, w - 1), np.clip(ri + offsets, 0, h - 1)
+        cx = x0 + (cols + 0.5) * res - x
+        cy = y0 + (rows + 0.5) * res - y
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx = c * cx[None, :] + s * cy[:, None]
+        ly = -s * cx[None, :] + c * cy[:, None]
+        front = half_l + (settings.obstacle_reach_m if mu < STUCK_MU else 0.0)
+        inside = (lx >= -half_l) & (lx <= front) & (np.abs(ly) <= half_w)
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        rr, cc = rr[inside], cc[inside]
+        np.add.at(mu_sum, (rr, cc), mu)
+        np.add.at(nu_sum, (rr, cc), nu)
+        np.add.at(z_sum, (rr, cc), z)
+        np.add.at(count, (rr, cc), 1)
+    return SweptGrid(x0, y0, res, mu_sum, nu_sum, z_sum, count)
+
+
+@dataclass
+class FrameLabel:
+    mu: np.ndarray  # float32 [H, W], 0 where unlabeled
+    nu: np.ndarray
+    mask: np.ndarray  # bool [H, W]: labeled pixels
+    pose: dict  # estimated pose at the frame's stamp
+    future_s: float  # path length in time actually used
+
+    def stats(self, n_bins: int = 5) -> dict:
+        values = self.mu[self.mask]
+        hist = np.histogram(values, bins=n_bins, range=(0.0, 1.0))[0] if values.size else np.zeros(n_bins, int)
+        return {"labeled_pixels": int(values.size),
+                "mu_mean": float(values.mean()) if values.size else None,
+                "mu_min": float(values.min()) if values.size else None,
+                "mu_histogram": [int(v) for v in hist], "future_s": round(self.future_s, 3)}
+
+
+def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Optional[FrameLabel]:
+    """The label of one frame from a track that spans its stamp, or None (no pose, no future path)."""
+    t = frame.stamp
+    if len(track) < 2 or t < track.start or track.gap_at(t) > settings.max_pose_gap_s:
+        return None
+    t_end = min(t + settings.horizon_s, track.end)
+    if t_end - t < settings.min_future_s:
+        return None
+    now = {k: float(v[0]) for k, v in track.sample(np.array([t])).items()}
+    stamps = np.arange(t, t_end + 1e-9, settings.pose_step_s)
+    path = track.sample(stamps)
+    camera = camera_of(frame.camera)
+    T_world_base = pose_to_matrix(now["x"], now["y"], now["yaw"], now["z"], now["roll"], now["pitch"])
+    T_world_cam = T_world_base @ np.asarray(frame.T_base_camera, np.float64)
+    depth = frame.depth.astype(np.float64) * frame.depth_scale
+    if depth.shape != (camera.height, camera.width):
+        raise ValueError(f"depth {depth.shape} does not match the camera's {camera.width}x{camera.height}")
+    returned = depth > 0
+    points = transform_points(T_world_cam, camera.backproject(depth))
+    if settings.label_beyond_range and returned.any():
+        v, u = np.mgrid[0:camera.height, 0:camera.width]
+        ground, hit = pixels_to_ground(np.stack([u, v], -1).astype(np.float64), camera, T_world_base,
+                                       np.asarray(frame.T_base_camera, np.float64), ground_z=now["z"])
+        ground_depth = transform_points(np.linalg.inv(T_world_cam), ground)[..., 2]
+        sensor_range = depth[returned].max()
+        beyond = ~returned & hit & (ground_depth > sensor_range * (1 - settings.beyond_range_margin))
+        points = np.where(beyond[..., None], ground, points)
+        usable = returned | beyond
+    else:
+        usable = returned
+    grid = sweep(path, settings)
+    covered, mu, nu, path_z = grid.lookup(points[..., 0], points[..., 1])
+    height = points[..., 2] - path_z
+    mask = usable & covered & (height >= -settings.ground_tolerance_m) & (height <= settings.robot_height_m)
+    pose = {"x": now["x"], "y": now["y"], "z": now["z"], "roll": now["roll"], "pitch": now["pitch"],
+            "yaw": float(wrap_angle(now["yaw"]))}
+    return FrameLabel(np.where(mask, mu, 0).astype(np.float32), np.where(mask, nu, 0).astype(np.float32),
+                      mask, pose, float(t_end - t))

@@ -1,0 +1,164 @@
+"""Labels from a synthetic straight run over flat ground: geometry, occlusion, mu carried, collisions."""
+import json
+
+import numpy as np
+import pytest
+
+from common.geometry import pixels_to_ground, pose_to_matrix
+from services.perception.training import dataset, recording
+from services.perception.training.labels import Track, label_frame, split_tracks
+from services.perception.training.settings import DatasetSettings, LabelSettings
+
+from training_synthetic import Box, Scene, frame, ground_pixels, state, straight_run, write_recording
+
+
+def track_of(stamps, xs, mus):
+    return Track.from_states([state(t, x, m, nu=min(1.0, 0.5 + m / 2)) for t, x, m in zip(stamps, xs, mus)])
+
+
+def mu_patch(x):
+    return 0.3 if 2.0 <= x < 3.0 else 1.0
+
+
+@pytest.fixture
+def run():
+    return straight_run(mu_patch, duration=12.0)
+
+
+def test_labels_land_on_the_path_footprint(run):
+    scene = Scene()
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    assert label is not None and label.mask.sum() > 200
+    v, u = np.nonzero(label.mask)
+    uv = np.stack([u, v], -1).astype(float)
+    ground, hit = pixels_to_ground(uv, scene.camera, pose_to_matrix(0, 0, 0), scene.T_base_camera)
+    assert hit.all()
+    # Every labeled pixel sees ground inside the swept footprint (0.32 m wide, half a pixel of slack).
+    slack = 0.03
+    assert np.abs(ground[:, 1]).max() <= 0.16 + slack
+    end_x = run[1][-1]
+    assert ground[:, 0].min() >= 0.0 and ground[:, 0].max() <= end_x + 0.27 + slack
+    # Points on the centre line project onto labeled pixels; points beside the path do not.
+    (on_uv, on_vis), (off_uv, off_vis) = (ground_pixels(scene, [(x, 0.0) for x in (1.0, 1.5, 2.5, 3.5)], 0.0),
+                                          ground_pixels(scene, [(x, 0.45) for x in (1.0, 1.5, 2.5, 3.5)], 0.0))
+    assert on_vis.all() and off_vis.all()
+    on = np.round(on_uv).astype(int)
+    off = np.round(off_uv).astype(int)
+    assert label.mask[on[:, 1], on[:, 0]].all()
+    assert not label.mask[off[:, 1], off[:, 0]].any()
+
+
+def test_mu_values_are_carried(run):
+    scene = Scene()
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    (uv, _vis) = ground_pixels(scene, [(1.2, 0.0), (2.5, 0.0), (3.6, 0.0)], 0.0)
+    px = np.round(uv).astype(int)
+    values = label.mu[px[:, 1], px[:, 0]]
+    assert values[0] == pytest.approx(1.0, abs=0.05)
+    assert values[1] == pytest.approx(0.3, abs=0.05)
+    assert values[2] == pytest.approx(1.0, abs=0.05)
+    nus = label.nu[px[:, 1], px[:, 0]]
+    assert nus[1] == pytest.approx(0.65, abs=0.05)  # the synthetic run's nu = 0.5 + mu / 2
+
+
+def test_horizon_limits_the_path(run):
+    scene = Scene()
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=2.0))
+    v, u = np.nonzero(label.mask)
+    ground, _ = pixels_to_ground(np.stack([u, v], -1).astype(float), scene.camera, pose_to_matrix(0, 0, 0),
+                                 scene.T_base_camera)
+    assert ground[:, 0].max() <= 1.0 + 0.27 + 0.03  # 2 s at 0.5 m/s, plus half the footprint
+
+
+def test_hidden_path_is_not_labeled(run):
+    # A mast camera sees the path behind a branch hanging above the robot's height: the ground
+    # behind it is hidden, and the branch itself is outside the swept volume.
+    branch = Box((0.7, -0.6, 0.6), (0.9, 0.6, 0.85))
+    scene = Scene(mount=(0.17, 1.2, 0.5), boxes=[branch])
+    clear = label_frame(frame(Scene(mount=(0.17, 1.2, 0.5)), 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    hidden = [(x, 0.0) for x in (1.8, 2.0, 2.2)]
+    uv, vis = ground_pixels(scene, hidden, 0.0)
+    px = np.round(uv).astype(int)
+    # The geometry says these path points fall on the branch's pixels.
+    rgb = frame(scene, 0.0, 0.0).rgb
+    assert vis.all() and (rgb[px[:, 1], px[:, 0]] == branch.color).all()
+    assert clear.mask[px[:, 1], px[:, 0]].all()
+    assert not label.mask[px[:, 1], px[:, 0]].any()
+    assert label.mask.sum() < clear.mask.sum()
+    seen = [(3.2, 0.0)]  # seen above the branch: still labeled
+    uv, _ = ground_pixels(scene, seen, 0.0)
+    assert label.mask[int(round(uv[0, 1])), int(round(uv[0, 0]))]
+
+
+def test_collision_face_gets_mu_near_zero():
+    # The robot drives into a wall at x = 2.3 and stays stuck there (mu -> 0).
+    wall_x = 2.3
+    scene = Scene(boxes=[Box((wall_x, -1.5, 0.0), (wall_x + 0.2, 1.5, 1.0))])
+
+    def mu_wall(x):
+        return 0.0 if x >= wall_x - 0.27 - 0.02 else 1.0
+
+    run = straight_run(mu_wall, duration=12.0)
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    rgb = frame(scene, 0.0, 0.0).rgb
+    wall_pixels = (rgb == (120, 60, 40)).all(-1)
+    on_wall = label.mask & wall_pixels
+    assert on_wall.sum() >= 5
+    assert label.mu[on_wall].max() < 0.1
+    # Ground well before the wall keeps mu ~1; nothing behind the wall is labeled.
+    uv, _ = ground_pixels(scene, [(1.0, 0.0)], 0.0)
+    assert label.mu[int(round(uv[0, 1])), int(round(uv[0, 0]))] == pytest.approx(1.0, abs=0.05)
+
+
+def test_no_label_without_pose_or_future(run):
+    scene = Scene()
+    track = track_of(*run)
+    assert label_frame(frame(scene, 30.0, 0.0), track, LabelSettings()) is None  # after the track
+    assert label_frame(frame(scene, 11.8, 5.0), track, LabelSettings(min_future_s=1.0)) is None
+
+
+def test_tracks_split_at_a_reset():
+    states = [(int(t * 1e9), state(t, 0.5 * t, 1.0)) for t in np.arange(0, 5, 0.02)]
+    states += [(int((5 + t) * 1e9), state(t, 10 + 0.5 * t, 1.0)) for t in np.arange(0, 5, 0.02)]  # clock back to 0
+    tracks = split_tracks(states, max_jump_m=1.0)
+    assert len(tracks) == 2
+    assert tracks[1].x[0] == pytest.approx(10.0)
+
+
+def test_dataset_build_from_mcap(tmp_path):
+    scene = Scene(width=96, height=64)
+    path = tmp_path / "run-a.mcap"
+    write_recording(path, scene, mu_patch, duration=8.0)
+    frames, states = recording.load(path)
+    assert len(frames) == 81 and len(states) == 401
+    settings = DatasetSettings(min_labeled_pixels=10, preview_frames=4)
+    manifest = dataset.build([path], tmp_path / "data", settings, progress=False)
+    stamps = [e["stamp"] for e in manifest["frames"]]
+    assert np.all(np.diff(stamps) >= 0.5 - 1e-6)  # 2 fps
+    assert len(stamps) >= 10 and stamps[0] == 0.0
+    assert manifest["mu_histogram"][1] > 0 and manifest["mu_histogram"][4] > 0  # the 0.3 patch and mu = 1
+    first = dataset.read_frame(tmp_path / "data", manifest["frames"][0]["id"])
+    assert first["rgb"].shape == (64, 96, 3) and first["mask"].sum() == manifest["frames"][0]["labeled_pixels"]
+    assert (first["mu"][~first["mask"]] == 0).all()
+    assert (tmp_path / "data" / "preview.png").stat().st_size > 1000
+    on_disk = json.loads((tmp_path / "data" / "manifest.json").read_text())
+    assert on_disk["frames"][0]["pose"]["x"] == pytest.approx(0.0)
+
+
+def test_dataset_reads_the_gateway_recorder_layout(tmp_path):
+    mcap_log = pytest.importorskip("services.gateway.mcap_log")
+    from common.codec import encode, encoding_for
+
+    scene = Scene(width=96, height=64)
+    log = mcap_log.McapLog(tmp_path / "gw.mcap")
+    stamps, xs, mus = straight_run(mu_patch, duration=4.0)
+    for i, (t, x, m) in enumerate(zip(stamps, xs, mus)):
+        msg = state(t, x, m)
+        log.add("wayfast/wf1/state", encoding_for(type(msg)), encode(msg), int(t * 1e9))
+        if i % 5 == 0:
+            f = frame(scene, t, x)
+            log.add("wayfast/wf1/sensors/rgbd", encoding_for(type(f)), encode(f), int(t * 1e9) + 1)
+    log.close()
+    frames, states = recording.load(tmp_path / "gw.mcap")
+    assert len(frames) == 41 and len(states) == len(stamps)

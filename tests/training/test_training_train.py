@@ -1,0 +1,114 @@
+"""Training on a tiny generated dataset: LDS weights, masked loss, the loss going down, resume."""
+import numpy as np
+import pytest
+import torch
+
+from services.perception import checkpoint as ckpt
+from services.perception.training import dataset
+from services.perception.training.settings import DatasetSettings, TrainSettings
+from services.perception.training.train import (FrameDataset, lds_weights, masked_l1, split_by_recording, train)
+
+from training_synthetic import Box, Scene, write_recording
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    scene = Scene(width=64, height=48, boxes=[Box((2.6, -1.0, 0.0), (2.8, 1.0, 0.5))])
+    paths = []
+    for i, patch in enumerate([(1.0, 1.8), (1.4, 2.2), (0.8, 1.6)]):
+        def mu_of_x(x, lo=patch[0], hi=patch[1]):
+            if x >= 2.6 - 0.29:
+                return 0.0
+            return 0.3 if lo <= x < hi else 1.0
+
+        path = root / f"run-{i}.mcap"
+        write_recording(path, scene, mu_of_x, duration=6.0, frame_hz=4.0)
+        paths.append(path)
+    dataset.build(paths, root / "data", DatasetSettings(min_labeled_pixels=5, preview_frames=0), progress=False)
+    return root / "data"
+
+
+def test_lds_weights_on_a_known_histogram():
+    w = lds_weights([10, 0, 30, 0, 60], 5)
+    np.testing.assert_allclose(w, [(1 - 0.1) / 4, 1 / 4, (1 - 0.3) / 4, 1 / 4, (1 - 0.6) / 4])
+    assert w.sum() == pytest.approx(1.0)  # (n - sum P) / (n - 1)
+    with pytest.raises(ValueError):
+        lds_weights([1, 2, 3], 5)
+
+
+def test_masked_loss_ignores_unlabeled_pixels():
+    torch.manual_seed(0)
+    target = torch.rand(2, 1, 8, 8)
+    mask = torch.zeros(2, 1, 8, 8)
+    mask[:, :, :4] = 1
+    pred = target.clone()
+    pred[:, :, 4:] = 1 - pred[:, :, 4:]  # wrong only where unlabeled
+    assert float(masked_l1(pred, target, mask)) == pytest.approx(0.0, abs=1e-7)
+    pred2 = target + 0.1 * mask  # 0.1 off on every labeled pixel
+    assert float(masked_l1(pred2, target, mask)) == pytest.approx(0.1, rel=1e-5)  # normalized by labeled pixels
+    weights = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5])
+    target3 = torch.full((1, 1, 2, 2), 0.95)  # bin 4
+    got = masked_l1(torch.zeros_like(target3), target3, torch.ones_like(target3), weights)
+    assert float(got) == pytest.approx(0.95 * 0.5, rel=1e-5)
+
+
+def test_split_keeps_recordings_apart(tiny_data):
+    manifest = dataset.load_manifest(tiny_data)
+    tr, va = split_by_recording(manifest, 0.2, seed=0)
+    assert va and tr
+    assert not ({e["recording"] for e in tr} & {e["recording"] for e in va})
+
+
+def test_augmentation_flips_label_mask_and_depth_together(tiny_data):
+    entries = dataset.load_manifest(tiny_data)["frames"][:1]
+    plain = FrameDataset(tiny_data, entries, 64, 48)[0]
+    flipped = FrameDataset(tiny_data, entries, 64, 48, augment=True, flip_p=1.0, jitter=0.0)[0]
+    for a, b in zip(plain, flipped):
+        torch.testing.assert_close(a.flip(-1), b)
+
+
+def test_training_lowers_the_loss_and_writes_a_checkpoint(tiny_data, tmp_path):
+    out = tmp_path / "model.pt"
+    s = TrainSettings(epochs=5, batch_size=4, width=64, height=48, lr=1e-3, flip_p=0.0, jitter=0.0, half=True)
+    result = train(tiny_data, out, s, device="cpu", max_steps=1, progress=False, threads=1)
+    losses = [h["train_loss"] for h in result["history"]]
+    assert losses[-1] < losses[0]
+    net, card = ckpt.load(out)
+    assert card["dtype"] == "float16" and card["training_data"]["frames"] > 0
+    assert "masked_mae" in card["validation"]
+    assert (tmp_path / "model_curves.png").stat().st_size > 1000
+    with torch.no_grad():  # the checkpoint runs at the network's resolution
+        y = net(torch.rand(1, 3, 240, 424), torch.rand(1, 1, 240, 424) * 4)
+    assert y.shape == (1, 1, 240, 424)
+
+
+def test_resume_continues_from_the_saved_epoch(tiny_data, tmp_path):
+    out = tmp_path / "model.pt"
+    s = TrainSettings(epochs=2, batch_size=4, width=64, height=48, flip_p=0.0, jitter=0.0)
+    first = train(tiny_data, out, s, device="cpu", max_steps=1, progress=False, threads=1)
+    assert [h["epoch"] for h in first["history"]] == [1, 2]
+    second = train(tiny_data, out, s.model_copy(update={"epochs": 3}), resume=True, device="cpu", max_steps=1,
+                   progress=False, threads=1)
+    assert [h["epoch"] for h in second["history"]] == [1, 2, 3]
+    assert second["history"][:2] == first["history"]
+    _, card = ckpt.load(out)
+    assert card["training_data"]["epochs"] == 3
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_train_with_ddp(tiny_data, tmp_path):
+    import subprocess
+    import sys
+
+    from common.testing import free_port
+
+    out = tmp_path / "ddp.pt"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port()),
+           "-m", "deploy.cli", "train", str(tiny_data), "-o", str(out), "--epochs", "1", "--batch-size", "2",
+           "--width", "64", "--height", "48", "--threads", "1", "--device", "cpu", "--quiet"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.count("checkpoint ") == 1
+    _, card = ckpt.load(out)
+    assert card["training_data"]["epochs"] == 1
