@@ -1,0 +1,326 @@
+"""The moving window around the NMHE: nodes from GNSS fixes, priors, warm starts, gates and dropouts.
+
+A node is one GNSS epoch. A gap in the fixes longer than 1.5 nominal periods is filled with
+nodes without a fix (weight 0) at the nominal rate, so every model step stays short; a window
+with fewer than `min_fixes` fixes is not solved (the estimate is kept and ages). While the
+window fills, the problem's first nodes are padding (no measurements, zero command), so one
+problem of N nodes serves every window length. When the window slides, the solution at the new
+first node and the solved m become the arrival priors, weighted by the smaller of the settings'
+P_x, P_m and the solution's own information (so a compass offset that was not yet observable
+stays loosely held). Fixes far from the prediction are gated out; a run of them restarts.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+import numpy as np
+
+from common.robot_model import step_numpy, wrap_angle
+from services.estimator.nmhe import DTHETA, MU, NU, NmheProblem, Solution, Window
+from services.estimator.settings import GateSettings, NmheSettings
+
+
+class CommandHistory:
+    """Commanded (v, omega), held from each stamp until the next one or until it times out."""
+
+    def __init__(self, timeout_s: float, keep_s: float):
+        self.timeout_s, self.keep_s = timeout_s, keep_s
+        self._t: list[float] = []
+        self._u: list[tuple[float, float]] = []
+
+    def add(self, t: float, v: float, omega: float) -> None:
+        self._t.append(t)
+        self._u.append((v, omega))
+        while self._t and self._t[0] < t - self.keep_s and len(self._t) > 1:
+            self._t.pop(0)
+            self._u.pop(0)
+
+    def at(self, t: float) -> np.ndarray:
+        i = bisect.bisect_right(self._t, t) - 1
+        if i < 0 or t - self._t[i] > self.timeout_s:
+            return np.zeros(2)
+        return np.array(self._u[i])
+
+    def average(self, t0: float, t1: float) -> np.ndarray:
+        """Time average of the held command over [t0, t1]."""
+        if t1 <= t0:
+            return self.at(t1)
+        cuts = [t0] + [t for t in self._t if t0 < t < t1] + [t1]
+        total = np.zeros(2)
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            i = bisect.bisect_right(self._t, a) - 1
+            if i < 0:
+                continue
+            held_until = min(b, self._t[i] + self.timeout_s)
+            if held_until > a:
+                total += (held_until - a) * np.array(self._u[i])
+        return total / (t1 - t0)
+
+
+class CompassHistory:
+    """Compass readings; the reading at a time is interpolated (on the circle) between neighbours."""
+
+    def __init__(self, max_gap_s: float, keep_s: float):
+        self.max_gap_s, self.keep_s = max_gap_s, keep_s
+        self._t: deque[float] = deque()
+        self._yaw: deque[float] = deque()
+
+    def add(self, t: float, yaw: float) -> None:
+        self._t.append(t)
+        self._yaw.append(yaw)
+        while self._t and self._t[0] < t - self.keep_s:
+            self._t.popleft()
+            self._yaw.popleft()
+
+    def at(self, t: float) -> Optional[float]:
+        ts = self._t
+        if not ts:
+            return None
+        i = bisect.bisect_left(ts, t)
+        if i < len(ts) and ts[i] == t:
+            return self._yaw[i]
+        if 0 < i < len(ts):
+            t0, t1 = ts[i - 1], ts[i]
+            if t1 - t0 > 2 * self.max_gap_s:
+                return None
+            a0, a1 = self._yaw[i - 1], self._yaw[i]
+            return float(wrap_angle(a0 + (t - t0) / (t1 - t0) * wrap_angle(a1 - a0)))
+        j = 0 if i == 0 else len(ts) - 1
+        return self._yaw[j] if abs(ts[j] - t) <= self.max_gap_s else None
+
+
+@dataclass
+class _Node:
+    t: float
+    control: np.ndarray  # command over the step that ends at this node
+    gnss: Optional[np.ndarray]
+    gnss_var: np.ndarray
+    compass: Optional[float]
+    est: np.ndarray  # latest solved (or predicted) state
+    var: np.ndarray  # its variance (diagonal)
+
+
+@dataclass
+class Estimate:
+    t: float  # stamp of the window's last node
+    state: np.ndarray  # (x, y, yaw) there
+    m: np.ndarray  # (mu, nu, dtheta)
+    covariance: np.ndarray  # [6, 6] over (x, y, yaw, mu, nu, dtheta)
+    solve_ms: float = 0.0
+    iterations: int = 0
+
+
+UpdateKind = Literal["solved", "waiting", "deferred", "outlier", "failed", "rejected"]
+
+
+@dataclass
+class Update:
+    kind: UpdateKind
+    estimate: Optional[Estimate] = None
+    reason: str = ""
+    compass_outliers: int = 0
+    solution: Optional[Solution] = field(default=None, repr=False)
+
+
+class MovingHorizon:
+    def __init__(self, nmhe: NmheSettings, gate: GateSettings, cmd_timeout_s: float = 0.5):
+        self.cfg, self.gate = nmhe, gate
+        self.dt_nominal = 1.0 / nmhe.rate_hz
+        self.problem = NmheProblem(nmhe.nodes, max_iter=nmhe.max_iter, tol=nmhe.tol)
+        self._cmd_timeout_s = cmd_timeout_s
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget everything, inputs included (the clock went back)."""
+        keep = 2.0 * self.cfg.nodes * self.dt_nominal + 1.0
+        self.commands = CommandHistory(self._cmd_timeout_s, keep)
+        self.compass = CompassHistory(max_gap_s=0.1, keep_s=keep)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the window and the estimate (the inputs stay)."""
+        self.nodes: deque[_Node] = deque()
+        self.estimate: Optional[Estimate] = None
+        self._m_var = 1.0 / np.asarray(self.cfg.initial_P_m)
+        self._prior: Optional[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = None
+        self._consecutive_outliers = 0
+
+    @property
+    def dtheta_sigma(self) -> float:
+        return math.sqrt(float(self._m_var[DTHETA]))
+
+    # ------------------------------------------------------------------ inputs
+    def add_command(self, t: float, v: float, omega: float) -> None:
+        self.commands.add(t, v, omega)
+
+    def add_compass(self, t: float, yaw: float) -> None:
+        self.compass.add(t, yaw)
+
+    def add_gnss(self, t: float, xy: np.ndarray, var_xy: np.ndarray, solve: bool = True) -> Update:
+        """Add a fix; solve the window unless `solve` is False (a newer fix is already waiting)."""
+        xy, var_xy = np.asarray(xy, float)[:2], np.maximum(np.asarray(var_xy, float)[:2], 1e-8)
+        if self.nodes and t <= self.nodes[-1].t:
+            return Update("rejected", self.estimate, reason="fix not newer than the window's last")
+        if self.estimate is not None and self._is_outlier(t, xy, var_xy):
+            self._consecutive_outliers += 1
+            if self._consecutive_outliers <= self.gate.max_consecutive:
+                return Update("outlier", self.estimate, reason="fix outside the gate")
+            self.reset()  # the prediction, not the fixes, must be wrong: start over from this fix
+        self._consecutive_outliers = 0
+        compass_outliers = self._append(t, xy, var_xy)
+        if not solve:
+            return Update("deferred", self.estimate, reason="a newer fix is waiting", compass_outliers=compass_outliers)
+        fixes = sum(n.gnss is not None for n in self.nodes)
+        if fixes < self.cfg.min_fixes:
+            return Update("waiting", self.estimate, reason=f"{fixes} of {self.cfg.min_fixes} fixes in the window",
+                          compass_outliers=compass_outliers)
+        solution = self._solve()
+        if not solution.success:
+            return Update("failed", self.estimate, reason="solver did not converge", solution=solution,
+                          compass_outliers=compass_outliers)
+        self._accept(solution)
+        return Update("solved", self.estimate, solution=solution, compass_outliers=compass_outliers)
+
+    # ------------------------------------------------------------------ prediction and gates
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """State and position variance at t from the latest estimate, by the model and the commands."""
+        est = self.estimate
+        state, t_from = est.state.copy(), est.t
+        var = np.diag(est.covariance)[:2].copy()
+        mu, nu = est.m[MU], est.m[NU]
+        steps = max(1, int(math.ceil((t - t_from) / self.dt_nominal - 1e-9)))
+        h = (t - t_from) / steps
+        for i in range(steps):
+            u = self.commands.average(t_from + i * h, t_from + (i + 1) * h)
+            state = step_numpy(state, u, mu, nu, h)
+            var += 1.0 / np.asarray(self.cfg.P_q[:2]) + (h * u[0]) ** 2 * est.covariance[3, 3]
+        return state, var
+
+    def _is_outlier(self, t: float, xy: np.ndarray, var_xy: np.ndarray) -> bool:
+        pred, var = self.predict(t)
+        err = xy - pred[:2]
+        if np.linalg.norm(err) <= self.gate.gnss_floor_m:
+            return False
+        return float(np.sqrt(np.sum(err**2 / (var + var_xy)))) > self.gate.gnss_sigma
+
+    # ------------------------------------------------------------------ the window
+    def _append(self, t: float, xy: np.ndarray, var_xy: np.ndarray) -> int:
+        fills: list[float] = []
+        if self.nodes:
+            last = self.nodes[-1].t
+            gap_steps = int(round((t - last) / self.dt_nominal))
+            if t - last > 1.5 * self.dt_nominal:
+                first = max(1, gap_steps - (self.cfg.nodes - 1))
+                fills = [last + k * (t - last) / gap_steps for k in range(first, gap_steps)]
+        compass_outliers = 0
+        for tn in fills + [t]:
+            is_fix = tn == t
+            compass_outliers += self._push(tn, xy if is_fix else None, var_xy)
+        return compass_outliers
+
+    def _push(self, t: float, xy: Optional[np.ndarray], var_xy: np.ndarray) -> int:
+        t_prev = self.nodes[-1].t if self.nodes else t
+        control = self.commands.average(t_prev, t)
+        compass = self.compass.at(t)
+        if self.estimate is not None:
+            est, var3 = self.predict(t)
+            var = np.r_[var3, self.estimate.covariance[2, 2] + 1.0 / self.cfg.P_q[2]]
+        else:
+            est = np.array([*(xy if xy is not None else self.nodes[-1].est[:2]),
+                            (compass if compass is not None else 0.0) - self.cfg.initial_m[DTHETA]])
+            var = 1.0 / np.asarray(self.cfg.initial_P_x)
+        outlier = 0
+        if compass is not None and self.estimate is not None and self._m_var[DTHETA] < 0.1**2:
+            innovation = wrap_angle(compass - est[2] - self.estimate.m[DTHETA])
+            if abs(innovation) > self.gate.compass_rad:
+                compass, outlier = None, 1
+        self.nodes.append(_Node(t, control, None if xy is None else xy.copy(), var_xy.copy(), compass, est, var))
+        while len(self.nodes) > self.cfg.nodes:
+            self.nodes.popleft()
+            first = self.nodes[0]
+            m = self.estimate.m if self.estimate is not None else np.asarray(self.cfg.initial_m, float)
+            P_x = np.minimum(np.asarray(self.cfg.P_x), 1.0 / np.maximum(first.var, 1e-12))
+            P_m = np.minimum(np.asarray(self.cfg.P_m), 1.0 / np.maximum(self._m_var, 1e-12))
+            self._prior = (first.est.copy(), m.copy(), P_x, P_m)
+        return outlier
+
+    def _window(self) -> tuple[Window, np.ndarray]:
+        n, nodes = self.cfg.nodes, list(self.nodes)
+        pad = n - len(nodes)
+        sqrt_pw = np.sqrt(np.asarray(self.cfg.P_w))
+        gnss = np.zeros((n, 2))
+        gnss_w = np.zeros((n, 2))
+        compass = np.zeros(n)
+        compass_w = np.zeros(n)
+        controls = np.zeros((n - 1, 2))
+        dt = np.full(n - 1, self.dt_nominal)
+        states = np.empty((n, 3))
+        sqrt_pq = np.tile(np.sqrt(np.asarray(self.cfg.P_q)), (n - 1, 1))
+        for j, node in enumerate(nodes):
+            k = pad + j
+            states[k] = node.est
+            age_weight = math.sqrt(self.cfg.forgetting ** (len(nodes) - 1 - j))
+            if node.gnss is not None:
+                gnss[k] = node.gnss
+                gnss_w[k] = age_weight * (1.0 / np.sqrt(node.gnss_var) if self.cfg.use_gnss_covariance else sqrt_pw[:2])
+            if node.compass is not None:
+                compass[k], compass_w[k] = node.compass, age_weight * sqrt_pw[2]
+            if j > 0:
+                controls[k - 1] = node.control
+                dt[k - 1] = node.t - nodes[j - 1].t
+                sqrt_pq[k - 1] *= age_weight
+        states[:pad] = nodes[0].est
+        if self._prior is not None:
+            x_prior, m_prior, P_x, P_m = self._prior
+        else:
+            x_prior = nodes[0].est
+            m_prior = np.asarray(self.cfg.initial_m, float)
+            P_x, P_m = np.asarray(self.cfg.initial_P_x), np.asarray(self.cfg.initial_P_m)
+        window = Window(gnss=gnss, gnss_sqrt_w=gnss_w, compass=compass, compass_sqrt_w=compass_w,
+                        controls=controls, dt=dt, x_prior=x_prior, m_prior=m_prior, sqrt_P_x=np.sqrt(P_x),
+                        sqrt_P_m=np.sqrt(P_m), sqrt_P_q=sqrt_pq)
+        m0 = self.estimate.m if self.estimate is not None else m_prior
+        if self.estimate is None or self._m_var[DTHETA] > 0.1**2:
+            states, m0 = self._heading_from_track(states, pad, m0)
+        return window, self.problem.initial_guess(states, m0)
+
+    def _heading_from_track(self, states: np.ndarray, pad: int, m0: np.ndarray):
+        """While the compass offset is unknown, start yaw and dtheta from the GNSS track, if it moved."""
+        nodes = [n for n in self.nodes if n.gnss is not None]
+        if len(nodes) < 2:
+            return states, m0
+        a, b = nodes[0], nodes[-1]
+        d = b.gnss - a.gnss
+        v = self.commands.average(a.t, b.t)[0]
+        if np.linalg.norm(d) < 5.0 * math.sqrt(float(np.max(b.gnss_var))) or abs(v) < 1e-3:
+            return states, m0
+        track = math.atan2(d[1], d[0]) + (math.pi if v < 0 else 0.0)
+        offsets = [n.compass - track for n in self.nodes if n.compass is not None]
+        if not offsets:
+            return states, m0
+        dtheta = math.atan2(np.mean(np.sin(offsets)), np.mean(np.cos(offsets)))
+        states = states.copy()
+        for j, node in enumerate(self.nodes):
+            if node.compass is not None:
+                states[pad + j, 2] = node.compass - dtheta
+        states[:pad, 2] = states[pad, 2]
+        return states, np.array([m0[MU], m0[NU], dtheta])
+
+    def _solve(self) -> Solution:
+        window, w0 = self._window()
+        return self.problem.solve(window, w0, self.cfg.solver)
+
+    def _accept(self, solution: Solution) -> None:
+        pad = self.cfg.nodes - len(self.nodes)
+        for j, node in enumerate(self.nodes):
+            node.est = solution.states[pad + j].copy()
+            node.var = solution.state_var(pad + j).copy()
+        self._m_var = solution.m_var.copy()
+        last = self.nodes[-1]
+        self.estimate = Estimate(t=last.t, state=last.est.copy(), m=solution.m.copy(),
+                                 covariance=solution.covariance.copy(), solve_ms=solution.solve_ms,
+                                 iterations=solution.iterations)

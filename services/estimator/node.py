@@ -1,0 +1,106 @@
+"""Wires the estimator to Zenoh: sensors and commands in, `state` out at the publish rate."""
+from __future__ import annotations
+
+import queue
+
+from common import keys as K
+from common.messages import CmdVel, GnssFix, Imu, Pose3, State
+from common.node import Node
+from services.estimator.estimator import TractionEstimator
+from services.estimator.settings import EstimatorSettings
+
+# Diagnostics know ok / degraded / error; an estimator that is still initializing is not yet usable.
+_DIAGNOSTIC_STATUS = {"ok": "ok", "degraded": "degraded", "initializing": "degraded"}
+
+
+class EstimatorApp:
+    def __init__(self, node: Node):
+        settings: EstimatorSettings = node.settings
+        self.node = node
+        self.core = TractionEstimator(settings, clock=node.clock)
+        self._fixes: queue.Queue[GnssFix] = queue.Queue(maxsize=64)
+        self._state = node.publisher(K.STATE, State)
+        node.subscribe(K.CMD_VEL, CmdVel, self._on_cmd)
+        node.subscribe(K.IMU, Imu, self._on_imu)
+        node.subscribe(K.GNSS, GnssFix, self._on_gnss)
+        node.thread(self._solve_loop, name="nmhe")
+        node.thread(lambda: self._every(1.0 / settings.publish_hz, self._publish), name="publish")
+
+    def _every(self, period: float, fn) -> None:
+        """node.every, except that a clock going back (a sim episode reset) restarts the schedule
+        instead of waiting until the new episode's time reaches the old one."""
+        clock, stop = self.node.clock, self.node.stopping
+        next_t = clock.now() + period
+        while clock.sleep_until(next_t, stop):
+            now = clock.now()
+            next_t = now + period if abs(now - next_t) > 10 * period else next_t + period
+            try:
+                fn()
+            except Exception:
+                self.node.stats.count("errors/publish")
+                self.node.log.exception("publishing the state failed")
+
+    def _on_cmd(self, msg: CmdVel) -> None:
+        v, omega = (0.0, 0.0) if msg.mode == "stopped" else (msg.v, msg.omega)
+        reason = self.core.add_command(msg.stamp, v, omega, msg.header.seq)
+        if reason:
+            self.node.reject(K.CMD_VEL, reason)
+
+    def _on_imu(self, msg: Imu) -> None:
+        reason = self.core.add_imu(msg.stamp, msg.angular_velocity, msg.roll, msg.pitch, msg.compass_yaw,
+                                   msg.header.seq)
+        if reason:
+            self.node.reject(K.IMU, reason)
+
+    def _on_gnss(self, msg: GnssFix) -> None:
+        try:
+            self._fixes.put_nowait(msg)
+        except queue.Full:
+            self.node.reject(K.GNSS, "estimator busy: fix queue full")
+
+    def _solve_loop(self) -> None:
+        while not self.node.stopping.is_set():
+            try:
+                pending = [self._fixes.get(timeout=0.2)]
+            except queue.Empty:
+                continue
+            while True:  # behind (a slow solve, a starved process): add every fix, solve only for the newest
+                try:
+                    pending.append(self._fixes.get_nowait())
+                except queue.Empty:
+                    break
+            for i, msg in enumerate(pending):
+                self._add_fix(msg, solve=i == len(pending) - 1)
+
+    def _add_fix(self, msg: GnssFix, solve: bool) -> None:
+        stats = self.node.stats
+        reason, update = self.core.add_gnss(msg.stamp, msg.position, msg.covariance, msg.fix_quality,
+                                            msg.header.seq, solve=solve)
+        if reason:
+            self.node.reject(K.GNSS, reason)
+            return
+        stats.count(f"nmhe/{update.kind}")
+        if update.compass_outliers:
+            stats.count("nmhe/compass_outliers", update.compass_outliers)
+        if update.solution is not None:
+            stats.event("nmhe/solve", latency_ms=update.solution.solve_ms)
+        if update.kind == "failed":
+            self.node.log.warning("NMHE solve failed (%s); keeping the last estimate", update.reason)
+
+    def _publish(self) -> None:
+        now = self.node.clock.now()
+        snap = self.core.snapshot(now)
+        if snap is None:
+            self.node.stats.count("errors/state_not_finite")
+            self.node.set_status("degraded", estimator={"state": "not finite, not published"})
+            return
+        self.node.set_status(_DIAGNOSTIC_STATUS[snap.status], estimator={"state": snap.status, **snap.detail})
+        msg = State(pose=Pose3(x=snap.x, y=snap.y, z=snap.z, roll=snap.roll, pitch=snap.pitch, yaw=snap.yaw),
+                    v=snap.v, omega=snap.omega, mu=snap.mu, nu=snap.nu, compass_offset=snap.compass_offset,
+                    covariance=snap.covariance, status=snap.status)
+        msg.header.frame_id = "world"
+        self._state.put(msg, stamp=now)
+
+
+def build(node: Node) -> EstimatorApp:
+    return EstimatorApp(node)

@@ -1,0 +1,63 @@
+"""Every tunable of the estimator (NMHE window, weights, solver, gates, EKF noise, rates) in one place."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from common.config import ServiceSettings
+
+
+class NmheSettings(BaseModel):
+    """The moving-horizon problem. Weights are inverse variances (diagonals)."""
+
+    nodes: int = Field(20, ge=3, description="states in the window (one per GNSS fix at the nominal rate)")
+    rate_hz: float = Field(10.0, gt=0, description="nominal node rate; GNSS gaps are filled with nodes at this rate")
+    solver: Literal["gn", "ipopt"] = "gn"
+    max_iter: int = Field(20, ge=1)
+    tol: float = Field(1e-7, gt=0, description="Gauss-Newton step norm at which it stops")
+    # P_x: arrival cost on the first state (x, y, yaw); P_m: on (mu, nu, dtheta) against the previous estimate.
+    P_x: tuple[float, float, float] = (100.0, 100.0, 100.0)
+    P_m: tuple[float, float, float] = (25.0, 25.0, 1.0 / 0.01**2)
+    # P_w: measurement weights (GNSS x, y, compass yaw); P_q: model residual weights (x, y, yaw) per step.
+    P_w: tuple[float, float, float] = (1.0 / 0.05**2, 1.0 / 0.05**2, 1.0 / 0.02**2)
+    P_q: tuple[float, float, float] = (1.0 / 0.02**2, 1.0 / 0.02**2, 1.0 / 0.01**2)
+    # Older nodes weigh less (measurements and model steps, factor per node of age): 1 is the paper's equal
+    # weighting, whose mu settles ~1.8 s after a traction step (one fit over the whole 2 s window); 0.7
+    # settles in ~1 s (sim: 0.3-1.2 s) for about twice the steady noise (median error ~0.02).
+    forgetting: float = Field(0.7, gt=0, le=1)
+    use_gnss_covariance: bool = Field(True, description="weight each fix by its reported covariance instead of P_w")
+    # Before the first window has slid, the start state and dtheta are barely known.
+    initial_P_x: tuple[float, float, float] = (1.0, 1.0, 1e-4)
+    initial_P_m: tuple[float, float, float] = (1.0, 1.0, 1e-4)
+    initial_m: tuple[float, float, float] = (1.0, 1.0, 0.0)
+    min_fixes: int = Field(3, ge=2, description="GNSS fixes a window needs before it is solved")
+
+
+class GateSettings(BaseModel):
+    gnss_sigma: float = Field(5.0, gt=0, description="a fix further than this many sigmas from the prediction is an outlier")
+    gnss_floor_m: float = Field(0.3, gt=0, description="smallest gate radius (m)")
+    compass_rad: float = Field(0.5, gt=0, description="compass innovation (rad) beyond which a reading is an outlier")
+    max_consecutive: int = Field(10, ge=1, description="after this many rejected fixes in a row the estimator restarts")
+
+
+class EkfSettings(BaseModel):
+    # Random-walk process noise densities (per second) of (x, y, yaw, mu, nu, dtheta).
+    # mu and nu move fast at a patch edge: their random walk lets the filter follow the NMHE within a step or two.
+    q: tuple[float, float, float, float, float, float] = (0.05**2, 0.05**2, 0.02**2, 0.5**2, 0.5**2, 1e-4**2)
+    initial_sigma: tuple[float, float, float, float, float, float] = (10.0, 10.0, 3.2, 0.5, 0.5, 3.2)
+    nmhe_sigma_floor: tuple[float, float, float, float, float, float] = (0.01, 0.01, 0.005, 0.01, 0.01, 0.005)
+    history_s: float = Field(2.0, gt=0, description="how far back a delayed NMHE output can be applied")
+
+
+class EstimatorSettings(ServiceSettings):
+    nmhe: NmheSettings = Field(default_factory=NmheSettings)
+    gate: GateSettings = Field(default_factory=GateSettings)
+    ekf: EkfSettings = Field(default_factory=EkfSettings)
+    publish_hz: float = Field(50.0, gt=0)
+    cmd_timeout_s: float = Field(0.5, gt=0, description="an older command counts as zero (a robot without inputs stops)")
+    gnss_timeout_s: float = Field(2.0, gt=0, description="no fix for this long marks the estimate degraded")
+    imu_timeout_s: float = Field(0.5, gt=0)
+    heading_known_sigma: float = Field(0.1, gt=0, description="dtheta sigma (rad) below which the compass offset counts as observed")
+    clock_reset_s: float = Field(0.05, gt=0, description="the node clock going back this far restarts the estimate")
+    max_future_s: float = Field(1.0, gt=0, description="messages stamped further ahead of the node clock are rejected")

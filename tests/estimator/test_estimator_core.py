@@ -1,0 +1,188 @@
+"""The estimator core on synthetic data from common.robot_model with known traction steps and noise."""
+import math
+
+import numpy as np
+import pytest
+
+from common.robot_model import wrap_angle
+from services.estimator.estimator import TractionEstimator
+from services.estimator.nmhe import Solution
+from services.estimator.settings import EstimatorSettings
+from services.estimator.synthetic import Patch, drive
+
+from estimator_helpers import column, run_core, steady_mask
+
+PATCHES = [Patch(0.0, 0.9, 0.85, "grass"), Patch(10.0, 0.4, 0.5, "mud"), Patch(20.0, 0.65, 0.7, "snow")]
+
+
+@pytest.fixture(scope="module")
+def clean_run():
+    streams = drive(30.0, PATCHES, dtheta=2.0, seed=1, gnss_sigma=0.05)
+    return streams, run_core(streams)
+
+
+def test_mu_nu_tracked_through_steps(clean_run):
+    streams, (est, rows) = clean_run
+    t = column(rows, "t")
+    steady = steady_mask(t, [p.start_s for p in PATCHES], settle_s=1.5) & (t > 2.0)
+    mu_err = np.abs(column(rows, "mu") - column(rows, "tmu"))[steady]
+    nu_err = np.abs(column(rows, "nu") - column(rows, "tnu"))[steady]
+    # noise-free traction with 5 cm GNSS: a 2 s window pins mu to a few hundredths
+    assert np.median(mu_err) < 0.05, np.median(mu_err)
+    assert np.percentile(mu_err, 95) < 0.1
+    # nu is only seen while turning; the command turns most of the time
+    assert np.median(nu_err) < 0.1, np.median(nu_err)
+    assert est.counts["failed"] == 0 and est.counts["outlier"] == 0
+
+
+def test_mu_settles_within_1_5_s_of_a_step(clean_run):
+    _, (_, rows) = clean_run
+    for start in (10.0, 20.0):
+        t = column(rows, "t", start, start + 4.0)
+        err = np.abs(column(rows, "mu", start, start + 4.0) - column(rows, "tmu", start, start + 4.0))
+        late = t >= start + 1.6  # 1.5 s plus one GNSS period for the fix that shows it
+        assert np.all(err[late] < 0.1), (start, err[late].max())
+        assert err[0] > 0.2  # the step was really there to settle from
+
+
+def test_compass_offset_recovered_and_pose_accurate(clean_run):
+    streams, (est, rows) = clean_run
+    dtheta = column(rows, "dtheta", 10.0)
+    assert np.abs(wrap_angle(dtheta - streams.dtheta)).max() < 0.05
+    ex = column(rows, "x", 3.0) - column(rows, "tx", 3.0)
+    ey = column(rows, "y", 3.0) - column(rows, "ty", 3.0)
+    assert math.sqrt(np.mean(ex**2 + ey**2)) < 1.5 * streams.gnss_sigma
+    yaw_err = wrap_angle(column(rows, "yaw", 3.0) - column(rows, "tyaw", 3.0))
+    assert np.sqrt(np.mean(yaw_err**2)) < 0.05
+    assert set(column(rows, "status", 3.0)) == {"ok"}
+    assert est.snapshot(30.0).detail["compass_offset_observed"] is True
+    for cov in column(rows, "cov", 3.0)[::50]:
+        assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_gnss_dropout_skips_then_recovers():
+    streams = drive(24.0, PATCHES, dtheta=0.3, seed=2)
+    est, rows = run_core(streams, gnss_filter=lambda t, xy: None if 11.0 <= t < 14.0 else xy)
+    t = column(rows, "t")
+    status = column(rows, "status")
+    assert "degraded" in set(status[(t > 13.2) & (t < 14.0)])  # no fix for > 2 s
+    assert est.counts["waiting"] >= 1  # the first fixes after the gap do not fill a window
+    mu = column(rows, "mu")
+    assert np.isfinite(mu).all()
+    back = (t > 16.0) & (t < 20.0)  # two seconds after the gap the window is full of fixes again
+    assert np.median(np.abs(mu[back] - column(rows, "tmu")[back])) < 0.05
+    assert set(status[back]) == {"ok"}
+
+
+def test_gnss_outliers_are_gated():
+    streams = drive(20.0, PATCHES[:2], dtheta=0.3, seed=3)
+    spikes = {round(s * 10) for s in (6.0, 6.5, 7.3, 12.1, 15.0)}
+    est, rows = run_core(streams, gnss_filter=lambda t, xy: xy + 8.0 if round(t * 10) in spikes else xy)
+    assert est.counts["outlier"] == len(spikes)
+    ex = column(rows, "x", 3.0) - column(rows, "tx", 3.0)
+    ey = column(rows, "y", 3.0) - column(rows, "ty", 3.0)
+    assert np.hypot(ex, ey).max() < 0.3
+    t = column(rows, "t")
+    steady = steady_mask(t, [10.0], 1.5) & (t > 3.0)
+    assert np.median(np.abs(column(rows, "mu") - column(rows, "tmu"))[steady]) < 0.05
+
+
+def test_a_datum_jump_restarts_the_window():
+    """Fixes that stay far away are the truth, not outliers: after max_consecutive the estimator restarts."""
+    streams = drive(20.0, PATCHES[:1], dtheta=0.3, seed=4)
+    settings = EstimatorSettings()
+    est, rows = run_core(streams, settings, gnss_filter=lambda t, xy: xy + 20.0 if t >= 8.0 else xy)
+    assert est.counts["outlier"] == settings.gate.max_consecutive
+    ex = column(rows, "x", 14.0) - (column(rows, "tx", 14.0) + 20.0)
+    assert np.abs(ex).max() < 0.3
+
+
+def test_solver_failure_keeps_the_last_estimate():
+    streams = drive(8.0, PATCHES[:1], dtheta=0.3, seed=5)
+    est = TractionEstimator(EstimatorSettings())
+    problem = est.horizon.problem
+    real_solve = problem.solve
+    failing = {"on": False}
+
+    def solve(window, w0, solver="gn"):
+        sol = real_solve(window, w0, solver)
+        if failing["on"]:  # a solver that gave up: garbage iterate, success False
+            return Solution(states=np.full_like(sol.states, np.nan), m=np.full(3, np.nan), cost=math.inf,
+                            iterations=sol.iterations, success=False, solve_ms=sol.solve_ms,
+                            covariance=np.full((6, 6), np.nan), marginal_var=sol.marginal_var)
+        return sol
+
+    problem.solve = solve
+    before = None
+    for t, kind, e in streams.events():
+        if kind == "cmd":
+            est.add_command(t, e[1], e[2])
+        elif kind == "imu":
+            est.add_imu(t, e[1], e[2], e[3], e[4])
+        else:
+            if t >= 5.0 and not failing["on"]:
+                failing["on"] = True
+                before = est.horizon.estimate
+            est.add_gnss(t, np.r_[e[1], 0.0], np.eye(3) * e[2])
+    snap = est.snapshot(8.0)
+    assert est.counts["failed"] > 0
+    assert est.horizon.estimate is before  # held, not overwritten by the failed iterate
+    assert snap.status == "degraded" and "nmhe" in snap.detail
+    assert np.isfinite([snap.x, snap.y, snap.yaw, snap.mu, snap.nu]).all()
+
+
+def test_duplicate_out_of_order_and_future_inputs_are_rejected():
+    est = TractionEstimator(EstimatorSettings())
+    assert est.add_command(1.0, 0.5, 0.0, seq=1, now=1.0) is None
+    assert "duplicate" in est.add_command(1.0, 0.5, 0.0, seq=2, now=1.0)
+    assert "duplicate" in est.add_command(1.1, 0.5, 0.0, seq=1, now=1.1)
+    assert "out of order" in est.add_command(0.9, 0.5, 0.0, seq=3, now=1.1)
+    assert "ahead" in est.add_command(10.0, 0.5, 0.0, seq=4, now=1.1)
+    g = np.eye(3) * 0.01
+    assert est.add_gnss(1.0, np.zeros(3), g, seq=1, now=1.0)[0] is None
+    assert "out of order" in est.add_gnss(0.5, np.zeros(3), g, seq=2, now=1.0)[0]
+    assert est.add_gnss(1.1, np.zeros(3), g, fix_quality=0, seq=3, now=1.1)[0] == "no fix"
+    assert "positive" in est.add_gnss(1.2, np.zeros(3), -g, seq=4, now=1.2)[0]
+    assert "out of range" in est.add_imu(1.0, np.zeros(3), 4.0, 0.0, 0.0, seq=1, now=1.0)
+    assert est.snapshot(1.2).status == "initializing"
+
+
+def test_a_clock_reset_restarts_the_estimate():
+    """A sim episode reset sends time back: the estimator starts over rather than rejecting every input."""
+    est = TractionEstimator(EstimatorSettings())
+    first = drive(5.0, PATCHES[:1], dtheta=0.3, seed=6)
+    second = drive(5.0, [Patch(0.0, 0.5, 0.6)], dtheta=0.3, seed=7, start=(10.0, -5.0, 1.0))
+    for streams in (first, second):
+        for t, kind, e in streams.events():
+            if kind == "cmd":
+                assert est.add_command(t, e[1], e[2], now=t) is None
+            elif kind == "imu":
+                assert est.add_imu(t, e[1], e[2], e[3], e[4], now=t) is None
+            else:
+                assert est.add_gnss(t, np.r_[e[1], 0.0], np.eye(3) * e[2], now=t)[0] is None
+    assert est.time_resets == 1
+    snap = est.snapshot(5.0)
+    truth = second.truth_at(5.0)[0]
+    assert math.hypot(snap.x - truth[0], snap.y - truth[1]) < 0.2
+    assert snap.mu == pytest.approx(0.5, abs=0.1) and snap.status == "ok"
+
+
+def test_fixes_can_be_added_without_solving_when_behind():
+    """The node adds a backlog of fixes with solve=False and solves once for the newest."""
+    streams = drive(6.0, PATCHES[:1], dtheta=0.3, seed=8)
+    est = TractionEstimator(EstimatorSettings())
+    kinds = []
+    for i, (t, kind, e) in enumerate(streams.events()):
+        if kind == "cmd":
+            est.add_command(t, e[1], e[2])
+        elif kind == "imu":
+            est.add_imu(t, e[1], e[2], e[3], e[4])
+        else:
+            behind = 3.0 <= t < 4.0 and round(t * 10) % 5 != 0  # solve only every 5th fix in this second
+            kinds.append(est.add_gnss(t, np.r_[e[1], 0.0], np.eye(3) * e[2], solve=not behind)[1].kind)
+    assert kinds.count("deferred") == 8
+    assert est.counts["deferred"] == 8 and est.counts["failed"] == 0
+    truth, mu, _ = streams.truth_at(6.0)
+    snap = est.snapshot(6.0)
+    assert math.hypot(snap.x - truth[0], snap.y - truth[1]) < 0.15
+    assert snap.mu == pytest.approx(mu, abs=0.1)
