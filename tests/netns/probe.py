@@ -28,13 +28,15 @@ def main(settings_json: str, name: str, seconds: float, command: bool) -> None:
 
     def seen(sample):
         key = keys.relative(str(sample.key_expr))
-        out["samples"][key] = out["samples"].get(key, 0) + 1
         if key == K.CMD_VEL:
             try:
                 frame = decode(sample.payload.to_bytes(), CmdVel, str(sample.encoding)).header.frame_id
             except DecodeError:
-                return
+                frame = "?"
+            if frame == f"probe-{name}":
+                return  # this session's own puts, delivered locally: not something the network sent
             out["commands_from"][frame] = out["commands_from"].get(frame, 0) + 1
+        out["samples"][key] = out["samples"].get(key, 0) + 1
 
     sub = session.declare_subscriber(keys("**"), seen)
     payload = encode(CmdVel(header=Header(frame_id=f"probe-{name}"), v=1.5, omega=0.0))

@@ -28,7 +28,7 @@ def test_only_the_operator_gets_in(field):
     robot = field["spawn"]("robot", ["-m", "deploy.cli", "up", "--profile", str(field["robot_profile"]),
                                      "--only", "router,sim,controller", "--log-dir", str(field["tmp"] / "logs")],
                            stdout=subprocess.DEVNULL)
-    operator = load_settings(ServiceSettings, "gateway", field["laptop_profile"]).zenoh
+    operator = load_settings(ServiceSettings, "operator", field["laptop_profile"]).zenoh
     robot_user = load_settings(ServiceSettings, "estimator", field["robot_profile"]).zenoh
     time.sleep(20)  # the sim builds its world and starts rendering
     observer = field["spawn"]("robot", ["-m", "tests.netns.probe", robot_user.model_dump_json(), "observer", "30",
