@@ -15,6 +15,6 @@ gateway:
   host: 127.0.0.1
   port: 8080
 perception:
-  model: geometric
+  model: default  # the shipped TravNet (services/perception/weights); geometric if it is missing
   device: auto
   torch_threads: 2

@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Optional, Protocol
 
 import cv2
@@ -23,6 +24,9 @@ from services.perception.geometric import GeometricParams, blind_mu, geometric_m
 from services.perception.travnet import INPUT_HEIGHT, INPUT_WIDTH, TravNet, inference_copy
 
 BUILTINS = ("geometric", "blind")
+
+# The TravNet the project ships, made by its own pipeline (`wayfast learn --preset quick --ship`).
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "travnet_default.pt"
 
 
 @dataclass

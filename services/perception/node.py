@@ -27,7 +27,7 @@ from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, Op
 from common.node import Node
 from services.perception import checkpoint as ckpt
 from services.perception.geometric import GeometricParams
-from services.perception.models import BUILTINS, Model, ModelCheckError, TravNetModel, builtin, check_model
+from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, ModelCheckError, TravNetModel, builtin, check_model
 from services.perception.pose_history import PoseHistory
 from services.perception.settings import PerceptionSettings
 
@@ -40,7 +40,7 @@ class ModelCatalog:
         self.uploads: dict[str, bytes] = {}
 
     def files(self) -> dict[str, Path]:
-        out = {}
+        out = {"default": DEFAULT_CHECKPOINT} if DEFAULT_CHECKPOINT.is_file() else {}
         if self.settings.model_dir and Path(self.settings.model_dir).is_dir():
             out.update({p.stem: p for p in sorted(Path(self.settings.model_dir).glob("*.pt"))})
         if self.settings.checkpoint:

@@ -19,12 +19,11 @@ import numpy as np
 from tqdm import tqdm
 
 from services.perception import checkpoint as ckpt
-from services.perception.models import BUILTINS, Model, TravNetModel, builtin
+from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, TravNetModel, builtin
 from services.perception.training.dataset import frame_camera, load_manifest, overlay, read_frame
 from services.perception.training.labels import camera_of
 from services.perception.training.train import split_by_recording
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "travnet_default.pt"
 TERRAINS = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "tree", "rock", "wall", "building")
 N_BINS = 5
 MAX_AUROC_PIXELS = 400_000
