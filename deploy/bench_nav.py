@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from common.cli_options import client_settings
+from common.config import read_profile
 from common.keys import Keys
 from common.session import open_session
 from deploy.launcher import Launcher
@@ -73,15 +74,16 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "services.log", "w")
-    launcher = Launcher("sim", overrides=[f"sim.realtime_factor={args.rtf}"] if args.rtf else None,
+    stack = [s for s in read_profile(args.profile).get("services", []) if s != "gateway"]  # no operator needed
+    launcher = Launcher(args.profile, services=stack, overrides=[f"sim.realtime_factor={args.rtf}"] if args.rtf else None,
                         log_dir=out / "logs", console=log)
     launcher.start()
-    settings = client_settings(argparse.Namespace(profile="sim", connect=None, robot=None))
+    settings = client_settings(argparse.Namespace(profile=args.profile, connect=None, robot=None))
     session = open_session(settings.zenoh)
     keys = Keys(settings.robot)
     report: dict = {"scenarios": {}, "episodes": []}
     try:
-        services = [c.name for c in launcher.children if c.name not in ("router", "gateway")]
+        services = [c.name for c in launcher.children if c.name != "router"]
         missing = wait_for_services(session, keys, services, timeout=180)
         if missing:
             raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
@@ -121,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
 
 def register(benches) -> None:
     p = benches.add_parser("nav", help="navigation benchmark: methods x scenarios x episodes, whole stack in the sim")
+    p.add_argument("--profile", default="sim", help="the profile whose stack runs the missions")
     p.add_argument("--scenarios", default="forest,snowfield,urban,tallgrass")
     p.add_argument("--methods", default="wayfast,geometric,blind")
     p.add_argument("--episodes", type=int, default=5)

@@ -149,3 +149,20 @@ class Launcher:
             if child.log_file:
                 child.log_file.close()
                 child.log_file = None
+
+
+def profile_on_port(profile: str, port: int, path: str | Path, **sections) -> Path:
+    """A copy of `profile` whose router listens, and whose services connect, on loopback `port`
+    (so a test or benchmark stack never meets another stack on the machine); `sections` update
+    per-service settings."""
+    import yaml
+
+    data = read_profile(profile)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    data["zenoh"] = {**data.get("zenoh", {}), "connect": [endpoint], "listen": []}
+    data["router"] = {**data.get("router", {}), "zenoh": {"mode": "router", "listen": [endpoint], "connect": []}}
+    for name, values in sections.items():
+        data[name] = {**(data.get(name) or {}), **values}
+    path = Path(path)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path

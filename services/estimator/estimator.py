@@ -20,14 +20,19 @@ from services.estimator.settings import EstimatorSettings
 
 
 class StreamOrder:
-    """Rejects a stream's samples that are duplicated or out of order (by stamp and sequence)."""
+    """Rejects a stream's samples that are duplicated or out of order (by stamp and sequence).
 
-    def __init__(self):
+    A sensor sample is identified by its stamp. A command is not: the controller may send a newer
+    command within one clock tick, so for commands only a repeated sequence number is a duplicate."""
+
+    def __init__(self, stamp_identifies: bool = True):
         self.stamp = -math.inf
         self.seq: Optional[int] = None
+        self.stamp_identifies = stamp_identifies
 
     def check(self, stamp: float, seq: int) -> Optional[str]:
-        if stamp == self.stamp or (seq and seq == self.seq):
+        same_stamp = stamp == self.stamp and (self.stamp_identifies or not seq)
+        if same_stamp or (seq and seq == self.seq):
             return f"duplicate (stamp {stamp:.3f}, seq {seq})"
         if stamp < self.stamp:
             return f"out of order (stamp {stamp:.3f} after {self.stamp:.3f})"
@@ -70,7 +75,7 @@ class TractionEstimator:
 
     def _start(self) -> None:
         self.ekf = Ekf(np.asarray(self.settings.ekf.q), self.settings.ekf.history_s)
-        self._order = {"cmd": StreamOrder(), "imu": StreamOrder(), "gnss": StreamOrder()}
+        self._order = {"cmd": StreamOrder(stamp_identifies=False), "imu": StreamOrder(), "gnss": StreamOrder()}
         self._cmd = (-math.inf, 0.0, 0.0)
         self._z = 0.0
         self._last_gnss = -math.inf

@@ -134,9 +134,13 @@ def test_solver_failure_keeps_the_last_estimate():
 def test_duplicate_out_of_order_and_future_inputs_are_rejected():
     est = TractionEstimator(EstimatorSettings())
     assert est.add_command(1.0, 0.5, 0.0, seq=1, now=1.0) is None
-    assert "duplicate" in est.add_command(1.0, 0.5, 0.0, seq=2, now=1.0)
-    assert "duplicate" in est.add_command(1.1, 0.5, 0.0, seq=1, now=1.1)
+    assert est.add_command(1.0, 0.7, 0.0, seq=2, now=1.0) is None  # a newer command within the same tick
+    assert "duplicate" in est.add_command(1.0, 0.7, 0.0, seq=2, now=1.0)
+    assert "duplicate" in est.add_command(1.1, 0.5, 0.0, seq=2, now=1.1)
     assert "out of order" in est.add_command(0.9, 0.5, 0.0, seq=3, now=1.1)
+    unsequenced = TractionEstimator(EstimatorSettings())
+    assert unsequenced.add_command(1.0, 0.5, 0.0, now=1.0) is None
+    assert "duplicate" in unsequenced.add_command(1.0, 0.5, 0.0, now=1.0)
     assert "ahead" in est.add_command(10.0, 0.5, 0.0, seq=4, now=1.1)
     g = np.eye(3) * 0.01
     assert est.add_gnss(1.0, np.zeros(3), g, seq=1, now=1.0)[0] is None
