@@ -24,21 +24,7 @@ class EstimatorApp:
         node.subscribe(K.IMU, Imu, self._on_imu)
         node.subscribe(K.GNSS, GnssFix, self._on_gnss)
         node.thread(self._solve_loop, name="nmhe")
-        node.thread(lambda: self._every(1.0 / settings.publish_hz, self._publish), name="publish")
-
-    def _every(self, period: float, fn) -> None:
-        """node.every, except that a clock going back (a sim episode reset) restarts the schedule
-        instead of waiting until the new episode's time reaches the old one."""
-        clock, stop = self.node.clock, self.node.stopping
-        next_t = clock.now() + period
-        while clock.sleep_until(next_t, stop):
-            now = clock.now()
-            next_t = now + period if abs(now - next_t) > 10 * period else next_t + period
-            try:
-                fn()
-            except Exception:
-                self.node.stats.count("errors/publish")
-                self.node.log.exception("publishing the state failed")
+        node.every(1.0 / settings.publish_hz, self._publish, name="publish")
 
     def _on_cmd(self, msg: CmdVel) -> None:
         v, omega = (0.0, 0.0) if msg.mode == "stopped" else (msg.v, msg.omega)
