@@ -195,9 +195,13 @@ def make_scenario(name: str, seed: int, size: float = 40.0, cell: float = 1.0) -
     rng = np.random.default_rng([seed, SCENARIOS.index(name)])
     classes = np.zeros((n, n), np.uint8)
     blob = 3.0 / cell  # blobs of a few metres
-    start_y, goal_y = rng.uniform(-half / 2, half / 2, size=2)
-    start = (-half + 3.0, float(start_y), 0.0)
-    goal = (half - 3.0, float(goal_y))
+    # As in the paper's trials: the goal 15-30 m away (in a 40 m world) and the robot facing away from it.
+    goal = (half - 3.0, float(rng.uniform(-half / 2, half / 2)))
+    distance = rng.uniform(0.375, 0.75) * size
+    start_y = float(np.clip(goal[1] + distance * math.sin(rng.uniform(-0.5, 0.5)), 3.0 - half, half - 3.0))
+    start_x = goal[0] - math.sqrt(distance**2 - (start_y - goal[1]) ** 2)
+    away = math.atan2(start_y - goal[1], start_x - goal[0])
+    start = (start_x, start_y, away)
     keep_clear = [start[:2], goal]
     obstacles: list[Obstacle] = []
     area = size * size / 1600.0  # counts below are for a 40 m x 40 m world
