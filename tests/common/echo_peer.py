@@ -22,12 +22,14 @@ def main(port: int) -> None:
             return
         try:
             msg = decode_any(sample.payload.to_bytes(), str(sample.encoding))
-            session.put(f"wayfast/test/out/{name}", encode(msg), encoding=zenoh.Encoding(encoding_for(type(msg))))
+            session.put(f"wayfast/test/out/{name}", encode(msg), encoding=zenoh.Encoding(encoding_for(type(msg))),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
         except DecodeError as exc:
-            session.put(f"wayfast/test/out/{name}", f"rejected: {exc}".encode())
+            session.put(f"wayfast/test/out/{name}", f"rejected: {exc}".encode(),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
 
     sub = session.declare_subscriber("wayfast/test/in/*", on_sample)
-    session.put("wayfast/test/out/ready", b"ready")
+    session.put("wayfast/test/out/ready", b"ready", congestion_control=zenoh.CongestionControl.BLOCK)
     done.wait(60)
     sub.undeclare()
     session.close()

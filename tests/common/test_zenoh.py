@@ -34,8 +34,10 @@ def test_two_processes_exchange_every_message_type():
         for cls, strategy in STRATEGIES.items():
             msg = find(strategy, lambda x: True)
             sent[cls.__name__] = msg
-            session.put(f"wayfast/test/in/{cls.__name__}", encode(msg), encoding=zenoh.Encoding(encoding_for(cls)))
-        session.put("wayfast/test/in/garbage", b"\x00\x01", encoding=zenoh.Encoding(encoding_for(m.State)))
+            session.put(f"wayfast/test/in/{cls.__name__}", encode(msg), encoding=zenoh.Encoding(encoding_for(cls)),
+                        congestion_control=zenoh.CongestionControl.BLOCK)  # the default drops under load
+        session.put("wayfast/test/in/garbage", b"\x00\x01", encoding=zenoh.Encoding(encoding_for(m.State)),
+                    congestion_control=zenoh.CongestionControl.BLOCK)
         got = {}
         while len(got) < len(sent) + 1:
             key, payload, encoding = inbox.get(timeout=30)

@@ -173,6 +173,8 @@ def test_recording_30s_matches_the_publishers_diagnostics(recorded_stack, tmp_pa
                 diags.setdefault(d.service, []).append((r.log_time_ns, d))
 
     rows, checked = [], 0
+    # Published with CongestionControl.DROP (a newer one supersedes them): plan, maps, operator view.
+    DROPPED_WHEN_CONGESTED = {"plan", "traversability", "operator/image"}
     for service, snaps in diags.items():
         for rate_name in sorted({k for _, d in snaps for k in d.rates_hz if k.startswith("pub/")}):
             relative = rate_name[len("pub/"):]
@@ -185,8 +187,11 @@ def test_recording_30s_matches_the_publishers_diagnostics(recorded_stack, tmp_pa
             window = [r for r in by_key.get(key, []) if snaps[0][0] < r.log_time_ns <= snaps[-1][0]]
             seqs = [r.sequence for r in by_key.get(key, [])]
             rows.append((key, len(window), expected, len(seqs), seqs[-1] - seqs[0] + 1 if seqs else 0))
-            assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{key}: the recorder lost messages"
-            assert abs(len(window) - expected) <= max(3.0, 0.03 * expected), rows[-1]
+            if relative in DROPPED_WHEN_CONGESTED:  # the network may drop these before any recorder sees them
+                assert 0.8 * expected - 3.0 <= len(window) <= expected + 3.0, rows[-1]
+            else:
+                assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), f"{key}: the recorder lost messages"
+                assert abs(len(window) - expected) <= max(3.0, 0.03 * expected), rows[-1]
             checked += 1
     print("\nkey, recorded in diagnostics window, from diagnostics, recorded total, publisher seq span")
     for row in rows:
