@@ -59,6 +59,7 @@ def write_profiles(secrets: str | Path, robot_address: str, out: str | Path | No
              "services": ["router", "sim", "estimator", "perception", "controller"], "router": {"zenoh": router}}
     laptop = {"robot": robot_name, "clock": "sim",
               "zenoh": {"mode": "peer", "connect": [f"tls/{robot_address}:{port}"], **tls, "tls_verify_name": True,
+                        "config_file": "field-link.json5",
                         "user": "operator", "password_file": str(secrets / "credentials.txt")},
               "services": ["gateway"],
               "gateway": {"subscribe_rgbd": False,

@@ -5,6 +5,7 @@ clock: sim
 zenoh:
   mode: peer
   connect: ["tcp/127.0.0.1:7447"]
+  config_file: field-link.json5  # deploy/zenoh: fast loss detection, reconnect forever
 services: [gateway]
 gateway:
   host: 127.0.0.1        # 0.0.0.0 to serve other machines

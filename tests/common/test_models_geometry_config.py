@@ -115,6 +115,10 @@ def test_settings_reject_unknown_fields_and_bad_overrides(tmp_path):
 
 
 def test_shipped_profiles_load():
-    for name in ("sim",):
+    from common.session import zenoh_config
+
+    for name in ("sim", "robot"):
         s = load_settings(ServiceSettings, "router", name)
         assert s.zenoh.mode == "router" and s.zenoh.listen
+    laptop = load_settings(ServiceSettings, "recorder", "laptop")
+    assert zenoh_config(laptop.zenoh).get_json("transport/link/tx/lease") == "4000"
