@@ -16,7 +16,7 @@ pytestmark = pytest.mark.netns
 def field(tmp_path):
     if os.geteuid() != 0:
         pytest.fail("the field-network tests need root for network namespaces (CI runs as root)")
-    net = FieldNetwork(prefix="wft").up()
+    net = FieldNetwork(prefix=f"wf{os.getpid() % 100000}").up()  # two runs on one machine never share hosts
     secrets = tmp_path / "secrets"
     creds = generate(secrets, {"robot": [net.address("robot")], "laptop": [net.address("laptop")]}, ["operator", "robot"])
     robot_profile, laptop_profile = write_profiles(secrets, net.address("robot"))

@@ -145,7 +145,9 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     maps.clear()
     assert wait_for(lambda: one_map() and maps[-1].model_id == "blind")
     names = {m.name for m in query_model(client, action="list").models}
-    assert names == {"geometric", "blind", "tiny"}
+    from services.perception.models import DEFAULT_CHECKPOINT
+
+    assert names == {"geometric", "blind", "tiny"} | ({"default"} if DEFAULT_CHECKPOINT.is_file() else set())
     assert time.time() - t0 < 120
 
 
