@@ -27,12 +27,15 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default="default", help="perception model: default (shipped TravNet), geometric, blind")
     parser.add_argument("--time-limit", type=float, default=240.0, help="sim seconds")
     parser.add_argument("--out", default="out/demo")
+    parser.add_argument("--rtf", type=float, default=0.5,
+                        help="sim real-time factor: at 0.5 the whole stack keeps up on a 2-core CPU")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     token = os.environ.get("WAYFAST_GATEWAY_TOKEN") or secrets.token_urlsafe(16)
     log = open(out / "services.log", "w")
-    launcher = Launcher("sim", log_dir=out / "logs", console=log, env={"WAYFAST_GATEWAY_TOKEN": token})
+    launcher = Launcher("sim", overrides=[f"sim.realtime_factor={args.rtf}"], log_dir=out / "logs", console=log,
+                        env={"WAYFAST_GATEWAY_TOKEN": token})
     launcher.start()
     settings = client_settings(argparse.Namespace(profile="sim", connect=None, robot=None))
     session = open_session(settings.zenoh)

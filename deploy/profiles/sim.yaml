@@ -10,7 +10,7 @@ router:
 sim:
   scenario: mixed
   seed: 0
-  realtime_factor: 0.5  # sim time at half of wall time: the whole stack keeps up on a 2-core CPU
+  realtime_factor: 1.0
 gateway:
   host: 127.0.0.1
   port: 8080
