@@ -123,9 +123,6 @@ class Launcher:
             self.stop()
         return 0
 
-    def request_stop(self) -> None:
-        self._stop.set()
-
     def stop(self) -> None:
         self._stop.set()
         live = [c for c in self.children if c.proc is not None and c.proc.poll() is None]

@@ -281,41 +281,36 @@ def write_report(result: dict, folder: Path, dataset_examples: list, sim_example
         lines += ["## Acceptance", ""] + [f"- {k}: {'PASS' if v else 'FAIL'}" for k, v in result["acceptance"].items()]
         lines.append("")
     if dataset_examples:
-        names = list(dataset_examples[0][2])
-        fig, axes = plt.subplots(len(dataset_examples), 2 + len(names), figsize=(3.2 * (2 + len(names)),
-                                 2.1 * len(dataset_examples)), squeeze=False)
-        for row, (frame_id, sample, preds) in zip(axes, dataset_examples):
-            row[0].imshow(sample["rgb"])
-            row[0].set_title(frame_id, fontsize=8)
-            row[1].imshow(overlay(sample["rgb"], sample["mu"], sample["mask"]))
-            row[1].set_title("label", fontsize=8)
-            for ax, (name, mu) in zip(row[2:], preds.items()):
-                ax.imshow(mu, cmap="RdYlGn", vmin=0, vmax=1)
-                ax.set_title(f"{name} mu", fontsize=8)
-            for ax in row:
-                ax.axis("off")
-        fig.tight_layout()
-        fig.savefig(folder / "examples_dataset.png", dpi=90)
-        plt.close(fig)
+        rows = [(frame_id, sample["rgb"], overlay(sample["rgb"], sample["mu"], sample["mask"]), {}, preds)
+                for frame_id, sample, preds in dataset_examples]
+        _example_grid(plt, rows, "label", folder / "examples_dataset.png")
         lines += ["![dataset examples](examples_dataset.png)", ""]
     if sim_examples:
-        names = list(sim_examples[0][3])
-        fig, axes = plt.subplots(len(sim_examples), 2 + len(names), figsize=(3.2 * (2 + len(names)),
-                                 2.1 * len(sim_examples)), squeeze=False)
-        for row, (title, rgb, classes, preds) in zip(axes, sim_examples):
-            row[0].imshow(rgb)
-            row[0].set_title(title, fontsize=8)
-            row[1].imshow(np.where(classes == 255, -1, classes), cmap="tab20", vmin=-1, vmax=19, interpolation="nearest")
-            row[1].set_title("terrain class", fontsize=8)
-            for ax, (name, mu) in zip(row[2:], preds.items()):
-                ax.imshow(mu, cmap="RdYlGn", vmin=0, vmax=1)
-                ax.set_title(f"{name} mu", fontsize=8)
-            for ax in row:
-                ax.axis("off")
-        fig.tight_layout()
-        fig.savefig(folder / "examples_sim.png", dpi=90)
-        plt.close(fig)
+        class_style = {"cmap": "tab20", "vmin": -1, "vmax": 19, "interpolation": "nearest"}
+        rows = [(title, rgb, np.where(classes == 255, -1, classes), class_style, preds)
+                for title, rgb, classes, preds in sim_examples]
+        _example_grid(plt, rows, "terrain class", folder / "examples_sim.png")
         lines += ["![sim examples](examples_sim.png)", ""]
     path = folder / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def _example_grid(plt, rows, second_title: str, path: Path) -> None:
+    """One row per example: the image, a reference panel, then each model's predicted mu."""
+    names = list(rows[0][4])
+    fig, axes = plt.subplots(len(rows), 2 + len(names), figsize=(3.2 * (2 + len(names)), 2.1 * len(rows)),
+                             squeeze=False)
+    for ax_row, (title, rgb, second, second_style, preds) in zip(axes, rows):
+        ax_row[0].imshow(rgb)
+        ax_row[0].set_title(title, fontsize=8)
+        ax_row[1].imshow(second, **second_style)
+        ax_row[1].set_title(second_title, fontsize=8)
+        for ax, (name, mu) in zip(ax_row[2:], preds.items()):
+            ax.imshow(mu, cmap="RdYlGn", vmin=0, vmax=1)
+            ax.set_title(f"{name} mu", fontsize=8)
+        for ax in ax_row:
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
