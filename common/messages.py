@@ -38,7 +38,8 @@ def nd(dtype: str | None = None, ndim: int | None = None, shape: tuple | None = 
             a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape))
         ):
             raise ValueError(f"shape {a.shape} where {shape} is expected")
-        if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+        if finite and a.dtype.kind == "f" and a.size and not (np.isfinite(a.min()) and np.isfinite(a.max())):
+            # min and max propagate NaN and show inf, without isfinite's temporary array
             raise ValueError("array holds NaN or inf")
         return a
 

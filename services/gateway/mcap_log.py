@@ -1,7 +1,7 @@
 """MCAP files of WayFAST traffic, with no Zenoh in sight.
 
 One channel per key; the channel's message encoding is the Zenoh encoding of its samples
-("application/msgpack;wayfast.State/1"), so a replay republishes them byte for byte, and its
+("application/wayfast+msgpack;wayfast.State/1"), so a replay republishes them byte for byte, and its
 schema is named after the wire schema ("wayfast.State/1", with the pydantic JSON schema as data
 for viewers). log_time is the receive time, publish_time the header stamp, sequence the header seq.
 Chunks are small and flushed as they close, so a writer killed mid-run leaves a file that reads
@@ -15,11 +15,11 @@ import struct
 from dataclasses import dataclass
 from typing import BinaryIO, Iterator, Optional
 
-import msgpack
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
+from common.codec import peek_header
 from common.messages import REGISTRY
 
 # What the mcap reader raises on a file that ends mid-record.
@@ -30,19 +30,10 @@ PROFILE = "wayfast"
 
 def header_of(payload: bytes) -> tuple[Optional[float], int]:
     """(stamp, seq) from a message's header without unpacking the rest (images stay untouched)."""
-    unpacker = msgpack.Unpacker(raw=False)
-    unpacker.feed(payload)
-    try:
-        for _ in range(unpacker.read_map_header()):
-            if unpacker.unpack() == "header":
-                header = unpacker.unpack()
-                stamp, seq = header.get("stamp"), header.get("seq", 0)
-                stamp = float(stamp) if isinstance(stamp, (int, float)) else None
-                return stamp, int(seq) if isinstance(seq, int) and seq >= 0 else 0
-            unpacker.skip()
-    except Exception:  # not a WayFAST message: record it anyway, without a stamp
-        pass
-    return None, 0
+    header = peek_header(payload) or {}  # not a WayFAST message: recorded anyway, without a stamp
+    stamp, seq = header.get("stamp"), header.get("seq", 0)
+    stamp = float(stamp) if isinstance(stamp, (int, float)) else None
+    return stamp, int(seq) if isinstance(seq, int) and seq >= 0 else 0
 
 
 def _schema_text(schema_id: str) -> bytes:

@@ -1,10 +1,12 @@
+import struct
+
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
 from common import messages as m
-from common.codec import DecodeError, decode, decode_any, encode, encoding_for
+from common.codec import ALIGN, ARRAY_EXT, DecodeError, decode, decode_any, encode, encoding_for, peek_header
 from tests.common.message_examples import STRATEGIES, assert_same
 
 
@@ -30,17 +32,56 @@ def _map():
     return m.TraversabilityMap(kind="image", mu=np.full((24, 42), 0.5, np.float32))
 
 
-def test_arrays_decode_as_views_without_copy_of_the_payload_buffer():
-    out = decode(encode(_map()), m.TraversabilityMap)
-    assert not out.mu.flags.writeable and not out.mu.flags.owndata
+def _split(payload: bytes) -> tuple[dict, bytes]:
+    """The payload's msgpack document and its array bytes, read by the documented layout."""
+    (n,) = struct.unpack_from("<I", payload)
+    start = 4 + n + (-(4 + n) % ALIGN)
+    return msgpack.unpackb(payload[4:4 + n], raw=False), payload[start:]  # arrays stay ExtType
+
+
+def _array(dtype, shape, offset, code=ARRAY_EXT):
+    return msgpack.ExtType(code, msgpack.packb([dtype, shape, offset]))
+
+
+def _frame(document, arrays: bytes = b"") -> bytes:
+    doc = msgpack.packb(document, use_bin_type=True)
+    return struct.pack("<I", len(doc)) + doc + bytes(-(4 + len(doc)) % ALIGN) + arrays
+
+
+def test_arrays_decode_as_views_on_the_payload_without_copy():
+    payload = encode(m.State(pose=m.Pose3(), covariance=np.eye(6)))
+    out = decode(payload, m.State)
+    assert not out.covariance.flags.writeable and not out.covariance.flags.owndata
+    start = np.frombuffer(payload, np.uint8).ctypes.data
+    address = out.covariance.ctypes.data
+    assert start <= address < start + len(payload) and (address - start) % ALIGN == 0
+
+
+def test_layout_is_length_document_then_aligned_array_bytes():
+    msg = m.TraversabilityMap(kind="image", mu=np.arange(6, dtype=np.float32).reshape(2, 3),
+                              T_base_camera=np.eye(4))
+    document, arrays = _split(encode(msg))
+    assert document["mu"] == _array("<f4", [2, 3], 0)
+    assert document["T_base_camera"] == _array("<f8", [4, 4], 32)  # 24 bytes of mu, padded to 32
+    assert arrays[:24] == msg.mu.tobytes() and arrays[32:32 + 128] == np.eye(4).tobytes()
+
+
+def test_peek_header_reads_only_the_header():
+    payload = encode(m.State(header=m.Header(stamp=12.5, seq=7), pose=m.Pose3(), covariance=np.eye(6)))
+    assert peek_header(payload)["stamp"] == 12.5 and peek_header(payload)["seq"] == 7
+    for junk in (b"", b"\x00garbage", b"\xff\xff\xff\xff", _frame([1, 2])):
+        assert peek_header(junk) is None
 
 
 @pytest.mark.parametrize("mutate", [
     lambda b: b[: len(b) // 2],  # truncated
-    lambda b: b"\xc1" + b[1:],  # invalid msgpack byte
+    lambda b: b[:4] + b"\xc1" + b[5:],  # invalid msgpack byte
     lambda b: b"",
-    lambda b: msgpack.packb([1, 2, 3]),  # not a map
-    lambda b: msgpack.packb({"header": {"schema_name": "wayfast.TraversabilityMap", "version": 1}}),  # missing fields
+    lambda b: b"\x01\x02",  # shorter than the length prefix
+    lambda b: b"\xff\xff\xff\x7f" + b[4:],  # document longer than the payload
+    lambda b: msgpack.packb(_split(b)[0]),  # a bare msgpack document, without the framing
+    lambda b: _frame([1, 2, 3]),  # not a map
+    lambda b: _frame({"header": {"schema_name": "wayfast.TraversabilityMap", "version": 1}}),  # missing fields
 ])
 def test_malformed_payload_raises_decode_error(mutate):
     with pytest.raises(DecodeError):
@@ -54,23 +95,25 @@ def test_wrong_schema_is_rejected_by_encoding_and_by_header():
     with pytest.raises(DecodeError, match="header"):
         decode(payload, m.State)
     with pytest.raises(DecodeError, match="unknown schema"):
-        decode_any(payload, "application/msgpack;wayfast.Nope/1")
+        decode_any(payload, "application/wayfast+msgpack;wayfast.Nope/1")
+    with pytest.raises(DecodeError, match="encoding"):  # the plain-msgpack wire of before
+        decode(payload, m.CmdVel, "application/msgpack;wayfast.CmdVel/1")
 
 
 def test_newer_version_is_rejected():
-    obj = msgpack.unpackb(encode(m.CmdVel(v=1.0, omega=0.0)))
+    obj, _ = _split(encode(m.CmdVel(v=1.0, omega=0.0)))
     obj["header"]["version"] = 2
     with pytest.raises(DecodeError):
-        decode(msgpack.packb(obj), m.CmdVel)
+        decode(_frame(obj), m.CmdVel)
 
 
-def _tamper(msg, path, value):
-    obj = msgpack.unpackb(encode(msg), raw=False)
+def _tamper(msg, path, value, arrays: bytes | None = None):
+    obj, tail = _split(encode(msg))
     node = obj
     for p in path[:-1]:
         node = node[p]
     node[path[-1]] = value
-    return msgpack.packb(obj, use_bin_type=True)
+    return _frame(obj, tail if arrays is None else arrays)
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
@@ -81,20 +124,30 @@ def test_nan_and_inf_scalars_are_rejected(value):
 
 def test_nan_in_array_is_rejected():
     bad = np.full((2, 2), np.nan, np.float32)
-    payload = _tamper(_map(), ["mu"], {"__nd__": ["<f4", [2, 2], bad.tobytes()]})
+    payload = _tamper(_map(), ["mu"], _array("<f4", [2, 2], 0), bad.tobytes())
     with pytest.raises(DecodeError, match="NaN"):
         decode(payload, m.TraversabilityMap)
 
 
 @pytest.mark.parametrize("array", [
-    {"__nd__": ["<f4", [5, 5], b"\x00" * 12]},  # shape does not match bytes
-    {"__nd__": ["|O", [1], b"\x00" * 8]},  # object dtype is never decoded
-    {"__nd__": ["<f4", [-1], b""]},
-    {"__nd__": "nonsense"},
+    ["<f4", [100, 100], 0],  # more elements than the payload holds
+    ["<f4", [2, 2], 24 * 42 * 4],  # starts past the end
+    ["<f4", [2, 2], -16],  # before the array bytes
+    ["|O", [1], 0],  # object dtype is never decoded
+    ["<f4", [-1], 0],
+    ["<f4", [2, 2], "x"],
+    "nonsense",
 ])
 def test_bad_arrays_are_rejected(array):
     with pytest.raises(DecodeError):
-        decode(_tamper(_map(), ["mu"], array), m.TraversabilityMap)
+        decode(_tamper(_map(), ["mu"], msgpack.ExtType(ARRAY_EXT, msgpack.packb(array))), m.TraversabilityMap)
+
+
+def test_unknown_extension_and_free_dicts_that_look_like_arrays():
+    with pytest.raises(DecodeError, match="extension"):
+        decode(_tamper(_map(), ["mu"], _array("<f4", [2, 2], 0, code=9)), m.TraversabilityMap)
+    reply = m.ModelReply(ok=True, models=[m.ModelInfo(name="x", kind="builtin", card={"__nd__": ["<f4", [1], 0]})])
+    assert decode(encode(reply), m.ModelReply).models[0].card == {"__nd__": ["<f4", [1], 0]}
 
 
 def test_out_of_range_fields_are_rejected():
@@ -102,7 +155,7 @@ def test_out_of_range_fields_are_rejected():
     with pytest.raises(DecodeError):
         decode(_tamper(state, ["mu"], 1.5), m.State)
     with pytest.raises(DecodeError):
-        decode(_tamper(state, ["covariance"], {"__nd__": ["<f8", [3, 3], np.eye(3).tobytes()]}), m.State)
+        decode(_tamper(state, ["covariance"], _array("<f8", [3, 3], 0)), m.State)
 
 
 def test_unencodable_content_raises_encode_error():

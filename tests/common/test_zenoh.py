@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from hypothesis import find
+from hypothesis import Phase, find, settings
 
 from common import keys as K
 from common import messages as m
@@ -21,6 +21,9 @@ from tests.common.message_examples import STRATEGIES, assert_same
 
 
 def test_two_processes_exchange_every_message_type():
+    # One example per type, drawn before the peer starts (shrinking them takes long on a loaded machine).
+    quick = settings(database=None, derandomize=True, phases=[Phase.generate])
+    examples = {cls: find(strategy, lambda x: True, settings=quick) for cls, strategy in STRATEGIES.items()}
     port = free_port()
     session = open_session(ZenohSettings(**listen_zenoh(port)))
     inbox: "queue.Queue[zenoh.Sample]" = queue.Queue()
@@ -31,8 +34,7 @@ def test_two_processes_exchange_every_message_type():
         assert key.endswith("ready")
         time.sleep(0.3)
         sent = {}
-        for cls, strategy in STRATEGIES.items():
-            msg = find(strategy, lambda x: True)
+        for cls, msg in examples.items():
             sent[cls.__name__] = msg
             session.put(f"wayfast/test/in/{cls.__name__}", encode(msg), encoding=zenoh.Encoding(encoding_for(cls)),
                         congestion_control=zenoh.CongestionControl.BLOCK)  # the default drops under load

@@ -1,5 +1,5 @@
 """MCAP recordings as the gateway's recorder writes them: one channel per Zenoh key, the channel's
-message encoding = the Zenoh encoding ("application/msgpack;wayfast.State/1"), payload = msgpack.
+message encoding = the Zenoh encoding ("application/wayfast+msgpack;wayfast.State/1"), payload = the wire bytes (common/codec.py).
 
 Only what learning needs is read: `sensors/rgbd` frames and the estimator's `state`. Truth keys are
 never read. A file whose writer was killed (no summary) is read linearly up to its torn tail.
