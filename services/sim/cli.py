@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 
@@ -18,7 +17,6 @@ def _settings(args, extra: dict | None = None):
 
 
 def cmd_sim(args) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     settings = _settings(args, {"scenario": args.scenario, "seed": args.seed})
     if args.snapshot is None:
         from common.node import run_service
@@ -39,7 +37,6 @@ def cmd_sim(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from services.sim.bench import print_table, run_bench
 
     result = run_bench(_settings(args, {"scenario": args.scenario}), args.sim_seconds)

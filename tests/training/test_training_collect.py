@@ -12,7 +12,10 @@ from common.messages import Header, Pose3, TruthPose
 from common.node import Node
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from services.perception.training import recording
-from services.perception.training.collect import HARD_GROUND, SOLID, EpisodeRecorder, header_stamp, plan_episode
+from collections import Counter
+
+from services.perception.training.collect import (EXPLORE_SHARE, HARD_GROUND, SOLID, EpisodeRecorder, header_stamp,
+                                                  plan_episode)
 
 from training_synthetic import Scene, frame, state
 
@@ -51,6 +54,26 @@ def test_exploration_from_where_the_robot_is():
         assert plan.start[:2] == here
         assert target in classes_along(scenario, here, plan.goal)
         assert math.dist(here, plan.goal) <= 10.0 + 3.0 + 1e-6
+
+
+def test_exploration_keeps_every_kind_in_its_share_border_wall_included():
+    scenario = terrain.make_scenario("mixed", 1)  # no interior walls: only the border
+    assert not [o for o in scenario.obstacles if o.kind == "wall"]
+    rng = np.random.default_rng(3)
+    explored = Counter()
+    walls = []
+    for _ in range(40):
+        here = (float(rng.uniform(-15, 15)), float(rng.uniform(-15, 15)))
+        plan = plan_episode(scenario, rng, explore=True, origin=here, explored=explored)
+        if plan.kind == "explore:wall":
+            walls.append(plan)
+    assert sum(explored.values()) == 40
+    for kind, share in EXPLORE_SHARE.items():
+        assert abs(explored[kind] - share * 40) <= 2, (kind, explored)
+    face = scenario.size / 2 - 0.1
+    for plan in walls:  # aimed through the border's inner face, the goal out of reach behind it
+        assert max(abs(plan.goal[0]), abs(plan.goal[1])) > face
+        assert math.dist(plan.start[:2], plan.goal) <= 10.0 + 2.0 + 1e-6
 
 
 def test_errands_stay_in_the_world_and_clear_of_obstacles():
@@ -150,7 +173,7 @@ def test_learn_glues_build_train_eval_and_ship(tmp_path, monkeypatch):
                                                         eval_seeds=(101,)))
     shipped = tmp_path / "models" / "travnet_default.pt"
     monkeypatch.setattr(ev, "DEFAULT_CHECKPOINT", shipped)
-    rc = ln.learn("quick", tmp_path / "work", skip_collect=True, push=False, ship=True)
+    rc = ln.learn("quick", tmp_path / "work", start="dataset", push=False, ship=True)
     assert rc == 0
     _, card = ckpt.load(shipped)
     assert card["training_data"]["resolution"] == [64, 48]

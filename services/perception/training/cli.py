@@ -10,16 +10,20 @@ from pathlib import Path
 
 
 def register(commands, benches) -> None:
+    from services.perception.training.settings import CollectSettings
+
+    d = CollectSettings()
     collect = commands.add_parser("collect", help="drive the sim robot autonomously and record frames + state to MCAP")
-    collect.add_argument("--scenario", default="mixed")
-    collect.add_argument("--minutes", type=float, default=10.0, help="sim minutes of driving")
-    collect.add_argument("--seeds", default="1,2,3,4,5", help="comma-separated world seeds to drive in")
-    collect.add_argument("--episode-s", type=float, default=60.0, help="sim seconds per episode")
-    collect.add_argument("--explore", type=float, default=0.5, help="fraction of episodes aimed across hard terrain")
-    collect.add_argument("--model", choices=("geometric", "blind"), default="geometric")
-    collect.add_argument("--driver", choices=("auto", "controller", "teleop"), default="auto",
+    collect.add_argument("--scenario", default=d.scenario)
+    collect.add_argument("--minutes", type=float, default=d.minutes, help="sim minutes of driving")
+    collect.add_argument("--seeds", default=",".join(map(str, d.seeds)), help="comma-separated world seeds to drive in")
+    collect.add_argument("--episode-s", type=float, default=d.episode_s, help="sim seconds per episode")
+    collect.add_argument("--explore", type=float, default=d.explore_fraction,
+                         help="fraction of episodes aimed across hard terrain or into obstacles")
+    collect.add_argument("--model", choices=("geometric", "blind"), default=d.model)
+    collect.add_argument("--driver", choices=("auto", "controller", "teleop"), default=d.driver,
                          help="controller: MPPI to each goal; teleop: steer straight at it; auto: MPPI if up")
-    collect.add_argument("--realtime-factor", type=float, default=1.0, help="sim seconds per wall second")
+    collect.add_argument("--realtime-factor", type=float, default=d.realtime_factor, help="sim seconds per wall second")
     collect.add_argument("--log-dir", default="logs")
     collect.add_argument("-o", "--out", default="runs")
     collect.set_defaults(func=cmd_collect)
@@ -61,7 +65,8 @@ def register(commands, benches) -> None:
     learn.add_argument("--work", default="learn", help="folder for runs/, data/, the model and reports")
     learn.add_argument("--minutes", type=float, help="override the preset's sim minutes of driving")
     learn.add_argument("--epochs", type=int, help="override the preset's epochs")
-    learn.add_argument("--skip-collect", action="store_true", help="reuse WORK/runs/*.mcap")
+    learn.add_argument("--from", dest="start", choices=("collect", "dataset", "train", "eval"), default="collect",
+                       help="resume at this stage, reusing what the earlier stages left in WORK")
     learn.add_argument("--no-push", action="store_true")
     learn.add_argument("--ship", action="store_true", help="also copy the model to the shipped default checkpoint")
     learn.add_argument("--driver", choices=("auto", "controller", "teleop"),
@@ -191,5 +196,5 @@ def cmd_collect(args) -> int:
 def cmd_learn(args) -> int:
     from services.perception.training.learn import learn
 
-    return learn(args.preset, args.work, minutes=args.minutes, epochs=args.epochs, skip_collect=args.skip_collect,
+    return learn(args.preset, args.work, minutes=args.minutes, epochs=args.epochs, start=args.start,
                  push=not args.no_push, ship=args.ship, profile=args.profile, driver=args.driver)

@@ -5,7 +5,8 @@ stack is already running. Episodes follow each other without resets (sim time an
 track run on) and alternate between
 - errands: a random goal 6-15 m away, and
 - exploration, as a person with a joystick would: straight across a nearby patch of snow, mud, sand
-  or tall grass, or into an obstacle (recorded pushing against it, then backing off unrecorded).
+  or tall grass, or into an obstacle, the border wall included (recorded pushing against it, then
+  backing off unrecorded); every kind keeps its share of exploration (EXPLORE_SHARE).
 Driver `controller`: MPPI drives (errands with the geometric or blind model, exploration with blind,
 so it goes through patches instead of around them); `teleop`: collect itself steers straight at
 each goal from the estimator's pose; `auto`: the controller when it is up.
@@ -22,18 +23,17 @@ import queue
 import threading
 import time
 from contextlib import contextmanager
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-import msgpack
 import numpy as np
 from tqdm import tqdm
 
 from common import keys as K
 from common.cli_options import client_settings
-from common.codec import DecodeError, decode
-from common.codec import encode, encoding_for
+from common.codec import DecodeError, decode, encode, encoding_for, peek_header
 from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GoalReply, GoalRequest, GoalStatus, Header,
                              Pose3, State)
 from common.robot_model import wrap_angle
@@ -44,7 +44,10 @@ from services.perception.training.settings import CollectSettings
 
 HARD_GROUND = ("snow", "mud", "sand", "tallgrass")
 SOLID = ("tree", "rock", "wall")
-GROUND_SHARE = 0.75  # of exploration episodes aimed at a ground patch rather than an obstacle
+# Share of exploration episodes per kind: mostly low-traction ground (what geometry cannot see), and
+# enough bumps into each kind of obstacle that the network learns them all.
+EXPLORE_SHARE = {**{k: 0.6 / len(HARD_GROUND) for k in HARD_GROUND}, **{k: 0.4 / len(SOLID) for k in SOLID}}
+BORDER_FACE_M = 0.1  # the world's border wall: half its thickness (services.sim.model)
 RECORDED = (K.RGBD, K.STATE, K.CMD_VEL)
 STACK = ["router", "sim", "estimator", "perception", "controller"]
 AUTO_DRIVER_WAIT_S = 30.0  # driver "auto": how long to wait for perception and controller before teleop
@@ -70,40 +73,49 @@ def _clear(scenario, x: float, y: float, clearance: float) -> bool:
 
 
 def _targets(scenario, kind: str) -> np.ndarray:
-    """World (x, y) of cells of a ground class, or of obstacles of a kind."""
+    """World (x, y) of cells of a ground class, of obstacles of a kind, or of points on wall faces."""
     if kind in SOLID:
-        return np.array([(o.x, o.y) for o in scenario.obstacles if o.kind == kind]).reshape(-1, 2)
+        points = np.array([(o.x, o.y) for o in scenario.obstacles if o.kind == kind]).reshape(-1, 2)
+        return np.concatenate([points, _border_points(scenario)]) if kind == "wall" else points
     names = importlib.import_module("services.sim.terrain").GROUND_CLASSES
     rows, cols = np.nonzero(scenario.classes == names.index(kind))
     return np.stack([scenario.origin + (cols + 0.5) * scenario.cell, scenario.origin + (rows + 0.5) * scenario.cell], -1)
 
 
+def _border_points(scenario, step: float = 1.0) -> np.ndarray:
+    """Points 1 m apart on the inner face of the world's border wall, away from the corners."""
+    face = scenario.size / 2.0 - BORDER_FACE_M
+    t = np.arange(-face + 2.0, face - 2.0 + 1e-9, step)
+    side = np.full_like(t, face)
+    return np.concatenate([np.stack(xy, -1) for xy in ((side, t), (-side, t), (t, side), (t, -side))])
+
+
+def pick_kind(kinds: list[str], explored: Optional[Counter], rng: np.random.Generator) -> str:
+    """The kind furthest behind its EXPLORE_SHARE of the exploration so far (ties at random); without a
+    history, a draw by share."""
+    share = np.array([EXPLORE_SHARE[k] for k in kinds])
+    if explored is None:
+        return kinds[int(rng.choice(len(kinds), p=share / share.sum()))]
+    deficit = share * (sum(explored.values()) + 1) - np.array([explored[k] for k in kinds])
+    return kinds[int(rng.choice(np.flatnonzero(deficit >= deficit.max() - 1e-9)))]
+
+
 def plan_episode(scenario, rng: np.random.Generator, explore: bool, errand_model: str = "geometric",
-                 origin: Optional[tuple[float, float]] = None, tries: int = 400) -> EpisodePlan:
+                 origin: Optional[tuple[float, float]] = None, explored: Optional[Counter] = None,
+                 tries: int = 400) -> EpisodePlan:
     """Start and goal for one episode (exploration aims straight across a hard patch or into an obstacle).
 
-    origin: where the robot is; the episode then starts there (no reset) and aims at something near it."""
-    if explore:
-        kinds = [k for k in HARD_GROUND + SOLID if len(_near(_targets(scenario, k), origin))]
-        # Mostly low-traction ground (what geometry cannot see), some bumps into obstacles.
-        weights = np.array([GROUND_SHARE / len(HARD_GROUND) if k in HARD_GROUND else (1 - GROUND_SHARE) / len(SOLID)
-                            for k in kinds])
-        for _ in range(tries if kinds else 0):
-            kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
-            targets = _near(_targets(scenario, kind), origin)
-            tx, ty = targets[int(rng.integers(len(targets)))]
-            if origin is None:
-                heading = rng.uniform(-math.pi, math.pi)
-                back = rng.uniform(3.0, 7.0)
-                sx, sy = tx - back * math.cos(heading), ty - back * math.sin(heading)
-            else:
-                sx, sy = origin
-                heading = math.atan2(ty - sy, tx - sx)
-            beyond = 3.0 if kind not in SOLID else 2.0
-            gx, gy = tx + beyond * math.cos(heading), ty + beyond * math.sin(heading)
-            inside = abs(gx) < scenario.size / 2 - 1.5 and abs(gy) < scenario.size / 2 - 1.5
-            if inside and (origin is not None or _clear(scenario, sx, sy, 1.0)):
-                return EpisodePlan(f"explore:{kind}", "blind", (float(sx), float(sy), float(heading)), (float(gx), float(gy)))
+    origin: where the robot is; the episode then starts there (no reset) and aims at something near it.
+    explored: exploration episodes so far per kind, updated here; it keeps every kind in its share."""
+    kinds = [k for k in HARD_GROUND + SOLID if len(_near(_targets(scenario, k), origin))] if explore else []
+    while kinds:
+        kind = pick_kind(kinds, explored, rng)
+        plan = _explore_plan(scenario, rng, kind, origin, tries)
+        if plan is not None:
+            if explored is not None:
+                explored[kind] += 1
+            return plan
+        kinds.remove(kind)
     for _ in range(tries):
         if origin is None:
             sx, sy = rng.uniform(-scenario.size / 2 + 2, scenario.size / 2 - 2, 2)
@@ -117,6 +129,29 @@ def plan_episode(scenario, rng: np.random.Generator, explore: bool, errand_model
             yaw = a + rng.uniform(-0.5, 0.5)
             return EpisodePlan("errand", errand_model, (float(sx), float(sy), float(yaw)), (float(gx), float(gy)))
     raise RuntimeError(f"no free start and goal found in {scenario.name} seed {scenario.seed}")
+
+
+def _explore_plan(scenario, rng: np.random.Generator, kind: str, origin: Optional[tuple[float, float]],
+                  tries: int) -> Optional[EpisodePlan]:
+    """Straight across a patch of `kind` (the goal 3 m past it) or into an obstacle (the goal 2 m behind it,
+    out of reach, so the robot pushes against it); None if no target of that kind works from here."""
+    targets = _near(_targets(scenario, kind), origin)
+    for _ in range(tries if len(targets) else 0):
+        tx, ty = targets[int(rng.integers(len(targets)))]
+        if origin is None:
+            heading = rng.uniform(-math.pi, math.pi)
+            back = rng.uniform(3.0, 7.0)
+            sx, sy = tx - back * math.cos(heading), ty - back * math.sin(heading)
+        else:
+            sx, sy = origin
+            heading = math.atan2(ty - sy, tx - sx)
+        beyond = 2.0 if kind in SOLID else 3.0
+        gx, gy = tx + beyond * math.cos(heading), ty + beyond * math.sin(heading)
+        # Behind the border wall is outside the world: fine for a goal that is never reached.
+        inside = kind in SOLID or (abs(gx) < scenario.size / 2 - 1.5 and abs(gy) < scenario.size / 2 - 1.5)
+        if inside and (origin is not None or _clear(scenario, sx, sy, 1.0)):
+            return EpisodePlan(f"explore:{kind}", "blind", (float(sx), float(sy), float(heading)), (float(gx), float(gy)))
+    return None
 
 
 def _near(points: np.ndarray, origin: Optional[tuple[float, float]], lo: float = 3.0, hi: float = 10.0) -> np.ndarray:
@@ -134,17 +169,8 @@ def zenoh_encoding(cls):
 
 def header_stamp(payload: bytes) -> Optional[float]:
     """A message's header stamp without unpacking its arrays."""
-    unpacker = msgpack.Unpacker(raw=False)
-    unpacker.feed(payload)
-    try:
-        for _ in range(unpacker.read_map_header()):
-            if unpacker.unpack() == "header":
-                stamp = unpacker.unpack().get("stamp")
-                return float(stamp) if isinstance(stamp, (int, float)) else None
-            unpacker.skip()
-    except Exception:
-        return None
-    return None
+    stamp = (peek_header(payload) or {}).get("stamp")
+    return float(stamp) if isinstance(stamp, (int, float)) else None
 
 
 class EpisodeRecorder:
@@ -410,18 +436,19 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
     paths: list[Path] = []
     per_world = s.minutes * 60.0 / len(s.seeds)
     bar = tqdm(total=round(s.minutes * 60.0), desc="collect (sim s)", unit="s")
-    episode = 0
+    episode, explored = 0, Counter()
     try:
         for seed in s.seeds:
             with stack(profile, s, log_dir, seed) as (client, ours):
-                episode = drive_world(client, s, seed, per_world, not ours, rng, out, paths, bar, episode)
+                episode = drive_world(client, s, seed, per_world, not ours, rng, out, paths, bar, episode, explored)
     finally:
         bar.close()
     return paths
 
 
 def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_first: bool,
-                rng: np.random.Generator, out: Path, paths: list[Path], bar: tqdm, episode: int) -> int:
+                rng: np.random.Generator, out: Path, paths: list[Path], bar: tqdm, episode: int,
+                explored: Counter) -> int:
     from deploy.mission import wait_for_services
 
     session = open_session(client.zenoh)
@@ -446,7 +473,8 @@ def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_fir
         driven = 0.0
         while driven < seconds:
             here = None if reset else (watch.state.pose.x, watch.state.pose.y)
-            plan = plan_episode(scenario, rng, rng.random() < s.explore_fraction, s.model, origin=here)
+            plan = plan_episode(scenario, rng, rng.random() < s.explore_fraction, s.model, origin=here,
+                                explored=explored)
             path = out / f"{s.scenario}-s{seed}-e{episode:03d}-{plan.kind.replace(':', '-')}.mcap"
             took, frames = run_episode(session, keys, watch, plan, s.scenario, seed, path, s, bar, teleop, reset)
             reset = False

@@ -2,8 +2,8 @@
 
 Presets (all other settings as in the paper):
 - paper: 60 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
-- quick: fits a 2-core CPU in about an hour: 10 sim minutes of driving (10-20 wall minutes with sim
-  and estimator on 2 cores; at most 1200 frames at 2 fps), training at 212x120 (half the resolution
+- quick: fits a 2-core CPU in about an hour: 12 sim minutes of driving (12-25 wall minutes with sim
+  and estimator on 2 cores; at most 1440 frames at 2 fps), training at 212x120 (half the resolution
   each way: 8.8 instead of 34 GFLOP per image and step) for 10 epochs with lr 5e-4 instead of 1e-4
   (few steps from scratch: no ImageNet weights offline), evaluation on 30 frames of each of two sim
   worlds whose seeds were not driven in. The checkpoint still runs at 424x240 (fully convolutional).
@@ -37,7 +37,7 @@ class Preset:
 
 
 PRESETS = {
-    "quick": Preset(minutes=10.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
+    "quick": Preset(minutes=12.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
     "paper": Preset(minutes=60.0, epochs=50, width=424, height=240, eval_frames=100),
 }
 SCENARIO = "mixed"
@@ -72,9 +72,13 @@ def push_bytes(settings, data: bytes, name: str, timeout: float = 60.0) -> str:
     return reply.active.name if reply.active else name
 
 
+STAGES = ("collect", "dataset", "train", "eval")
+
+
 def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[float] = None,
-          epochs: Optional[int] = None, skip_collect: bool = False, push: bool = True, ship: bool = False,
+          epochs: Optional[int] = None, start: str = "collect", push: bool = True, ship: bool = False,
           profile: str = "sim", driver: Optional[str] = None) -> int:
+    """The whole pipeline in `work`; `start` resumes a run at a stage, reusing what the earlier ones left."""
     from services.perception.training.cli import _json_safe, print_summary
     from services.perception.training.collect import collect
     from services.perception.training.dataset import build
@@ -84,24 +88,29 @@ def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[f
     p = PRESETS[preset]
     work = Path(work)
     runs, data, model = work / "runs", work / "data", work / "model.pt"
-    timings = {}
+    todo = set(STAGES[STAGES.index(start):])
+    summary_path = work / "learn.json"
+    timings = json.loads(summary_path.read_text()).get("timings", {}) if summary_path.exists() else {}
     t0 = time.time()
-    if not skip_collect:
+    if "collect" in todo:
         settings = CollectSettings(scenario=SCENARIO, minutes=minutes or p.minutes, seeds=p.collect_seeds,
                                    driver=driver or p.driver)
         collect(settings, runs, log_dir=str(work / "logs"), profile=profile)
-    timings["collect_s"] = round(time.time() - t0)
+        timings["collect_s"] = round(time.time() - t0)
     recordings = sorted(runs.glob("*.mcap"))
     if not recordings:
         print(f"no recordings in {runs}")
         return 1
-    t0 = time.time()
-    manifest = build(recordings, data, DatasetSettings())
-    timings["dataset_s"] = round(time.time() - t0)
-    print(f"dataset: {len(manifest['frames'])} frames, mu histogram {manifest['mu_histogram']}")
-    t0 = time.time()
-    train(data, model, TrainSettings(epochs=epochs or p.epochs, width=p.width, height=p.height, lr=p.lr))
-    timings["train_s"] = round(time.time() - t0)
+    if "dataset" in todo:
+        t0 = time.time()
+        manifest = build(recordings, data, DatasetSettings())
+        timings["dataset_s"] = round(time.time() - t0)
+        print(f"dataset: {len(manifest['frames'])} frames, mu histogram {manifest['mu_histogram']}")
+    if "train" in todo:
+        t0 = time.time()
+        train(data, model, TrainSettings(epochs=epochs or p.epochs, width=p.width, height=p.height, lr=p.lr))
+        timings["train_s"] = round(time.time() - t0)
+    summary_path.write_text(json.dumps({"preset": preset, "timings": timings}, indent=2))  # a resume keeps them
     t0 = time.time()
     results = {}
     for i, seed in enumerate(p.eval_seeds):

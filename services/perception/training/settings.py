@@ -55,7 +55,7 @@ class CollectSettings(BaseModel):
     minutes: float = Field(10.0, gt=0)  # sim minutes of driving
     seeds: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5])  # worlds driven in; eval uses others
     episode_s: float = Field(60.0, gt=0)  # sim seconds per episode before the next goal
-    explore_fraction: float = Field(0.5, ge=0, le=1)  # episodes aimed straight across hard terrain
+    explore_fraction: float = Field(0.6, ge=0, le=1)  # episodes aimed straight across hard terrain
     model: Literal["geometric", "blind"] = "geometric"
     # controller: MPPI drives (errands with `model`, exploration with blind); teleop: collect steers
     # straight at the goal from the estimator's pose, as a person with a joystick; auto: controller if up
