@@ -30,6 +30,8 @@ class ZenohSettings(BaseModel):
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = False
     gossip_scouting: bool = True
+    # A client waits this long for its router at open (a router started beside it may still be coming up).
+    client_connect_timeout_s: float = Field(10.0, ge=0)
     config_file: Optional[str] = None  # a zenoh json5 config applied first (relative to deploy/zenoh)
     # TLS: paths to PEM files; used by tls/ and quic/ endpoints.
     tls_root_ca: Optional[str] = None

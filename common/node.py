@@ -157,7 +157,8 @@ class Node:
             sim_clock = self.clock
             self.subscribe(K.CLOCK, Clock, lambda m: sim_clock.update(m.time), record=False)
         self._token = self.session.liveliness().declare_token(self.keys.health(service))
-        self._diag = self.publisher(K.diagnostics(service), Diagnostics)
+        self._diag = self.publisher(K.diagnostics(service), Diagnostics, drop_when_congested=True,
+                                    priority=zenoh.Priority.DATA_LOW)  # never stalls a service on a slow link
         self.every(settings.diagnostics_period_s, self._publish_diagnostics, name="diagnostics", wall=True)
 
     # ------------------------------------------------------------------ declarations
@@ -222,6 +223,18 @@ class Node:
 
         self.subscribe(relative, cls, update)
         return box
+
+    def watch_health(self, service: str, callback: Callable[[bool], None]) -> None:
+        """callback(alive) whenever a `health/<service>` liveliness token appears or goes (tokens already up count)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                callback(sample.kind == zenoh.SampleKind.PUT)
+            except Exception:  # a callback's bug must not take the Zenoh thread down
+                self.log.exception("health watch on %s failed", service)
+
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            self.keys.health(service), on_sample, history=True))
 
     def queryable(self, relative: str, request_cls: type[M], handler: Callable[[M], Message]):
         """Serve `relative`: decode the request, call handler, reply with its message (or an error)."""

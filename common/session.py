@@ -26,6 +26,8 @@ def zenoh_config(s: ZenohSettings) -> zenoh.Config:
         put("listen/endpoints", s.listen)
     if s.connect:
         put("connect/endpoints", s.connect)
+    if s.mode == "client":
+        put("connect/timeout_ms", int(s.client_connect_timeout_s * 1000))
     put("scouting/multicast/enabled", s.multicast_scouting)
     put("scouting/gossip/enabled", s.gossip_scouting)
     if s.tls_root_ca:

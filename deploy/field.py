@@ -8,7 +8,11 @@
 - access control on the router: only the `operator` user may put or query `goal`, `estop` and
   `perception/model`; the robot's own services (user `robot`) may not; the operator may watch but
   never publish what the robot produces (`cmd_vel`, sensors, state, maps); unknown users nothing;
-- laptop: the gateway connects over TLS as `operator`, checking the robot's certificate.
+- laptop: a router of its own, the laptop's one link to the robot: it connects over TLS as
+  `operator` (checking the robot's certificate) and keeps retrying while the robot is away; the
+  gateway and the operator CLI are its clients. Zenoh (since 1.9) routes nothing between two
+  peers that reach each other only through a router, so laptop peers would miss each other's
+  e-stops; as clients of one laptop router they cannot, and only that router crosses the link.
 """
 from __future__ import annotations
 
@@ -17,6 +21,10 @@ from pathlib import Path
 
 import yaml
 
+# The robot router's socket buffer toward the laptop: small, so that on a slow link samples wait in
+# Zenoh's priority queues (where the droppable, low-priority operator view gives way to state)
+# rather than in the kernel, where everything queues in arrival order.
+LINK_SNDBUF = 32 * 1024
 COMMAND_KEYS = ["wayfast/*/goal", "wayfast/*/estop", "wayfast/*/perception/model"]
 # What only the robot itself produces: the operator may watch it, never inject it.
 ROBOT_KEYS = ["wayfast/*/cmd_vel", "wayfast/*/sensors/**", "wayfast/*/state", "wayfast/*/traversability",
@@ -54,14 +62,18 @@ def write_profiles(secrets: str | Path, robot_address: str, out: str | Path | No
     router = {"mode": "router", "listen": [f"tcp/127.0.0.1:{local_port}", f"tls/{robot_address}:{port}"],
               "connect": [], **tls, "tls_cert": str(secrets / "robot.pem"), "tls_key": str(secrets / "robot.key"),
               "dictionary_file": str(secrets / "credentials.txt"), "user": "robot",
-              "password_file": str(secrets / "credentials.txt"), "extra": {"access_control": access_control()}}
+              "password_file": str(secrets / "credentials.txt"),
+              "extra": {"access_control": access_control(), "transport/link/tls/so_sndbuf": LINK_SNDBUF}}
     robot = {"robot": robot_name, "clock": "sim", "zenoh": robot_services,
              "services": ["router", "sim", "estimator", "perception", "controller"], "router": {"zenoh": router}}
+    operator = {"user": "operator", "password_file": str(secrets / "credentials.txt")}
+    # A router holding credentials asks them of whoever connects: the laptop's clients present the operator's too.
+    link = {"mode": "router", "listen": [f"tcp/127.0.0.1:{local_port}"], "connect": [f"tls/{robot_address}:{port}"],
+            **tls, "tls_verify_name": True, "config_file": "field-link.json5", **operator,
+            "dictionary_file": str(secrets / "credentials.txt")}
     laptop = {"robot": robot_name, "clock": "sim",
-              "zenoh": {"mode": "peer", "connect": [f"tls/{robot_address}:{port}"], **tls, "tls_verify_name": True,
-                        "config_file": "field-link.json5",
-                        "user": "operator", "password_file": str(secrets / "credentials.txt")},
-              "services": ["gateway"],
+              "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{local_port}"], **operator},
+              "services": ["router", "gateway"], "router": {"zenoh": link},
               "gateway": {"subscribe_rgbd": False,
                           "record_keys": ["state", "plan", "goal/**", "estop", "operator/image", "diagnostics/**"]}}
     robot_path, laptop_path = out / "robot-field.yaml", out / "laptop-field.yaml"

@@ -1,12 +1,19 @@
-# On the operator's laptop: the gateway (web UI) and recording. Set `zenoh.connect` to the
-# robot's address on the field network (or pass --connect / WAYFAST_GATEWAY_ZENOH__CONNECT).
+# On the operator's laptop: the gateway (web UI) and recording. The laptop's own router is its one
+# link to the robot: set `router.zenoh.connect` to the robot's address on the field network. The
+# gateway and the operator CLI (`wayfast goal|estop --profile laptop`) are clients of that router,
+# so they also reach each other (Zenoh routes nothing between peers that meet only in a router).
 robot: wf1
 clock: sim
 zenoh:
-  mode: peer
-  connect: ["tcp/127.0.0.1:7447"]
-  config_file: field-link.json5  # deploy/zenoh: fast loss detection, reconnect forever
-services: [gateway]
+  mode: client
+  connect: ["tcp/127.0.0.1:7450"]
+services: [router, gateway]
+router:
+  zenoh:
+    mode: router
+    listen: ["tcp/127.0.0.1:7450"]   # not 7447: a robot profile may run on the same machine
+    connect: ["tcp/127.0.0.1:7447"]  # the robot's router
+    config_file: field-link.json5    # deploy/zenoh: fast loss detection, reconnect forever
 gateway:
   host: 127.0.0.1        # 0.0.0.0 to serve other machines
   port: 8080

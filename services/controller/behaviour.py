@@ -65,10 +65,9 @@ class Navigator:
             if req.action == "get":
                 return GoalReply(accepted=True, status=self.goal_status())
             if req.action == "cancel":
-                if self.status != "active":
+                if not self.cancel(f"canceled by {req.client or 'a client'}"):
                     return GoalReply(accepted=False, reason=f"no active goal to cancel (status {self.status})",
                                      status=self.goal_status())
-                self._set_status("canceled", f"canceled by {req.client or 'a client'}")
                 return GoalReply(accepted=True, status=self.goal_status())
             reason = self._reject_reason(req, state)
             if reason:
@@ -80,6 +79,14 @@ class Navigator:
             self.optimizer.reset(self._last_command())
             self._set_status("active", f"goal from {req.client or 'a client'}")
             return GoalReply(accepted=True, status=self.goal_status())
+
+    def cancel(self, detail: str) -> bool:
+        """Cancel the active goal (the robot stops); False if there is none."""
+        with self._lock:
+            if self.status != "active":
+                return False
+            self._set_status("canceled", detail)
+            return True
 
     def _reject_reason(self, req: GoalRequest, state: Optional[State]) -> str:
         if req.x is None or req.y is None:
@@ -130,7 +137,9 @@ class Navigator:
             return self._stop("estop engaged")
         if self.status != "active" or self.goal is None:
             return self._stop(f"no active goal ({self.status})")
-        if state is None or state_age > s.stale_after_s:
+        # An age below -stale_after_s is a stamp from before the clock went back (a sim reset), another
+        # episode's; a slightly negative one is only the node's clock trailing the stamps.
+        if state is None or not -s.stale_after_s <= state_age <= s.stale_after_s:
             return self._stop("state stale or missing")
         if state.status == "initializing" or (state.status == "degraded" and not s.drive_when_degraded):
             return self._stop(f"estimator {state.status}")
@@ -139,7 +148,7 @@ class Navigator:
         if self.distance <= g.tolerance:
             self._set_status("reached", f"within {g.tolerance:.2f} m")
             return self._stop("goal reached")
-        if mu_map is None or map_age > s.stale_after_s:
+        if mu_map is None or not -s.stale_after_s <= map_age <= s.stale_after_s:
             return self._stop("traversability map stale or missing")
         # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
         if self._progress is None or self.distance < self._progress[0] - s.progress_step:

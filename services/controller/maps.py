@@ -30,6 +30,9 @@ CHANNELS = ("mu*valid", "valid", "footprint mean mu*valid", "footprint mean vali
 MIN_DEPTH = 1e-4
 
 
+CLOCK_JUMP_S = 0.5  # map stamps this far behind the newest mean the clock went back (a reset), not jitter
+
+
 def _normalizer(width: int, height: int) -> np.ndarray:
     """Texel (u, v) -> grid_sample coordinates in [-1, 1] (align_corners=True: texel centres at the ends)."""
     return np.array([[2.0 / (width - 1), 0.0, -1.0], [0.0, 2.0 / (height - 1), -1.0], [0.0, 0.0, 1.0]])
@@ -175,6 +178,7 @@ class MapMemory:
         self.mu = np.zeros((self.n, self.n), np.float32)
         self.seen_at = np.full((self.n, self.n), -np.inf)
         self.origin: np.ndarray | None = None  # world (x, y) of cell (0, 0)
+        self._last_stamp = -np.inf
         cols, rows = np.meshgrid(np.arange(self.n), np.arange(self.n))
         self._cells = resolution * np.stack([cols, rows], -1).reshape(-1, 2)
 
@@ -199,6 +203,9 @@ class MapMemory:
 
     def update(self, latest: MuMap, robot_xy, stamp: float) -> "GridMuMap":
         """Fold `latest` in and return the remembered map as a BEV lookup."""
+        if stamp < self._last_stamp - CLOCK_JUMP_S:  # a sim reset: what was seen is another episode's
+            self.mu, self.seen_at, self.origin = np.zeros_like(self.mu), np.full_like(self.seen_at, -np.inf), None
+        self._last_stamp = stamp
         self._recentre(robot_xy)
         sampled = latest.sample(self._cells + self.origin).cpu().numpy()
         known, valid = sampled[MU].reshape(self.n, self.n), sampled[VALID].reshape(self.n, self.n)

@@ -6,6 +6,7 @@ from typing import Optional
 
 import numpy as np
 import torch
+import zenoh
 
 from common import keys
 from common.messages import CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, Plan, State, TraversabilityMap
@@ -35,12 +36,16 @@ class ControllerApp:
         self._estop_lock = threading.Lock()
 
         self.cmd = node.publisher(keys.CMD_VEL, CmdVel, express=True)
-        self.plan = node.publisher(keys.PLAN, Plan, drop_when_congested=True)
-        self.goal_status = node.publisher(keys.GOAL_STATUS, GoalStatus)
+        # What the operator watches across the field link is dropped, never waited for, when that link
+        # backs up; the plan (large, for display) gives way first, the goal status goes first.
+        self.plan = node.publisher(keys.PLAN, Plan, drop_when_congested=True, priority=zenoh.Priority.DATA_LOW)
+        self.goal_status = node.publisher(keys.GOAL_STATUS, GoalStatus, drop_when_congested=True,
+                                          priority=zenoh.Priority.DATA_HIGH)
         self.state = node.latest(keys.STATE, State)
         self.map_inbox = node.latest(keys.TRAVERSABILITY, TraversabilityMap)
         node.subscribe(keys.ESTOP, Estop, self._on_estop)
         node.queryable(keys.GOAL, GoalRequest, self._on_goal)
+        node.watch_health(s.operator_service, self._on_operator)
         node.thread(self._prepare_maps, name="maps")
         node.every(1.0 / s.control_rate_hz, self._control, name="control")
         node.every(1.0 / s.status_rate_hz, self._publish_status, name="goal_status")
@@ -69,6 +74,16 @@ class ControllerApp:
                                   msg.source or "?", msg.reason)
         if msg.engaged:
             self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+
+    def _on_operator(self, alive: bool) -> None:
+        if alive:
+            self.node.log.info("operator (%s) connected", self.settings.operator_service)
+            return
+        stop = self.settings.on_operator_lost == "stop"
+        self.node.log.warning("operator (%s) lost: %s", self.settings.operator_service,
+                              "stopping" if stop else "continuing toward the accepted goal")
+        if stop and self.navigator.cancel("operator lost (on_operator_lost: stop)"):
+            self._publish_status()
 
     def _on_goal(self, req: GoalRequest) -> GoalReply:
         reply = self.navigator.request(req, self.state.get())

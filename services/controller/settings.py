@@ -61,6 +61,10 @@ class ControllerSettings(ServiceSettings):
     progress_step: float = Field(0.25, gt=0)  # m
     stale_after_s: float = Field(0.5, gt=0)  # state or map older than this (node clock) -> stop
     drive_when_degraded: bool = True  # an estimator reporting `degraded` still drives; `initializing` never does
+    # When the operator's gateway (its `health/<operator_service>` token) goes, e.g. the field link
+    # drops: continue toward the accepted goal, or stop (the goal is canceled).
+    on_operator_lost: Literal["continue", "stop"] = "continue"
+    operator_service: str = "gateway"
 
     # ---------------------------------------------------------------- node
     control_rate_hz: float = Field(10.0, ge=10, le=20)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import queue
 
+import zenoh
+
 from common import keys as K
 from common.messages import CmdVel, GnssFix, Imu, Pose3, State
 from common.node import Node
@@ -19,7 +21,9 @@ class EstimatorApp:
         self.node = node
         self.core = TractionEstimator(settings, clock=node.clock)
         self._fixes: queue.Queue[GnssFix] = queue.Queue(maxsize=64)
-        self._state = node.publisher(K.STATE, State)
+        # Dropped, never waited for, when a slow link to a remote watcher backs up: a late state is
+        # worthless and the estimator must not stall; first in line on a congested link.
+        self._state = node.publisher(K.STATE, State, drop_when_congested=True, priority=zenoh.Priority.DATA_HIGH)
         node.subscribe(K.CMD_VEL, CmdVel, self._on_cmd)
         node.subscribe(K.IMU, Imu, self._on_imu)
         node.subscribe(K.GNSS, GnssFix, self._on_gnss)

@@ -19,6 +19,7 @@ from typing import Optional
 import cv2
 import numpy as np
 import torch
+import zenoh
 
 from common import keys as K
 from common.geometry import PinholeCamera
@@ -96,7 +97,9 @@ class PerceptionApp:
         self.frames = node.latest(K.RGBD, RgbdFrame, on_update=self._on_frame)
         node.subscribe(K.STATE, State, lambda s: self.poses.add(s.stamp, s.pose))
         self.maps = node.publisher(K.TRAVERSABILITY, TraversabilityMap, drop_when_congested=True)
-        self.operator_view = node.publisher(K.OPERATOR_IMAGE, OperatorImage, drop_when_congested=True)
+        # On a congested field link the operator's view gives way first: dropped, and behind state and goal status.
+        self.operator_view = node.publisher(K.OPERATOR_IMAGE, OperatorImage, drop_when_congested=True,
+                                            priority=zenoh.Priority.DATA_LOW)
         self._last_view = -float("inf")
         node.queryable(K.PERCEPTION_MODEL, ModelRequest, self.handle_model_request)
         node.set_status("ok", model=self.active.name, device=self.device)

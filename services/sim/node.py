@@ -54,7 +54,7 @@ class SimService:
         self._status_lock = threading.Lock()
         self._status: Optional[EpisodeReply] = None
         self._frame: Optional[tuple[Future, float]] = None  # a camera frame being drawn, its capture time
-        self._pub_clock = node.publisher(K.CLOCK, Clock, express=True)
+        self._pub_clock = node.publisher(K.CLOCK, Clock, express=True, drop_when_congested=True)  # never stalls physics
         self._pub_imu = node.publisher(K.IMU, Imu)
         self._pub_gnss = node.publisher(K.GNSS, GnssFix)
         self._pub_rgbd = node.publisher(K.RGBD, RgbdFrame)

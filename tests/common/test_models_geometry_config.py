@@ -117,8 +117,10 @@ def test_settings_reject_unknown_fields_and_bad_overrides(tmp_path):
 def test_shipped_profiles_load():
     from common.session import zenoh_config
 
-    for name in ("sim", "robot"):
+    for name in ("sim", "robot", "laptop"):
         s = load_settings(ServiceSettings, "router", name)
         assert s.zenoh.mode == "router" and s.zenoh.listen
-    laptop = load_settings(ServiceSettings, "recorder", "laptop")
-    assert zenoh_config(laptop.zenoh).get_json("transport/link/tx/lease") == "4000"
+    link = load_settings(ServiceSettings, "router", "laptop").zenoh  # the laptop's link to the robot
+    assert zenoh_config(link).get_json("transport/link/tx/lease") == "4000" and link.connect
+    gateway = load_settings(ServiceSettings, "recorder", "laptop").zenoh  # any laptop service but the router
+    assert gateway.mode == "client" and gateway.connect == link.listen

@@ -31,15 +31,17 @@ def test_goal_validation_reasons(nav):
     assert reply.status.status == "active" and nav.goal.tolerance == nav.settings.goal_tolerance
 
 
-@pytest.mark.parametrize("case", ["estop", "stale state", "stale map", "no map", "initializing"])
+@pytest.mark.parametrize("case", ["estop", "stale state", "stale map", "no map", "initializing",
+                                  "map from before a clock reset"])
 def test_bad_inputs_stop_the_robot(nav, open_map, case):
     state = make_state(0.0, 0.0, 0.0)
     assert nav.request(GoalRequest(action="set", x=4.0, y=0.0), state).accepted
     assert nav.tick(0.0, state, 0.0, open_map, 0.0, False).mode == "tracking"
     if case == "initializing":
         state.status = "initializing"
+    map_age = {"stale map": 0.9, "map from before a clock reset": -30.0}.get(case, 0.0)
     d = nav.tick(0.1, state, 0.9 if case == "stale state" else 0.0, None if case == "no map" else open_map,
-                 0.9 if case == "stale map" else 0.0, case == "estop")
+                 map_age, case == "estop")
     assert (d.v, d.omega, d.mode) == (0.0, 0.0, "stopped")
     assert nav.status == "active"  # the goal stays; driving resumes when inputs are back
     assert nav.tick(0.2, make_state(0.0, 0.0, 0.0), 0.0, open_map, 0.0, False).mode == "tracking"

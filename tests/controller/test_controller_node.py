@@ -58,10 +58,10 @@ class Peer:
 
 
 @pytest.fixture
-def stack():
+def stack(request):
     port = free_port()
     settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), samples=256, device="cpu",
-                                  control_rate_hz=20.0, max_goal_distance=50.0)
+                                  control_rate_hz=20.0, max_goal_distance=50.0, **getattr(request, "param", {}))
     node = Node("controller", settings)
     app = build(node)
     peer = Peer(port)
@@ -142,3 +142,21 @@ def test_estop_latches_until_released(stack):
     assert all(c.v == 0.0 and c.omega == 0.0 for t, c in peer.cmds[-5:])
     peer.estop.put(Estop(engaged=False, source="test"))
     assert peer.wait_for(lambda: moving(peer))
+
+
+@pytest.mark.parametrize("stack", [{"on_operator_lost": "continue"}, {"on_operator_lost": "stop"}], indirect=True,
+                         ids=["continue", "stop"])
+def test_losing_the_operator_continues_or_stops_by_setting(stack):
+    app, peer = stack
+    operator = Node("gateway", ServiceSettings(zenoh=peer.node.settings.zenoh))  # its health/gateway token
+    try:
+        assert peer.goal(action="set", x=5.0, y=0.0).accepted
+        assert peer.wait_for(lambda: moving(peer))
+    finally:
+        operator.close()  # the token goes, as when the field link drops
+    if app.settings.on_operator_lost == "stop":
+        assert peer.wait_for(lambda: stopped(peer) and peer.statuses and peer.statuses[-1].status == "canceled")
+        assert "operator lost" in peer.statuses[-1].detail
+    else:
+        time.sleep(1.0)
+        assert moving(peer) and peer.goal(action="get").status.status == "active"

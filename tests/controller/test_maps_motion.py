@@ -132,6 +132,10 @@ def test_map_memory_keeps_what_left_the_view_and_forgets_it_later():
     jumped = memory.update(away, (-17.0, 30.0), stamp=4.0)
     assert jumped.sample(np.array([[-17.0, 30.0]]))[VALID, 0] == 0.0
     assert jumped.sample(np.array([[3.0, 0.0]]))[VALID, 0] == 0.0
+    # The clock going back (a sim reset to a start inside the grid) forgets the other episode's ground.
+    memory.update(map_from_message(image_message(world, Pose3())), (0.0, 0.0), stamp=5.0)
+    reset = memory.update(away, (0.0, 0.0), stamp=0.5)
+    assert reset.sample(np.array([[2.0, 0.0]]))[VALID, 0] == 0.0
 
 
 def test_smoothing_and_noise_interpolation_matrices():

@@ -6,51 +6,46 @@ read camera images, publish cmd_vel and set a goal; an observer on the robot (wi
 credentials) counts the probe's commands that actually arrived."""
 import json
 import subprocess
-import sys
 import time
 
 import pytest
 
-from common.config import ServiceSettings, load_settings
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
 
-def _probe(field, host, name, zenoh_settings, seconds, command=True):
-    p = field["spawn"](host, ["-m", "tests.netns.probe", zenoh_settings.model_dump_json(), name, str(seconds),
+def _probe(rig, host, name, zenoh_settings, seconds, command=True):
+    p = rig.spawn(host, ["-m", "tests.netns.probe", zenoh_settings.model_dump_json(), name, str(seconds),
                               "command" if command else "watch"], stdout=subprocess.PIPE, text=True)
     out, _ = p.communicate(timeout=seconds + 40)
     return json.loads(out.strip().splitlines()[-1])
 
 
-def test_only_the_operator_gets_in(field):
-    net = field["net"]
-    robot = field["spawn"]("robot", ["-m", "deploy.cli", "up", "--profile", str(field["robot_profile"]),
-                                     "--only", "router,sim,controller", "--log-dir", str(field["tmp"] / "logs")],
-                           stdout=subprocess.DEVNULL)
-    operator = load_settings(ServiceSettings, "operator", field["laptop_profile"]).zenoh
-    robot_user = load_settings(ServiceSettings, "estimator", field["robot_profile"]).zenoh
+def test_only_the_operator_gets_in(rig):
+    robot = rig.start_robot("router,sim,controller")
+    operator, robot_user = rig.operator_link(), rig.zenoh("robot")
     time.sleep(20)  # the sim builds its world and starts rendering
-    observer = field["spawn"]("robot", ["-m", "tests.netns.probe", robot_user.model_dump_json(), "observer", "30",
+    observer = rig.spawn("robot", ["-m", "tests.netns.probe", robot_user.model_dump_json(), "observer", "45",
                                         "watch"], stdout=subprocess.PIPE, text=True)
     time.sleep(2)
     tls_endpoint = operator.connect
-    no_credentials = operator.model_copy(update={"user": None, "password_file": None})
-    wrong_password = operator.model_copy(update={"password": "not-the-password", "password_file": None})
+    # A stranger's client gives up on the robot after 2 s (each is refused long before).
+    no_credentials = operator.model_copy(update={"user": None, "password_file": None, "client_connect_timeout_s": 2.0})
+    wrong_password = no_credentials.model_copy(update={"user": "operator", "password": "not-the-password"})
     plain_tcp = no_credentials.model_copy(update={"connect": [e.replace("tls/", "tcp/") for e in tls_endpoint]})
-    strangers = {name: _probe(field, "stranger", name, s, 4) for name, s in
+    strangers = {name: _probe(rig, "stranger", name, s, 4) for name, s in
                  [("none", no_credentials), ("wrong", wrong_password), ("tcp", plain_tcp)]}
-    internal = _probe(field, "robot", "internal", robot_user, 3)
-    good = _probe(field, "laptop", "operator", operator, 4)
-    seen, _ = observer.communicate(timeout=60)
+    internal = _probe(rig, "robot", "internal", robot_user, 3)
+    good = _probe(rig, "laptop", "operator", operator, 4)
+    seen, _ = observer.communicate(timeout=90)
     observed = json.loads(seen.strip().splitlines()[-1])
     assert robot.poll() is None, "the robot stack died"
 
     assert good["samples"].get("sensors/rgbd", 0) > 0, good  # the operator may look (when it asks)
     assert good["goal"].get("accepted") is not None, good  # and its goal reaches the controller
     for name, s in strangers.items():
-        assert not s["samples"], (name, s)  # no images, no state, nothing
-        assert "error" in s["goal"], (name, s)
+        assert not s["opened"] and "open_error" in s, (name, s)  # no session to the robot at all
+        assert not s["samples"], (name, s)  # so no images, no state, nothing
     assert "error" in internal["goal"], internal  # the robot's own services may not set goals
     # Only the robot's own cmd_vel reaches it: the operator watches but cannot drive, strangers nothing.
     assert observed["commands_from"].get("probe-internal", 0) > 10, observed

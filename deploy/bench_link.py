@@ -1,0 +1,116 @@
+"""`wayfast bench link`: the field link between robot and laptop, measured in network namespaces.
+
+A FieldRig runs the robot profile (sim, estimator, perception, controller) and the laptop profile
+(its router and the gateway) on two hosts joined only by the robot's link, with the generated
+TLS, credentials and access control. The robot drives to a goal set with the operator CLI while
+a probe on the laptop counts what arrives. Figures:
+- goal_rtt_ms_p50: goal `get` round trips as the laptop's CLI makes them (through both routers);
+- state_hz_at_laptop, image_hz_at_laptop: state and operator view samples per second at the laptop;
+- link_bytes_per_s: bytes per second both ways on the robot's link (interface counters);
+- capped: the same with the link limited by tc tbf (`--cap`, 2 Mbit/s by default): the operator
+  view, sent droppable and at low priority, gives way while state keeps flowing.
+Needs root (namespaces, tc).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import time
+from pathlib import Path
+
+from deploy.field_rig import FieldRig, Probe
+
+STATE, IMAGE, STATUS = "state", "operator/image", "goal/status"
+
+
+def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
+    """Rates seen by the laptop probe and bytes on the robot's link over `seconds`."""
+    rx0, tx0 = rig.net.bytes("robot")
+    first = probe.latest()
+    time.sleep(seconds)
+    rx1, tx1 = rig.net.bytes("robot")
+    last = probe.latest()
+    dt = last["t"] - first["t"]
+    rate = lambda key: (last["counts"][key] - first["counts"][key]) / dt
+    image_bytes = (last["bytes"][IMAGE] - first["bytes"][IMAGE]) / max(1, last["counts"][IMAGE] - first["counts"][IMAGE])
+    return {"state_hz_at_laptop": rate(STATE), "image_hz_at_laptop": rate(IMAGE), "goal_status_hz": rate(STATUS),
+            "link_bytes_per_s": (rx1 - rx0 + tx1 - tx0) / seconds, "image_bytes": image_bytes}
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    shutil.rmtree(out / "rig", ignore_errors=True)
+    robot = [f"sim.realtime_factor={args.rtf}", "sim.scenario=uniform:grass"]
+    robot += [f"perception.model={args.model}"] if args.model else []
+    robot += [f"perception.operator_view_hz={args.view_hz}"] if args.view_hz else []
+    robot += [f"perception.operator_view_width={args.view_width}"] if args.view_width else []
+    robot += [f"perception.operator_jpeg_quality={args.view_quality}"] if args.view_quality else []
+    with FieldRig(out / "rig", robot_overrides=robot) as rig:
+        print(f"robot {rig.net.address('robot')} and laptop {rig.net.address('laptop')} in namespaces; starting stacks ...",
+              flush=True)
+        rig.start_robot()
+        rig.start_laptop()
+        laptop = rig.probe("laptop")
+        rig.wait_for(laptop, lambda r: r["counts"][STATE] and r["goal"], 240.0, "the laptop sees state and goal status")
+        goal = rig.cli("laptop", "goal", "15", "0")
+        if goal.returncode != 0:
+            raise SystemExit(f"the goal was not accepted: {goal.stdout}{goal.stderr}")
+        rig.wait_for(laptop, lambda r: r["state"] and r["state"]["v"] > 0.3, 60.0, "the robot drives")
+        print("measuring goal round trips from the laptop ...", flush=True)
+        rtt_probe = rig.probe("laptop", "--goal-rtt", str(args.round_trips), "--seconds", "0")
+        rtts = rtt_probe.stop(timeout=60.0, let_finish=True)
+        rtt_ms = next((r["goal_rtt_ms"] for r in rtts if "goal_rtt_ms" in r), [])
+        print(f"measuring {args.seconds:.0f} s on the open link ...", flush=True)
+        open_link = window(rig, laptop, args.seconds)
+        print(f"capping the robot's link at {args.cap} (tc tbf) ...", flush=True)
+        rig.net.cap("robot", args.cap)
+        time.sleep(3.0)  # queues settle at the new rate
+        capped = window(rig, laptop, args.seconds)
+        rig.net.cap("robot", None)
+        laptop.stop()
+    report = {
+        "goal_rtt_ms_p50": statistics.median(rtt_ms) if rtt_ms else None,
+        "goal_round_trips": len(rtt_ms),
+        "state_hz_at_laptop": open_link["state_hz_at_laptop"],
+        "image_hz_at_laptop": open_link["image_hz_at_laptop"],
+        "link_bytes_per_s": open_link["link_bytes_per_s"],
+        "capped": {"rate": args.cap, **capped},
+        "open": open_link,
+    }
+    print_table(report)
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(report, indent=2))
+    return 0
+
+
+def print_table(r: dict) -> None:
+    o, c = r["open"], r["capped"]
+    print(f"\n{'':24} {'open link':>12} {'capped ' + c['rate']:>14}")
+    for name, key, fmt in (("state at laptop (Hz)", "state_hz_at_laptop", ".1f"),
+                           ("operator view (Hz)", "image_hz_at_laptop", ".2f"),
+                           ("goal status (Hz)", "goal_status_hz", ".1f"),
+                           ("link (kB/s, both ways)", "link_bytes_per_s", ".1f"),
+                           ("view image (kB)", "image_bytes", ".1f")):
+        scale = 1e-3 if "kB" in name else 1.0
+        print(f"{name:24} {o[key] * scale:12{fmt}} {c[key] * scale:14{fmt}}")
+    rtt = r["goal_rtt_ms_p50"]
+    print(f"goal round trip from the laptop CLI: p50 {'-' if rtt is None else format(rtt, '.1f')} ms "
+          f"over {r['goal_round_trips']}")
+    print(f"link budget: {o['link_bytes_per_s'] / 1e6:.3f} MB/s on the open link (target < 2 MB/s)")
+
+
+def register(benches) -> None:
+    p = benches.add_parser("link", help="robot-laptop field link in network namespaces: goal RTT, rates, bytes/s, capped")
+    p.add_argument("--cap", default="2mbit", help="tc tbf rate of the capped run")
+    p.add_argument("--seconds", type=float, default=15.0, help="wall seconds per measured window")
+    p.add_argument("--round-trips", type=int, default=20)
+    p.add_argument("--rtf", type=float, default=0.5, help="sim real-time factor (both stacks share this machine)")
+    p.add_argument("--model", help="perception model (default: the profile's)")
+    p.add_argument("--view-hz", type=float, help="perception.operator_view_hz (default: the profile's)")
+    p.add_argument("--view-width", type=int, help="perception.operator_view_width (default: the profile's)")
+    p.add_argument("--view-quality", type=int, help="perception.operator_jpeg_quality (default: the profile's)")
+    p.add_argument("--out", default="out/bench-link")
+    p.add_argument("--json", dest="json_path")
+    p.set_defaults(func=run)

@@ -1,0 +1,32 @@
+"""`wayfast bench link` in namespaces: what crosses the field link, and what gives way when it is slow.
+
+The operator view is made large (full width, high JPEG quality) so that it asks for more than the
+capped link carries; state and goal status must keep flowing while the view's rate drops."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+CAP_BYTES_PER_S = 512_000 / 8
+
+
+def test_link_budget_and_degradation_under_a_cap(tmp_path):
+    out = tmp_path / "link.json"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", "link", "--model", "geometric",
+                           "--view-hz", "10", "--view-width", "424", "--view-quality", "95", "--cap", "512kbit",
+                           "--seconds", "10", "--out", str(tmp_path / "bench"), "--json", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert set(r) >= {"goal_rtt_ms_p50", "state_hz_at_laptop", "link_bytes_per_s", "capped"}
+    assert r["goal_round_trips"] == 20 and 0 < r["goal_rtt_ms_p50"] < 1000
+    assert r["link_bytes_per_s"] < 2e6  # even with the large view: the control loop never crosses
+    assert r["image_hz_at_laptop"] > 0.5 and r["state_hz_at_laptop"] > 10
+    capped = r["capped"]
+    assert capped["link_bytes_per_s"] < 1.2 * CAP_BYTES_PER_S  # the cap really held
+    assert capped["image_hz_at_laptop"] < 0.7 * r["image_hz_at_laptop"], r  # the view gives way
+    assert capped["state_hz_at_laptop"] > 0.8 * r["state_hz_at_laptop"], r  # state keeps flowing
+    assert capped["goal_status_hz"] > 0.3, r
