@@ -2,28 +2,37 @@
 
 Every service runs as its own process over Zenoh with the sim in the loop. For each scenario
 and episode seed the sim is reset to that world (the robot facing away from a goal 15-30 m
-away), and each method drives one mission; methods differ only in the perception model,
-swapped live through `perception/model`. Success: within 1 m of the goal inside the time limit,
-no collision and not stuck.
+away), and each method drives one mission; methods differ only in the traversability map the
+controller plans on. wayfast (the shipped TravNet), geometric and blind are perception models,
+swapped live through `perception/model`; oracle is the sim's true traction map, an upper bound:
+for its episodes perception is stopped and the benchmark itself republishes `truth/map` on
+`traversability` (deploy/oracle.py; truth stays out of the stack's services), and perception is
+started again for the next method that needs it. Success: within 1 m of the goal inside the time
+limit, no collision and not stuck.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from common.cli_options import client_settings
 from common.config import read_profile
 from common.keys import Keys
 from common.session import open_session
+from deploy import oracle
 from deploy.launcher import Launcher
-from deploy.mission import MissionResult, plot_missions, run_mission, wait_for_services
+from deploy.mission import MissionResult, plot_missions, run_mission, wait_for_perception, wait_for_services
 
-METHOD_MODELS = {"wayfast": "default", "geometric": "geometric", "blind": "blind"}
+# The model id of each method's maps: perception's models, and the benchmark's own truth relay.
+METHOD_MODELS = {"wayfast": "default", "geometric": "geometric", "blind": "blind", "oracle": oracle.MODEL_ID}
+PERCEPTION = "perception"
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -65,6 +74,15 @@ def print_table(scenario: str, table: dict) -> None:
               f"{s['stuck']:5d} {fmt(s['mean_true_mu'], '7.2f')}")
 
 
+def perception_for(is_oracle: bool, launcher: Launcher, session: zenoh.Session, keys: Keys, out: Path) -> None:
+    """Perception down for oracle episodes (two publishers on `traversability` would interleave in the
+    controller), up again, and answering, for the others."""
+    if is_oracle:
+        launcher.pause(PERCEPTION)
+    elif launcher.resume(PERCEPTION) and not wait_for_perception(session, keys, timeout=180):
+        raise SystemExit(f"perception did not come back; see {out / 'services.log'}")
+
+
 def run(args: argparse.Namespace) -> int:
     scenarios = args.scenarios.split(",")
     methods = args.methods.split(",")
@@ -87,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
         missing = wait_for_services(session, keys, services, timeout=180)
         if missing:
             raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
+        if not wait_for_perception(session, keys, timeout=180):
+            raise SystemExit(f"perception does not answer on its model key; see {out / 'services.log'}")
         total = len(scenarios) * args.episodes * len(methods)
         done = 0
         started = time.monotonic()
@@ -96,8 +116,12 @@ def run(args: argparse.Namespace) -> int:
                 seed = args.seed + episode
                 for method in methods:
                     launcher.poll()
-                    result = run_mission(session, keys, scenario, seed, METHOD_MODELS[method],
-                                         time_limit_s=args.time_limit, progress=lambda s: None)
+                    is_oracle = method == "oracle"
+                    perception_for(is_oracle, launcher, session, keys, out)
+                    with oracle.OracleMap(session, settings) if is_oracle else contextlib.nullcontext():
+                        result = run_mission(session, keys, scenario, seed, METHOD_MODELS[method],
+                                             time_limit_s=args.time_limit, progress=lambda s: None,
+                                             select_model=not is_oracle)
                     result.model = method
                     per_method[method].append(result)
                     report["episodes"].append(result.summary())
@@ -125,7 +149,8 @@ def register(benches) -> None:
     p = benches.add_parser("nav", help="navigation benchmark: methods x scenarios x episodes, whole stack in the sim")
     p.add_argument("--profile", default="sim", help="the profile whose stack runs the missions")
     p.add_argument("--scenarios", default="forest,snowfield,urban,tallgrass")
-    p.add_argument("--methods", default="wayfast,geometric,blind")
+    p.add_argument("--methods", default="wayfast,geometric,blind",
+                   help=f"comma-separated, of {', '.join(METHOD_MODELS)} (oracle: the sim's true traction map)")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=100, help="first episode seed (seeds not used for training)")
     p.add_argument("--time-limit", type=float, default=120.0, help="sim seconds per mission")

@@ -3,8 +3,9 @@
 Each service runs as `python -m services.<name> --profile P [overrides]` in its own process
 group. Output is prefixed with the service name on the console and written to
 logs/<name>.log. A service that exits unexpectedly is restarted with exponential backoff
-(reset once it has stayed up for `stable_s`). SIGINT/SIGTERM stop every service: SIGTERM
-first, SIGKILL for any still alive after `grace_s`, so nothing is left running.
+(reset once it has stayed up for `stable_s`); one stopped on purpose with pause() stays down
+until resume(). SIGINT/SIGTERM stop every service: SIGTERM first, SIGKILL for any still alive
+after `grace_s`, so nothing is left running.
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ class Child:
     started_at: float = 0.0
     next_start: float = 0.0
     backoff: float = 1.0
+    paused: bool = False  # stopped by pause(): poll() does not restart it
     log_file: Optional[TextIO] = None
     reader: Optional[threading.Thread] = field(default=None, repr=False)
 
@@ -100,6 +102,8 @@ class Launcher:
         """Restart children that died, with backoff."""
         now = time.monotonic()
         for child in self.children:
+            if child.paused:
+                continue
             proc = child.proc
             if proc is not None and proc.poll() is not None:
                 up_for = now - child.started_at
@@ -123,9 +127,33 @@ class Launcher:
             self.stop()
         return 0
 
-    def stop(self) -> None:
-        self._stop.set()
-        live = [c for c in self.children if c.proc is not None and c.proc.poll() is None]
+    def pause(self, name: str) -> None:
+        """Stop one service and keep it down until resume()."""
+        child = self._child(name)
+        if child.paused:
+            return
+        child.paused = True
+        self._terminate([child])
+        self._emit(child, "paused\n")
+
+    def resume(self, name: str) -> bool:
+        """Start a paused service again; False if it was not paused."""
+        child = self._child(name)
+        if not child.paused:
+            return False
+        child.paused = False
+        self._start(child)
+        return True
+
+    def _child(self, name: str) -> Child:
+        for child in self.children:
+            if child.name == name:
+                return child
+        raise KeyError(f"no service {name!r} in this launcher")
+
+    def _terminate(self, children: list[Child]) -> None:
+        """SIGTERM each child's process group, SIGKILL what is still alive after grace_s."""
+        live = [c for c in children if c.proc is not None and c.proc.poll() is None]
         for child in reversed(live):
             os.killpg(child.proc.pid, signal.SIGTERM)
         deadline = time.monotonic() + self.grace_s
@@ -134,15 +162,21 @@ class Launcher:
                 child.proc.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 self._emit(child, f"did not stop within {self.grace_s:.0f} s: killed\n")
-        for child in self.children:
+        for child in children:
             if child.proc is not None:
                 try:
                     os.killpg(child.proc.pid, signal.SIGKILL)  # the whole group: no grandchild survives
                 except ProcessLookupError:
                     pass
                 child.proc.wait()
+                child.proc = None  # never signal that pid again: it may be reused
             if child.reader is not None:
                 child.reader.join(timeout=1.0)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._terminate(self.children)
+        for child in self.children:
             if child.log_file:
                 child.log_file.close()
                 child.log_file = None

@@ -1,8 +1,9 @@
 """One navigation mission through the running stack, as an operator (and an evaluator) sees it.
 
-Used by `make demo` and by the navigation benchmark: reset the sim's episode, pick the
-perception model, send the goal through the `goal` queryable, and follow `goal/status`
-and the sim's ground truth until the goal is reached, the mission fails or time runs out.
+Used by `make demo` and by the navigation benchmark: pick the perception model, reset the sim's
+episode, wait for that model's map, send the goal through the `goal` queryable, and follow
+`goal/status` and the sim's ground truth until the goal is reached, the mission fails or time
+runs out.
 Truth is read here for evaluation only; no stack service reads it.
 """
 from __future__ import annotations
@@ -20,7 +21,7 @@ from common import keys as K
 from common.codec import DecodeError, decode
 from common.messages import (Clock, EpisodeReply, EpisodeRequest, GoalReply, GoalRequest, GoalStatus, ModelReply,
                              ModelRequest, TraversabilityMap, TruthPose, TruthTraction)
-from common.node import query
+from common.node import QueryError, query
 
 
 @dataclass
@@ -120,6 +121,37 @@ def wait_for_services(session: zenoh.Session, keys: K.Keys, services: list[str],
     return missing
 
 
+def wait_for_perception(session: zenoh.Session, keys: K.Keys, timeout: float) -> bool:
+    """Wait until perception answers on `perception/model` (its health token is up before its models load)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            query(session, keys(K.PERCEPTION_MODEL), ModelRequest(action="get", client="mission"), ModelReply)
+            return True
+        except QueryError:
+            time.sleep(0.5)
+    return False
+
+
+def wait_for_map(session: zenoh.Session, keys: K.Keys, model_id: str, timeout: float) -> bool:
+    """Wait for a traversability map made by `model_id`: the controller drives on the last map it got,
+    which until then may be another method's."""
+    arrived = threading.Event()
+
+    def on_map(sample):
+        try:
+            if decode(sample.payload.to_bytes(), TraversabilityMap, str(sample.encoding)).model_id == model_id:
+                arrived.set()
+        except DecodeError:
+            pass
+
+    sub = session.declare_subscriber(keys(K.TRAVERSABILITY), on_map)
+    try:
+        return arrived.wait(timeout)
+    finally:
+        sub.undeclare()
+
+
 def use_model(session: zenoh.Session, keys: K.Keys, name: str, timeout: float = 60.0) -> ModelReply:
     reply = query(session, keys(K.PERCEPTION_MODEL), ModelRequest(action="swap", name=name, client="mission"),
                   ModelReply, timeout=timeout)
@@ -130,10 +162,12 @@ def use_model(session: zenoh.Session, keys: K.Keys, name: str, timeout: float = 
 
 def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, model: str,
                 time_limit_s: float = 180.0, progress: Callable[[str], None] = print,
-                goal: Optional[tuple[float, float]] = None) -> MissionResult:
+                goal: Optional[tuple[float, float]] = None, select_model: bool = True) -> MissionResult:
+    """One mission driven on the maps of `model` (their model_id); perception is switched to it unless
+    `select_model` is False (the maps come from elsewhere, as the navigation benchmark's oracle)."""
     watch = _Watch(session, keys)
     try:
-        use_model(session, keys, model)
+        map_id = use_model(session, keys, model).active.name if select_model else model
         request = EpisodeRequest(action="reset", scenario=scenario, seed=seed,
                                  goal_x=None if goal is None else goal[0], goal_y=None if goal is None else goal[1])
         episode = query(session, keys(K.SIM_EPISODE), request, EpisodeReply, timeout=60.0)
@@ -142,6 +176,8 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
         start = (episode.start.x, episode.start.y, episode.start.yaw)
         gx, gy = episode.goal_x, episode.goal_y
         time.sleep(1.0)  # let the estimator settle on the new pose before the goal arrives
+        if not wait_for_map(session, keys, map_id, timeout=30.0):
+            raise RuntimeError(f"no traversability map from {map_id!r} within 30 s")
         watch.reset()
         reply = query(session, keys(K.GOAL), GoalRequest(action="set", x=gx, y=gy, client="mission"), GoalReply)
         if not reply.accepted:

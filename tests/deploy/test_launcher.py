@@ -1,4 +1,5 @@
-"""`wayfast up` supervises real service processes: start, restart after a kill, clean stop."""
+"""`wayfast up` supervises real service processes: start, restart after a kill, pause, clean stop."""
+import io
 import json
 import os
 import signal
@@ -10,6 +11,7 @@ import psutil
 import pytest
 
 from common.testing import free_port
+from deploy.launcher import Launcher
 
 
 def _profile(tmp_path, port, services):
@@ -90,6 +92,24 @@ def test_services_stop_when_the_launcher_is_killed(tmp_path):
         for p in kids or []:
             if p.is_running():
                 p.kill()
+
+
+def test_a_paused_service_stays_down_until_resumed(tmp_path):
+    launcher = Launcher(str(_profile(tmp_path, free_port(), "[router]")), log_dir=tmp_path / "logs",
+                        console=io.StringIO())
+    launcher.start()
+    try:
+        router = launcher.children[0]
+        first = psutil.Process(router.proc.pid)
+        launcher.pause("router")
+        assert not first.is_running()
+        launcher.poll()  # a service that died is restarted here; a paused one is not
+        assert router.proc is None
+        assert launcher.resume("router") and not launcher.resume("router")
+        assert router.proc.pid != first.pid and router.proc.poll() is None and router.restarts == 0
+    finally:
+        launcher.stop()
+    assert router.proc is None
 
 
 def test_status_reports_down_services(tmp_path):
