@@ -82,5 +82,6 @@ def test_link_loss_mid_mission(rig):
     assert recordings, "no recording"
     stamps = [m.log_time_ns / 1e9 for f in recordings for m in read_messages(f) if m.key.endswith("/state")]
     assert [s for s in stamps if s < down], "nothing recorded before the first outage"
-    assert [s for s in stamps if up + RECONNECT_S < s < down2], "nothing recorded between the outages"
-    assert [s for s in stamps if s > up2 + RECONNECT_S], "nothing recorded after the last outage"
+    # From when the gateway showed the robot again (it records what it receives).
+    assert [s for s in stamps if up + reconnect_s < s < down2], "nothing recorded between the outages"
+    assert [s for s in stamps if s > up2 + reconnect2_s], "nothing recorded after the last outage"
