@@ -10,7 +10,8 @@
   never publish what the robot produces (`cmd_vel`, sensors, state, maps); unknown users nothing;
 - laptop: a router of its own, the laptop's one link to the robot: it connects over TLS as
   `operator` (checking the robot's certificate) and keeps retrying while the robot is away; the
-  gateway and the operator CLI are its clients. Zenoh (since 1.9) routes nothing between two
+  gateway and the operator CLI are its clients (with the operator's credentials: a router that
+  holds credentials asks them of whoever connects). Zenoh (since 1.9) routes nothing between two
   peers that reach each other only through a router, so laptop peers would miss each other's
   e-stops; as clients of one laptop router they cannot, and only that router crosses the link.
 """

@@ -109,8 +109,8 @@ class FieldRig:
         return proc
 
     def zenoh(self, host: str):
-        """The Zenoh settings a session on that host uses: a client of the host's own router (the robot's
-        services authenticate as `robot`; the laptop's router alone holds the operator's credentials)."""
+        """The Zenoh settings a session on that host uses: a client of the host's own router, as the
+        robot's services (user `robot`) or the laptop's (user `operator`) authenticate there."""
         profile = self.laptop_profile if host == "laptop" else self.robot_profile
         return load_settings(ServiceSettings, "operator" if host == "laptop" else "estimator", profile).zenoh
 
