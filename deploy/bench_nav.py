@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "services.log", "w")
     stack = [s for s in read_profile(args.profile).get("services", []) if s != "gateway"]  # no operator needed
-    launcher = Launcher(args.profile, services=stack, overrides=[f"sim.realtime_factor={args.rtf}"] if args.rtf else None,
+    launcher = Launcher(args.profile, services=stack, overrides=[f"sim.realtime_factor={args.rtf}"],
                         log_dir=out / "logs", console=log)
     launcher.start()
     settings = client_settings(argparse.Namespace(profile=args.profile, connect=None, robot=None))
@@ -154,7 +154,8 @@ def register(benches) -> None:
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=100, help="first episode seed (seeds not used for training)")
     p.add_argument("--time-limit", type=float, default=120.0, help="sim seconds per mission")
-    p.add_argument("--rtf", type=float, default=None, help="sim real-time factor (lower on slow machines)")
+    p.add_argument("--rtf", type=float, default=0.5,
+                   help="sim real-time factor: at 0.5 the whole stack keeps up on a 2-core CPU (as make demo)")
     p.add_argument("--out", default="out/bench_nav")
     p.add_argument("--json", dest="json_path")
     p.set_defaults(func=run)
