@@ -5,7 +5,9 @@ publish-to-receive on one host's clock: the sender stamps just before encoding, 
 receiver measures after decoding, so encode + transfer + decode + validation are all in.
 The baseline puts the same raw array bytes (prefixed with the send time) with no codec.
 Messages are paced so the figures are latency, not queueing; throughput is measured
-separately by sending back to back.
+separately by sending back to back. Each side also times its own work per message (the sender's
+encode or byte concatenation, the receiver's decode and validation or frombuffer), which splits
+the codec's cost from the transfer's.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from common.config import ZenohSettings
 from common.testing import connect_zenoh, free_port, listen_zenoh
 
 KEY = "wayfast/bench/transport"
+DONE_KEY = KEY + "/done"  # carries the sender's own timings
 KINDS = ("map", "raw_map", "state", "cmd_vel")
 
 
@@ -51,18 +54,22 @@ def publisher(port: int, kind: str, count: int, period: float) -> None:
         pub = session.declare_publisher(KEY, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK)
         raw = msg.mu.tobytes() if kind == "raw_map" else b""
         time.sleep(1.0)  # let the subscription propagate
+        encode_us = []
         start = time.perf_counter()
         for i in range(count):
+            began = time.perf_counter()
             if kind == "raw_map":
-                pub.put(struct.pack("<d", time.time()) + raw)
+                payload = struct.pack("<d", time.time()) + raw
             else:
                 msg.header.stamp = time.time()
-                pub.put(encode(msg))
+                payload = encode(msg)
+            encode_us.append((time.perf_counter() - began) * 1e6)
+            pub.put(payload)
             if period:
                 target = start + (i + 1) * period
                 while time.perf_counter() < target:
                     time.sleep(max(0.0, min(0.001, target - time.perf_counter())))
-        pub.put(b"done")
+        session.put(DONE_KEY, json.dumps({"encode_us": encode_us}))
         time.sleep(0.5)
     finally:
         session.close()
@@ -72,28 +79,34 @@ def measure(kind: str, count: int, period: float) -> dict:
     port = free_port()
     session = open_session(ZenohSettings(**listen_zenoh(port)))
     latencies: list[float] = []
+    decode_us: list[float] = []
+    sender: dict = {}
     nbytes = [0]
     done = threading.Event()
     cls = type(make_message(kind, np.random.default_rng(0)))
     first = [None]
 
+    def on_done(sample: zenoh.Sample) -> None:
+        sender.update(json.loads(sample.payload.to_bytes()))
+        done.set()
+
     def on_sample(sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        if payload == b"done":
-            done.set()
-            return
         if first[0] is None:
             first[0] = time.perf_counter()
+        began = time.perf_counter()
         if kind == "raw_map":
             (sent,) = struct.unpack_from("<d", payload)
             arr = np.frombuffer(payload, dtype=np.float32, offset=8).reshape(240, 424)
             assert arr.shape == (240, 424)
         else:
             sent = decode(payload, cls, str(sample.encoding)).header.stamp
+        decode_us.append((time.perf_counter() - began) * 1e6)
         latencies.append(time.time() - sent)
         nbytes[0] += len(payload)
 
     sub = session.declare_subscriber(KEY, on_sample)
+    done_sub = session.declare_subscriber(DONE_KEY, on_done)
     child = subprocess.Popen([sys.executable, "-m", "deploy.bench_transport", "--child", str(port), kind,
                               str(count), str(period)])
     try:
@@ -102,12 +115,15 @@ def measure(kind: str, count: int, period: float) -> dict:
     finally:
         child.wait(timeout=30)
         sub.undeclare()
+        done_sub.undeclare()
         session.close()
     lat_us = np.array(latencies) * 1e6
     elapsed = max(last - (first[0] or last), 1e-9)
     return {"received": len(latencies), "sent": count, "p50_us": float(np.median(lat_us)) if len(lat_us) else None,
             "p99_us": float(np.percentile(lat_us, 99)) if len(lat_us) else None,
-            "msgs_per_s": len(latencies) / elapsed, "mb_per_s": nbytes[0] / elapsed / 1e6}
+            "msgs_per_s": len(latencies) / elapsed, "mb_per_s": nbytes[0] / elapsed / 1e6,
+            "encode_p50_us": float(np.median(sender["encode_us"])) if sender.get("encode_us") else None,
+            "decode_p50_us": float(np.median(decode_us)) if decode_us else None}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,12 +138,19 @@ def run(args: argparse.Namespace) -> int:
         results[kind]["throughput"] = measure(kind, count, 0.0)
     ratio = results["map"]["p50_us"] / results["raw_map"]["p50_us"]
     print()
-    print(f"{'message':10} {'p50 us':>9} {'p99 us':>9} {'thru msg/s':>11} {'thru MB/s':>10} {'lost':>5}")
+    nan = float("nan")
+    print(f"{'message':10} {'p50 us':>9} {'p99 us':>9} {'thru msg/s':>11} {'thru MB/s':>10} {'lost':>5}"
+          f" {'enc us':>7} {'dec us':>7} {'enc b2b':>8} {'dec b2b':>8}")
     for kind, r in results.items():
         t = r.get("throughput", {})
-        print(f"{kind:10} {r['p50_us']:9.0f} {r['p99_us']:9.0f} {t.get('msgs_per_s', float('nan')):11.0f} "
-              f"{t.get('mb_per_s', float('nan')):10.1f} {r['sent'] - r['received']:5d}")
-    print(f"\nmap codec over raw bytes: ratio {ratio:.2f} (target <= 1.2)")
+        print(f"{kind:10} {r['p50_us']:9.0f} {r['p99_us']:9.0f} {t.get('msgs_per_s', nan):11.0f} "
+              f"{t.get('mb_per_s', nan):10.1f} {r['sent'] - r['received']:5d} {r['encode_p50_us']:7.0f}"
+              f" {r['decode_p50_us']:7.0f} {t.get('encode_p50_us', nan):8.0f} {t.get('decode_p50_us', nan):8.0f}")
+    codec, raw = results["map"], results["raw_map"]
+    work = codec["encode_p50_us"] + codec["decode_p50_us"] - raw["encode_p50_us"] - raw["decode_p50_us"]
+    print(f"\nmap codec over raw bytes: ratio {ratio:.2f} (target <= 1.2); "
+          f"of the {codec['p50_us'] - raw['p50_us']:.0f} us difference, {work:.0f} us is encode + decode work "
+          f"(enc/dec: per message when paced; b2b: back to back, with warm caches)")
     summary = {
         "map": {"codec_p50_us": results["map"]["p50_us"], "raw_p50_us": results["raw_map"]["p50_us"], "ratio": ratio},
         "state": {"p50_us": results["state"]["p50_us"], "p99_us": results["state"]["p99_us"]},
