@@ -115,13 +115,16 @@ def test_bad_inputs_are_counted_and_state_stays_finite():
         problem = app.core.horizon.problem
         real_solve = problem.solve
 
+        held_mu = []  # the estimate as the first failing solve begins (a solve already running may still land)
+
         def failing_solve(window, w0, solver="gn"):
+            if not held_mu:
+                held_mu.append(app.core.horizon.estimate.m[0])
             sol = real_solve(window, w0, solver)
             return Solution(states=np.full_like(sol.states, np.nan), m=np.full(3, np.nan), cost=math.inf,
                             iterations=sol.iterations, success=False, solve_ms=sol.solve_ms,
                             covariance=np.full((6, 6), np.nan), marginal_var=sol.marginal_var)
 
-        held_mu = app.core.horizon.estimate.m[0]
         problem.solve = failing_solve
         t_restart = time.time()
         tail = drive(2.0, [Patch(0.0, 0.7, 0.8)], dtheta=0.3, seed=8, start=streams.truth_at(4.0)[0])
@@ -137,7 +140,7 @@ def test_bad_inputs_are_counted_and_state_stays_finite():
         assert counters.get("rejected/sensors/imu", 0) == sent["nan"] + sent["dup"] and sent["nan"] >= 5
         assert counters.get("rejected/sensors/gnss", 0) == sent["ooo"] + sent["schema"] and sent["ooo"] >= 2
         assert "nmhe" in diag.detail["estimator"]
-        assert app.core.horizon.estimate.m[0] == held_mu
+        assert app.core.horizon.estimate.m[0] == held_mu[0]
         assert recorder.all_finite()
         statuses = [s.status for s in recorder.states]
         assert "ok" in statuses and statuses[-1] == "degraded"
