@@ -96,6 +96,7 @@ class PytorchMppiProblem:
 
     def dynamics(self, state, u, t):
         mu = self.lookup(state)[0] if t == 0 or self._seen is None else self._seen[0]
+        self._before = state[:, :2]
         return step_torch(state, u, mu, 1.0, self.dt)
 
     def running_cost(self, state, u, t):
@@ -107,7 +108,8 @@ class PytorchMppiProblem:
         return (s.q_position * ((state[:, 0] - rx) ** 2 + (state[:, 1] - ry) ** 2)
                 + self.q_yaw * 2.0 * (1.0 - torch.cos(yaw_err))
                 + s.r_v * u[:, 0] ** 2 + s.r_omega * u[:, 1] ** 2
-                + s.w_traversability * (1.0 - footprint_mu) + s.w_clearance * deficit)
+                + s.w_traversability * (1.0 - footprint_mu) * torch.linalg.vector_norm(state[:, :2] - self._before, dim=1)
+                + s.w_clearance * deficit)
 
     def terminal_cost(self, states, actions):
         end = states[0, :, -1]

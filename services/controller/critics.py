@@ -4,7 +4,7 @@ Every critic maps a batch of rollouts to a cost per sample [K], summed over the 
   GoalTracking   sum ||x_i - x_i^r||^2_Q   (position, and heading toward the goal)
   ControlEffort  sum ||u_i||^2_R
   Terminal       ||x_N - x_N^r||^2_Q_N
-  Traversability W * sum F_mu,  F_mu = 1 - mean mu over the footprint points of a state
+  Traversability W * sum F_mu |p_i - p_i-1|,  F_mu = 1 - mean mu over the footprint points of a state
   Clearance      penalty for any footprint point on obstacle-like ground (mu below a threshold)
 (the footprint statistics come with the rollouts: services.controller.maps precomputes them per texel)
 Sums over time are written as reductions and matrix-vector products over [T, K] planes, with no
@@ -80,12 +80,17 @@ class ControlEffort:
 
 
 class Traversability:
+    """F_mu per metre driven, not per step: a cost per step charges the time spent on poor ground, so
+    standing at the edge of a snow field that must be crossed (slowly) costs less than crossing it,
+    and MPPI, seeing only its horizon, stops there."""
+
     def __init__(self, weight: float):
         self.weight = weight
 
     def __call__(self, c: CriticInput) -> torch.Tensor:
-        fp = c.rollouts.footprint_mu[1:]
-        return self.weight * (fp.shape[0] - fp.sum(0))
+        r = c.rollouts
+        step = torch.hypot(r.x[1:] - r.x[:-1], r.y[1:] - r.y[:-1])
+        return self.weight * ((1.0 - r.footprint_mu[1:]) * step).sum(0)
 
 
 class Clearance:

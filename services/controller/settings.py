@@ -39,9 +39,9 @@ class ControllerSettings(ServiceSettings):
     q_terminal: float = Field(8.0, ge=0)  # Q_N on (x, y) at the last step
     r_v: float = Field(0.05, ge=0)  # R on v^2 per step
     r_omega: float = Field(0.05, ge=0)  # R on omega^2 per step
-    w_traversability: float = Field(15.0, ge=0)  # W on F_mu = 1 - mean footprint mu, per step
+    w_traversability: float = Field(60.0, ge=0)  # W on F_mu = 1 - mean footprint mu, per metre driven
     w_clearance: float = Field(30.0, ge=0)  # per step on relu(clearance_mu - min footprint mu) / clearance_mu
-    clearance_mu: float = Field(0.3, ge=0, le=1)  # footprint points below this mu count as obstacle-like
+    clearance_mu: float = Field(0.2, ge=0, le=1)  # footprint points below this mu count as obstacle-like (snow, mud: 0.25-0.3)
     footprint_radius: float = Field(0.35, ge=0)  # m, circle of points around each state sampled for F_mu
     footprint_ring_points: int = Field(8, ge=0)  # points on that circle (plus the centre)
     memory_s: float = Field(8.0, ge=0)  # s an image map's ground is remembered on a BEV grid; 0 = use each map alone
