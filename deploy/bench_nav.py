@@ -132,8 +132,7 @@ def run(args: argparse.Namespace) -> int:
             table = {m: summarize(rs) for m, rs in per_method.items()}
             report["scenarios"][scenario] = table
             print_table(scenario, table)
-            world = next((r.world for rs in per_method.values() for r in rs if r.world is not None), None)
-            plot_missions([r for rs in per_method.values() for r in rs], world, out / f"nav_{scenario}.png",
+            plot_missions([r for rs in per_method.values() for r in rs], out / f"nav_{scenario}.png",
                           f"{scenario}: {', '.join(methods)}")
         if args.json_path:
             Path(args.json_path).write_text(json.dumps(report, indent=2, default=float))

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
             return 1
         print(f"operator UI: http://127.0.0.1:8080/?token={token}", flush=True)
         result = run_mission(session, keys, args.scenario, args.seed, args.model, time_limit_s=args.time_limit)
-        plot_missions([result], result.world, out / "trajectory.png",
+        plot_missions([result], out / "trajectory.png",
                       f"{args.scenario} seed {args.seed}: {result.outcome} in {result.time_s:.0f} s")
         (out / "result.json").write_text(json.dumps(result.summary(), indent=2, default=float))
         print(f"\noutcome: {result.outcome}  ({'success' if result.success else 'no success'})")

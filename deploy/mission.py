@@ -47,7 +47,18 @@ class MissionResult:
         return self.outcome == "reached" and self.collisions == 0 and not self.stuck and self.final_distance_m <= 1.0
 
     def summary(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if k not in ("trajectory", "world")} | {"success": self.success}
+        """The episode as JSON-ready values, its trajectory (x, y, yaw) thinned to about 10 cm steps."""
+        fields = {k: v for k, v in self.__dict__.items() if k not in ("trajectory", "world")}
+        return fields | {"success": self.success, "trajectory": _thinned(self.trajectory).round(3).tolist()}
+
+
+def _thinned(trajectory: np.ndarray, step_m: float = 0.1) -> np.ndarray:
+    """The poses of a trajectory at least step_m apart along it (the first and last always kept)."""
+    if len(trajectory) < 3:
+        return trajectory
+    travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trajectory[:, :2], axis=0), axis=1))])
+    keep = np.flatnonzero(np.diff(np.floor(travelled / step_m), prepend=-1.0) > 0)
+    return trajectory[np.unique(np.r_[keep, len(trajectory) - 1])]
 
 
 class _Watch:
@@ -220,33 +231,45 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
         watch.close()
 
 
-def plot_missions(results: list[MissionResult], world: Optional[TraversabilityMap], path, title: str) -> None:
+def plot_missions(results: list[MissionResult], path, title: str) -> None:
+    """One panel per world (scenario, seed): its true traction map under every method's trajectory there."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 7))
-    if world is not None:
-        h, w = world.mu.shape
-        r = world.resolution
-        extent = (world.origin_x - r / 2, world.origin_x + (w - 0.5) * r, world.origin_y - r / 2,
-                  world.origin_y + (h - 0.5) * r)
-        im = ax.imshow(world.mu, origin="lower", extent=extent, cmap="RdYlGn", vmin=0, vmax=1, alpha=0.8)
-        fig.colorbar(im, ax=ax, shrink=0.7, label="true traction mu")
-    colors: dict[str, str] = {}
+    worlds: dict[tuple[str, int], list[MissionResult]] = {}
     for res in results:
-        first = res.model not in colors
-        c = colors.setdefault(res.model, f"C{len(colors)}")
-        ax.plot(res.trajectory[:, 0], res.trajectory[:, 1], color=c, lw=1.8, label=res.model if first else None)
-        ax.plot(*res.start[:2], "o", color=c, ms=6)
-        ax.plot(*res.goal, "*", color="k", ms=14)
-        ax.add_patch(plt.Circle(res.goal, 1.0, fill=False, color="k", ls="--"))
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_title(title)
-    ax.set_aspect("equal")
-    ax.legend(loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+        worlds.setdefault((res.scenario, res.seed), []).append(res)
+    cols = min(len(worlds), 3)
+    rows = -(-len(worlds) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols + 1.2, 4.6 * rows + 0.6), squeeze=False)
+    colors: dict[str, str] = {}
+    image = None
+    for ax, ((scenario, seed), runs) in zip(axes.flat, worlds.items()):
+        world = next((r.world for r in runs if r.world is not None), None)
+        if world is not None:
+            h, w = world.mu.shape
+            r = world.resolution
+            extent = (world.origin_x - r / 2, world.origin_x + (w - 0.5) * r, world.origin_y - r / 2,
+                      world.origin_y + (h - 0.5) * r)
+            image = ax.imshow(world.mu, origin="lower", extent=extent, cmap="RdYlGn", vmin=0, vmax=1, alpha=0.8)
+        for res in runs:
+            c = colors.setdefault(res.model, f"C{len(colors)}")
+            ax.plot(res.trajectory[:, 0], res.trajectory[:, 1], color=c, lw=1.6,
+                    label=f"{res.model} ({'reached' if res.success else res.outcome})")
+        ax.plot(*runs[0].start[:2], "o", color="k", ms=6)
+        ax.plot(*runs[0].goal, "*", color="k", ms=14)
+        ax.add_patch(plt.Circle(runs[0].goal, 1.0, fill=False, color="k", ls="--"))
+        ax.set_title(f"{scenario} seed {seed}", fontsize=10)
+        ax.set_xlabel("x east (m)")
+        ax.set_ylabel("y north (m)")
+        ax.set_aspect("equal")
+        ax.legend(loc="upper right", fontsize=7)
+    for ax in axes.flat[len(worlds):]:
+        ax.axis("off")
+    if image is not None:
+        fig.colorbar(image, ax=axes, shrink=0.7, label="true traction mu")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=100)
     plt.close(fig)

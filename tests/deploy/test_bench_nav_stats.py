@@ -1,7 +1,12 @@
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 import numpy as np
 
+from common.messages import TraversabilityMap
 from deploy.bench_nav import summarize, wilson
-from deploy.mission import MissionResult
+from deploy.mission import MissionResult, plot_missions
 
 
 def _result(outcome, t=20.0, path=22.0, straight=20.0, collisions=0, stuck=False, final=0.5):
@@ -22,3 +27,32 @@ def test_summary_counts_only_clean_arrivals_as_success():
     assert s["episodes"] == 4 and s["success_rate"] == 0.25
     assert s["collisions"] == 1 and s["stuck"] == 1
     assert abs(s["path_ratio"] - 1.1) < 1e-9 and s["time_to_goal_s"] == 20.0
+
+
+def _world(fill: float) -> TraversabilityMap:
+    return TraversabilityMap(kind="bev", mu=np.full((12, 25), fill, np.float32), origin_x=-2.0, origin_y=-6.0,
+                             resolution=1.0)
+
+
+def test_plot_draws_each_world_under_its_own_episodes(tmp_path):
+    line = np.stack([np.linspace(0, 2, 200), np.zeros(200), np.zeros(200)], -1)
+    results = []
+    for seed, fill in ((0, 0.2), (1, 0.9)):
+        for model in ("wayfast", "geometric"):
+            r = _result("reached")
+            r.seed, r.model, r.trajectory, r.world = seed, model, line, _world(fill)
+            results.append(r)
+    path = tmp_path / "nav.png"
+    plot_missions(results, path, "two worlds")
+    image = plt.imread(path)
+    assert image.shape[1] > 1.5 * image.shape[0]  # two panels side by side
+    left, right = image[:, : image.shape[1] // 2, :3], image[:, image.shape[1] // 2:, :3]
+    # a low-traction world is drawn red, a high-traction one green: each panel shows its own world
+    assert left[..., 0].mean() - left[..., 1].mean() > right[..., 0].mean() - right[..., 1].mean() + 0.05
+
+
+def test_summary_keeps_a_thinned_trajectory():
+    r = _result("reached")
+    r.trajectory = np.stack([np.linspace(0, 2, 2001), np.zeros(2001), np.zeros(2001)], -1)
+    trail = np.array(r.summary()["trajectory"])
+    assert 20 <= len(trail) <= 22 and trail[0, 0] == 0.0 and trail[-1, 0] == 2.0
