@@ -298,6 +298,9 @@ class Node:
         return self._stop
 
     def set_status(self, status: str, **detail) -> None:
+        if status != self.status:  # transitions only: a service sets its status every cycle
+            level = logging.INFO if status == "ok" else logging.WARNING
+            self.log.log(level, "status %s -> %s %s", self.status, status, detail or "")
         self.status = status
         self.detail.update(detail)
 

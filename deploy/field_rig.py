@@ -142,7 +142,15 @@ class FieldRig:
                 if proc is not None and proc.poll() is not None:
                     raise RuntimeError(f"the {name} stack exited ({proc.returncode}); see {self.work / 'logs' / name}")
             time.sleep(0.1)
-        raise TimeoutError(f"{what}: not within {timeout:.0f} s (last: {probe.latest()})")
+        raise TimeoutError(f"{what}: not within {timeout:.0f} s (last: {probe.latest()})\n{self.log_tails()}")
+
+    def log_tails(self, lines: int = 6) -> str:
+        """The last lines of every service's log: what a timeout's message needs to say why."""
+        parts = []
+        for log in sorted((self.work / "logs").rglob("*.log")):
+            tail = log.read_text(errors="replace").splitlines()[-lines:]
+            parts.append(f"--- {log.relative_to(self.work)}\n" + "\n".join(tail))
+        return "\n".join(parts)
 
     # ------------------------------------------------------------------ teardown
     def stop(self, proc: subprocess.Popen, timeout: float = 15.0) -> Optional[int]:

@@ -1,8 +1,9 @@
 """What one host of the field network sees of the robot, as a timeline (run inside that host).
 
 Every `period` s it prints one JSON line: wall time, running counts of state, operator image and
-goal status samples, the latest state (x, y, v) and goal status, and, given a gateway URL, what
-the gateway shows the operator (online, e-stop). With `--goal-rtt N` it first times N goal `get`
+goal status samples, the latest state (x, y, v, status) and goal status (with its detail), each
+service's latest diagnostics (status and detail: why a robot that should drive does not), and,
+given a gateway URL, what the gateway shows the operator (online, e-stop). With `--goal-rtt N` it first times N goal `get`
 round trips as the operator CLI makes them (services.gateway.operator.goal). It stops on
 SIGINT/SIGTERM or after `--seconds`, closing its session.
 
@@ -21,7 +22,7 @@ from typing import Optional
 from common import keys as K
 from common.codec import DecodeError, decode
 from common.config import ZenohSettings
-from common.messages import GoalRequest, GoalStatus, OperatorImage, State
+from common.messages import Diagnostics, GoalRequest, GoalStatus, OperatorImage, State
 from common.node import QueryError
 from common.session import open_session
 
@@ -36,7 +37,16 @@ class Timeline:
         self.bytes = {key: 0 for key in WATCHED}
         self.state: Optional[State] = None
         self.goal: Optional[GoalStatus] = None
+        self.services: dict[str, dict] = {}
         self._lock = threading.Lock()
+
+    def on_diagnostics(self, sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), Diagnostics, str(sample.encoding))
+        except DecodeError:
+            return
+        with self._lock:
+            self.services[msg.service] = {"status": msg.status, **msg.detail}
 
     def on(self, key: str):
         cls = WATCHED[key]
@@ -61,8 +71,10 @@ class Timeline:
         with self._lock:
             s, g = self.state, self.goal
             return {"t": time.time(), "counts": dict(self.counts), "bytes": dict(self.bytes),
-                    "state": None if s is None else {"x": s.pose.x, "y": s.pose.y, "v": s.v, "stamp": s.stamp},
-                    "goal": None if g is None else {"status": g.status, "distance": g.distance}}
+                    "state": None if s is None else {"x": s.pose.x, "y": s.pose.y, "v": s.v, "mu": s.mu,
+                                                     "status": s.status, "stamp": s.stamp},
+                    "goal": None if g is None else {"status": g.status, "distance": g.distance, "detail": g.detail},
+                    "services": dict(self.services)}
 
 
 def gateway_view(url: str, token: str, timeout: float = 1.0) -> dict:
@@ -109,6 +121,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     keys = K.Keys(args.robot)
     timeline = Timeline()
     subs = [session.declare_subscriber(keys(key), timeline.on(key)) for key in WATCHED]
+    subs.append(session.declare_subscriber(keys.diagnostics(), timeline.on_diagnostics))
     try:
         if args.goal_rtt:
             print(json.dumps({"goal_rtt_ms": goal_round_trips(session, args.robot, args.goal_rtt)}), flush=True)

@@ -32,8 +32,8 @@ class PlanResult:
     rollout_costs: np.ndarray  # [n]
     cost_min: float
     cost_mean: float
-    best_mean_mu: float  # mean mu along the lowest-cost rollout
-    feasible: bool  # best_mean_mu >= feasible_mu
+    best_mean_mu: float  # mean mu along the lowest-cost rollout beyond the near field (all of it if it stays inside)
+    feasible: bool  # best_mean_mu >= feasible_mu, or the rollout never leaves the near field
     solve_ms: float
     samples: int
 
@@ -171,7 +171,15 @@ class MppiOptimizer:
             states = torch.stack((ro.x[:, idx] + origin[0], ro.y[:, idx] + origin[1], ro.yaw[:, idx]), -1)
             return states.permute(1, 0, 2).cpu().numpy()
 
-        best_mean_mu = float(r.mu[1:, best].mean())
+        # Near-field ground reads the estimator's mu for where the robot stands, which no plan can avoid:
+        # feasibility asks whether the map shows traversable ground beyond it. Judging the near field too
+        # would keep a robot whose estimate sits low at a standstill (a start-up transient, real mud;
+        # mu is unobservable until it moves) from ever trying to drive; a plan that stays inside is
+        # judged by its progress alone.
+        path_mu = r.mu[1:, best]
+        ahead = r.x[1:, best] ** 2 + r.y[1:, best] ** 2 > s.near_field_radius ** 2
+        leaves = bool(ahead.any())
+        best_mean_mu = float(path_mu[ahead].mean() if leaves else path_mu.mean())
         return PlanResult(
             trajectory=world(optimal, [0])[0],
             controls=U.T.cpu().numpy(),
@@ -180,7 +188,7 @@ class MppiOptimizer:
             cost_min=float(cost[best]),
             cost_mean=float(cost.mean()),
             best_mean_mu=best_mean_mu,
-            feasible=best_mean_mu >= s.feasible_mu,
+            feasible=best_mean_mu >= s.feasible_mu or not leaves,
             solve_ms=1e3 * (time.perf_counter() - t0),
             samples=self.K,
         )

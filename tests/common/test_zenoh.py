@@ -151,6 +151,18 @@ def test_diagnostics_and_liveliness(two_nodes):
     sub.undeclare()
 
 
+def test_status_transitions_are_logged_once_each(two_nodes, caplog):
+    _, b = two_nodes
+    with caplog.at_level("INFO", logger="wayfast.beta"):
+        for _ in range(3):
+            b.set_status("degraded", reason="map stale")
+        b.set_status("ok", reason="tracking")
+        b.set_status("ok", reason="tracking")
+    lines = [r.getMessage() for r in caplog.records if r.name == "wayfast.beta"]
+    assert lines == ["status ok -> degraded {'reason': 'map stale'}", "status degraded -> ok {'reason': 'tracking'}"]
+    assert [r.levelname for r in caplog.records if r.name == "wayfast.beta"] == ["WARNING", "INFO"]
+
+
 def test_timers_run_and_stop_cleanly(two_nodes):
     a, _ = two_nodes
     ticks = []

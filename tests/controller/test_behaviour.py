@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from common.messages import GoalRequest
-from controller_sim import bev_message, make_state
+from common.messages import GoalRequest, Pose3
+from controller_sim import bev_message, image_message, make_state
 from services.controller.behaviour import Navigator
 from services.controller.optimizer import MppiOptimizer
 from services.controller.settings import ControllerSettings
@@ -69,3 +69,19 @@ def test_reached_and_cancel(nav, open_map):
     assert nav.request(GoalRequest(action="set", x=2.0, y=0.0), state).accepted
     assert nav.request(GoalRequest(action="cancel", client="op"), state).status.status == "canceled"
     assert nav.tick(0.1, state, 0.0, open_map, 0.0, False).mode == "stopped"
+
+
+def test_a_low_traction_estimate_at_a_standstill_does_not_keep_the_robot_from_driving():
+    # The estimator's mu is unobservable while the robot stands; after a start-up transient it can
+    # sit far below the grass ahead. That estimate fills the near field the camera cannot see, and
+    # must not read as "no feasible plan": the map shows good ground beyond it.
+    s = ControllerSettings(samples=1024, device="cpu", seed=0)
+    nav = Navigator(s, MppiOptimizer(s, "cpu"))
+    state = make_state(0.0, 0.0, 0.0)
+    state.mu = 0.1
+    assert nav.request(GoalRequest(action="set", x=15.0, y=0.0), state).accepted
+    grass_ahead = nav.optimizer.prepare_map(
+        image_message(lambda x, y: np.full_like(x, 0.9, np.float32), Pose3(x=0.0, y=0.0, yaw=0.0)))
+    decisions = [nav.tick(0.1 * k, state, 0.0, grass_ahead, 0.0, False) for k in range(20)]
+    assert all(d.mode == "tracking" for d in decisions), [d.reason for d in decisions]
+    assert decisions[-1].v > 0.5
