@@ -113,6 +113,8 @@ class ControllerApp:
             self.node.set_status("ok", reason=d.reason)
         if d.status_changed:
             self._publish_status()
+            status = self.navigator.goal_status()
+            self.node.log.info("goal %s: %s (%.1f m to go)", status.status, status.detail, status.distance or 0.0)
 
     def _publish_status(self, only_if_changed: bool = False) -> None:
         if only_if_changed and not self.navigator.take_changed():

@@ -105,10 +105,13 @@ def test_goal_requests_are_validated_and_answered(stack):
     assert peer.goal(action="get").accepted
 
 
-def test_tracks_then_stops_within_a_period_of_stale_state(stack):
+def test_tracks_then_stops_within_a_period_of_stale_state(stack, caplog):
     app, peer = stack
+    caplog.set_level("INFO", logger="wayfast.controller")
     assert peer.goal(action="set", x=5.0, y=0.0).accepted
     assert peer.wait_for(lambda: moving(peer)), peer.cmds[-1]
+    # what the robot is doing toward its goal is in the service's log, for whoever reads it after a run
+    assert peer.wait_for(lambda: any(r.getMessage().startswith("goal active: tracking") for r in caplog.records))
     assert peer.wait_for(lambda: len(peer.plans) > 2)
     plan = peer.plans[-1]
     assert plan.trajectory.shape == (31, 3) and plan.samples == 256 and plan.solve_ms > 0
