@@ -121,6 +121,8 @@ class FieldRig:
 
     def probe(self, host: str, *extra: str) -> Probe:
         args = ["-m", "deploy.link_probe", self.zenoh(host).model_dump_json(), *extra]
+        if host == "robot":  # on board, diagnostics cost the field link nothing and say why the robot stands
+            args.append("--diagnostics")
         if host == "laptop":
             args += ["--gateway", f"http://127.0.0.1:{GATEWAY_PORT}", "--token", self.token]
         return Probe(self.spawn(host, args, stdout=subprocess.PIPE, text=True))

@@ -1,13 +1,14 @@
 """What one host of the field network sees of the robot, as a timeline (run inside that host).
 
 Every `period` s it prints one JSON line: wall time, running counts of state, operator image and
-goal status samples, the latest state (x, y, v, status) and goal status (with its detail), each
-service's latest diagnostics (status and detail: why a robot that should drive does not), and,
+goal status samples, the latest state (x, y, v, status) and goal status (with its detail), with
+`--diagnostics` each service's latest diagnostics (status and detail: why a robot that should drive
+does not; off by default, as they would add to what a probe across the field link measures), and,
 given a gateway URL, what the gateway shows the operator (online, e-stop). With `--goal-rtt N` it first times N goal `get`
 round trips as the operator CLI makes them (services.gateway.operator.goal). It stops on
 SIGINT/SIGTERM or after `--seconds`, closing its session.
 
-    python -m deploy.link_probe SETTINGS_JSON [--gateway URL --token T] [--goal-rtt N] [--seconds S]
+    python -m deploy.link_probe SETTINGS_JSON [--gateway URL --token T] [--goal-rtt N] [--seconds S] [--diagnostics]
 """
 from __future__ import annotations
 
@@ -113,6 +114,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--goal-rtt", type=int, default=0)
     p.add_argument("--period", type=float, default=0.25)
     p.add_argument("--seconds", type=float, default=3600.0)
+    p.add_argument("--diagnostics", action="store_true", help="also keep each service's latest diagnostics")
     args = p.parse_args(argv)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -121,7 +123,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     keys = K.Keys(args.robot)
     timeline = Timeline()
     subs = [session.declare_subscriber(keys(key), timeline.on(key)) for key in WATCHED]
-    subs.append(session.declare_subscriber(keys.diagnostics(), timeline.on_diagnostics))
+    if args.diagnostics:
+        subs.append(session.declare_subscriber(keys.diagnostics(), timeline.on_diagnostics))
     try:
         if args.goal_rtt:
             print(json.dumps({"goal_rtt_ms": goal_round_trips(session, args.robot, args.goal_rtt)}), flush=True)
