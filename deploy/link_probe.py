@@ -4,8 +4,8 @@ Every `period` s it prints one JSON line: wall time, running counts of state, op
 goal status samples, the latest state (x, y, v, status) and goal status (with its detail), with
 `--diagnostics` each service's latest diagnostics (status and detail: why a robot that should drive
 does not; off by default, as they would add to what a probe across the field link measures), and,
-given a gateway URL, what the gateway shows the operator (online, e-stop). With `--goal-rtt N` it first times N goal `get`
-round trips as the operator CLI makes them (services.gateway.operator.goal). It stops on
+given a gateway URL, what the gateway shows the operator (online, e-stop). With `--goal-rtt N` it
+first times N goal `get` round trips as the operator CLI makes them (services.gateway.operator.goal). It stops on
 SIGINT/SIGTERM or after `--seconds`, closing its session.
 
     python -m deploy.link_probe SETTINGS_JSON [--gateway URL --token T] [--goal-rtt N] [--seconds S] [--diagnostics]

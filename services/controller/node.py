@@ -83,14 +83,15 @@ class ControllerApp:
         self.node.log.warning("operator (%s) lost: %s", self.settings.operator_service,
                               "stopping" if stop else "continuing toward the accepted goal")
         if stop and self.navigator.cancel("operator lost (on_operator_lost: stop)"):
-            self._publish_status()
+            self._publish_status(changed=True)
 
     def _on_goal(self, req: GoalRequest) -> GoalReply:
         reply = self.navigator.request(req, self.state.get())
         if not reply.accepted and req.action == "set":
             self.node.stats.count("goal/rejected")
             self.node.log.info("goal rejected: %s", reply.reason)
-        self._publish_status(only_if_changed=True)
+        if self.navigator.take_changed():
+            self._publish_status(changed=True)
         return reply
 
     # ------------------------------------------------------------------ outputs
@@ -112,14 +113,14 @@ class ControllerApp:
         else:
             self.node.set_status("ok", reason=d.reason)
         if d.status_changed:
-            self._publish_status()
-            status = self.navigator.goal_status()
-            self.node.log.info("goal %s: %s (%.1f m to go)", status.status, status.detail, status.distance or 0.0)
+            self._publish_status(changed=True)
 
-    def _publish_status(self, only_if_changed: bool = False) -> None:
-        if only_if_changed and not self.navigator.take_changed():
-            return
-        self.goal_status.put(self.navigator.goal_status())
+    def _publish_status(self, changed: bool = False) -> None:
+        """Put the goal status; a change (tracking, turning, recovering, failed and why) also goes to the log."""
+        status = self.navigator.goal_status()
+        self.goal_status.put(status)
+        if changed:
+            self.node.log.info("goal %s: %s (%.1f m to go)", status.status, status.detail, status.distance or 0.0)
 
     def close(self) -> None:
         """Leave the robot with a zero command when the service goes down."""
