@@ -325,7 +325,10 @@ class TruthTerrain(Message):
     terrain: str
 
 
-@message("wayfast.EpisodeRequest")
+MAX_REALTIME_FACTOR = 50.0
+
+
+@message("wayfast.EpisodeRequest", version=2)
 class EpisodeRequest(Message):
     action: Literal["reset", "status"]
     scenario: Optional[str] = None
@@ -333,9 +336,11 @@ class EpisodeRequest(Message):
     start: Optional[Pose3] = None
     goal_x: Optional[float] = None
     goal_y: Optional[float] = None
+    # The episode's pace (sim seconds per wall second); None: the sim's configured realtime_factor.
+    realtime_factor: Optional[float] = Field(None, gt=0, le=MAX_REALTIME_FACTOR)
 
 
-@message("wayfast.EpisodeReply")
+@message("wayfast.EpisodeReply", version=2)
 class EpisodeReply(Message):
     ok: bool
     error: str = ""
@@ -348,3 +353,4 @@ class EpisodeReply(Message):
     collisions: int = 0
     stuck: bool = False
     world_size: float = 0.0
+    realtime_factor: Optional[float] = None  # the pace the episode runs at; None: as fast as it can

@@ -9,6 +9,11 @@ for its episodes perception is stopped and the benchmark itself republishes `tru
 `traversability` (deploy/oracle.py; truth stays out of the stack's services), and perception is
 started again for the next method that needs it. Success: within 1 m of the goal inside the time
 limit, no collision and not stuck.
+
+Each method's missions run at their own sim real-time factor (named in the episode request): TravNet
+needs the sim at half real time to keep up on a 2-core CPU, the baselines' perception does not.
+Results are in sim seconds, so the pace changes how long the benchmark takes, not what it measures,
+as long as every service keeps up (the sim reports `degraded` when it cannot hold its pace).
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ import zenoh
 from common.cli_options import client_settings
 from common.config import read_profile
 from common.keys import Keys
+from common.messages import MAX_REALTIME_FACTOR
 from common.session import open_session
 from deploy import oracle
 from deploy.launcher import Launcher
@@ -32,7 +38,36 @@ from deploy.mission import MissionResult, plot_missions, run_mission, wait_for_p
 
 # The model id of each method's maps: perception's models, and the benchmark's own truth relay.
 METHOD_MODELS = {"wayfast": "default", "geometric": "geometric", "blind": "blind", "oracle": oracle.MODEL_ID}
+# Sim real-time factor per method: what the whole stack keeps up with on a 2-core CPU.
+METHOD_RTF = {"wayfast": 0.5, "geometric": 1.0, "blind": 1.0, "oracle": 1.0}
 PERCEPTION = "perception"
+
+
+def parse_rtf(spec: str, methods: list[str]) -> dict[str, float]:
+    """`--rtf`: one factor for every method ("0.5"), or per method ("wayfast=0.4,geometric=0.8"; the
+    methods not named keep METHOD_RTF's)."""
+    try:
+        if "=" not in spec:
+            return {m: _factor(spec) for m in methods}
+        named = {}
+        for item in spec.split(","):
+            method, sep, value = item.partition("=")
+            if not sep:
+                raise ValueError(f"{item!r} is not METHOD=FACTOR")
+            named[method.strip()] = _factor(value)
+    except ValueError as exc:
+        raise SystemExit(f"--rtf {spec!r}: {exc}") from None
+    unknown = set(named) - set(METHOD_RTF)
+    if unknown:
+        raise SystemExit(f"--rtf names unknown methods {sorted(unknown)}")
+    return {m: named.get(m, METHOD_RTF[m]) for m in methods}
+
+
+def _factor(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value <= MAX_REALTIME_FACTOR:
+        raise ValueError(f"a real-time factor is in (0, {MAX_REALTIME_FACTOR:g}], not {value:g}")
+    return value
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -89,17 +124,18 @@ def run(args: argparse.Namespace) -> int:
     unknown = [m for m in methods if m not in METHOD_MODELS]
     if unknown:
         raise SystemExit(f"unknown methods {unknown}; choose from {sorted(METHOD_MODELS)}")
+    rtf = parse_rtf(args.rtf, methods)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = open(out / "services.log", "w")
     stack = [s for s in read_profile(args.profile).get("services", []) if s != "gateway"]  # no operator needed
-    launcher = Launcher(args.profile, services=stack, overrides=[f"sim.realtime_factor={args.rtf}"],
+    launcher = Launcher(args.profile, services=stack, overrides=[f"sim.realtime_factor={min(rtf.values())}"],
                         log_dir=out / "logs", console=log)
     launcher.start()
     settings = client_settings(argparse.Namespace(profile=args.profile, connect=None, robot=None))
     session = open_session(settings.zenoh)
     keys = Keys(settings.robot)
-    report: dict = {"scenarios": {}, "episodes": []}
+    report: dict = {"scenarios": {}, "realtime_factor": rtf, "episodes": []}
     try:
         services = [c.name for c in launcher.children if c.name != "router"]
         missing = wait_for_services(session, keys, services, timeout=180)
@@ -121,14 +157,15 @@ def run(args: argparse.Namespace) -> int:
                     with oracle.OracleMap(session, settings) if is_oracle else contextlib.nullcontext():
                         result = run_mission(session, keys, scenario, seed, METHOD_MODELS[method],
                                              time_limit_s=args.time_limit, progress=lambda s: None,
-                                             select_model=not is_oracle)
+                                             select_model=not is_oracle, realtime_factor=rtf[method])
                     result.model = method
                     per_method[method].append(result)
                     report["episodes"].append(result.summary())
                     done += 1
                     eta = (time.monotonic() - started) / done * (total - done)
                     print(f"[{done}/{total}] {scenario} seed {seed} {method:9s}: {result.outcome:9s} "
-                          f"{result.time_s:5.1f} s  (eta {eta / 60:.0f} min)", flush=True)
+                          f"{result.time_s:5.1f} s in {result.wall_s:5.1f} s wall at rtf {rtf[method]:g}  "
+                          f"(eta {eta / 60:.0f} min)", flush=True)
             table = {m: summarize(rs) for m, rs in per_method.items()}
             report["scenarios"][scenario] = table
             print_table(scenario, table)
@@ -153,8 +190,9 @@ def register(benches) -> None:
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=100, help="first episode seed (seeds not used for training)")
     p.add_argument("--time-limit", type=float, default=120.0, help="sim seconds per mission")
-    p.add_argument("--rtf", type=float, default=0.5,
-                   help="sim real-time factor: at 0.5 the whole stack keeps up on a 2-core CPU (as make demo)")
+    p.add_argument("--rtf", default=",".join(f"{m}={r:g}" for m, r in METHOD_RTF.items()),
+                   help="sim real-time factor, for every method (0.5) or per method (wayfast=0.5,geometric=1); "
+                        "the default is what the stack keeps up with on a 2-core CPU")
     p.add_argument("--out", default="out/bench_nav")
     p.add_argument("--json", dest="json_path")
     p.set_defaults(func=run)

@@ -39,6 +39,8 @@ class MissionResult:
     collisions: int
     stuck: bool
     mean_true_mu: float
+    realtime_factor: Optional[float]  # the pace asked of the sim (None: as fast as it can)
+    wall_s: float  # wall seconds the mission took, for time_s sim seconds
     trajectory: np.ndarray = field(repr=False)
     world: Optional[TraversabilityMap] = field(default=None, repr=False)
 
@@ -173,14 +175,17 @@ def use_model(session: zenoh.Session, keys: K.Keys, name: str, timeout: float = 
 
 def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, model: str,
                 time_limit_s: float = 180.0, progress: Callable[[str], None] = print,
-                goal: Optional[tuple[float, float]] = None, select_model: bool = True) -> MissionResult:
+                goal: Optional[tuple[float, float]] = None, select_model: bool = True,
+                realtime_factor: Optional[float] = None) -> MissionResult:
     """One mission driven on the maps of `model` (their model_id); perception is switched to it unless
-    `select_model` is False (the maps come from elsewhere, as the navigation benchmark's oracle)."""
+    `select_model` is False (the maps come from elsewhere, as the navigation benchmark's oracle).
+    The sim runs it at `realtime_factor` (None: the sim's own setting)."""
     watch = _Watch(session, keys)
     try:
         map_id = use_model(session, keys, model).active.name if select_model else model
         request = EpisodeRequest(action="reset", scenario=scenario, seed=seed,
-                                 goal_x=None if goal is None else goal[0], goal_y=None if goal is None else goal[1])
+                                 goal_x=None if goal is None else goal[0], goal_y=None if goal is None else goal[1],
+                                 realtime_factor=realtime_factor)
         episode = query(session, keys(K.SIM_EPISODE), request, EpisodeReply, timeout=60.0)
         if not episode.ok:
             raise RuntimeError(f"sim refused the episode: {episode.error}")
@@ -194,7 +199,7 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
         if not reply.accepted:
             raise RuntimeError(f"goal refused: {reply.reason}")
         progress(f"{scenario} seed {seed} [{model}]: start ({start[0]:.1f}, {start[1]:.1f}) -> goal ({gx:.1f}, {gy:.1f})")
-        t0 = watch.sim_time
+        t0, wall0 = watch.sim_time, time.monotonic()
         last_print = time.monotonic()
         outcome = "timeout"
         while watch.sim_time - t0 < time_limit_s:
@@ -208,7 +213,7 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
                 progress(f"  t={watch.sim_time - t0:5.1f} s  status={status.status if status else '-':8s} "
                          f"distance={d:5.1f} m")
             time.sleep(0.1)
-        elapsed = watch.sim_time - t0
+        elapsed, wall = watch.sim_time - t0, time.monotonic() - wall0
         query(session, keys(K.GOAL), GoalRequest(action="cancel", client="mission"), GoalReply)
         final = query(session, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply, timeout=30.0)
         with watch.lock:
@@ -225,7 +230,8 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
                              time_s=elapsed, path_length_m=float(np.linalg.norm(steps, axis=1).sum()),
                              straight_m=math.hypot(gx - start[0], gy - start[1]), final_distance_m=final_distance,
                              collisions=final.collisions, stuck=final.stuck,
-                             mean_true_mu=float(np.mean(mus)) if mus else float("nan"), trajectory=trail,
+                             mean_true_mu=float(np.mean(mus)) if mus else float("nan"),
+                             realtime_factor=episode.realtime_factor, wall_s=wall, trajectory=trail,
                              world=watch.world)
     finally:
         watch.close()

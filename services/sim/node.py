@@ -3,8 +3,9 @@
 One physics thread owns the world (and its GL context): every clock tick it applies the latest
 cmd_vel (or stops when that is older than `cmd_timeout` sim seconds), steps the physics, publishes
 `clock`, then whichever sensors and truth are due in sim time. It paces itself to
-`realtime_factor`, or runs as fast as it can with `fast`. Episode requests (keys.SIM_EPISODE)
-are handed to that thread and answered once it has reset the world.
+`realtime_factor` (or the pace an episode request names, for that episode), or runs as fast as it
+can with `fast`. Episode requests (keys.SIM_EPISODE) are handed to that thread and answered once
+it has reset the world.
 """
 from __future__ import annotations
 
@@ -54,6 +55,7 @@ class SimService:
         self._status_lock = threading.Lock()
         self._status: Optional[EpisodeReply] = None
         self._frame: Optional[tuple[Future, float]] = None  # a camera frame being drawn, its capture time
+        self._realtime_factor = self.settings.realtime_factor  # of the running episode; the physics thread's
         self._pub_clock = node.publisher(K.CLOCK, Clock, express=True, drop_when_congested=True)  # never stalls physics
         self._pub_imu = node.publisher(K.IMU, Imu)
         self._pub_gnss = node.publisher(K.GNSS, GnssFix)
@@ -139,12 +141,12 @@ class SimService:
                 wall = time.monotonic()
                 if wall - rtf_wall >= 1.0:
                     rtf = (now - rtf_sim) / (wall - rtf_wall)
-                    behind = not s.fast and rtf < SLOW_SHARE * s.realtime_factor
+                    behind = not s.fast and rtf < SLOW_SHARE * self._realtime_factor
                     self.node.set_status("degraded" if behind else "ok", rtf=round(rtf, 3),
                                          reason="slower than the requested real-time factor" if behind else "")
                     rtf_wall, rtf_sim = wall, now
                 if not s.fast:
-                    ahead = wall0 + (now - sim0) / s.realtime_factor - wall
+                    ahead = wall0 + (now - sim0) / self._realtime_factor - wall
                     if ahead > 0:
                         self.node.stopping.wait(ahead)
                     elif ahead < -MAX_LAG_S:
@@ -226,9 +228,11 @@ class SimService:
             return
         with self._cmd_lock:
             self._cmd = None
+        self._realtime_factor = req.realtime_factor or self.settings.realtime_factor
         self._sim_time = world.time
         self._publish_episode_start(world)
-        self.node.log.info("episode reset: %s seed %d", world.scenario.name, world.scenario.seed)
+        self.node.log.info("episode reset: %s seed %d, real-time factor %g", world.scenario.name,
+                           world.scenario.seed, self._realtime_factor)
         with self._status_lock:
             job.reply = self._status.model_copy()
         job.done.set()
@@ -239,7 +243,8 @@ class SimService:
         reply = EpisodeReply(ok=True, scenario=ep.scenario, seed=ep.seed, sim_time=world.time,
                              start=Pose3(x=x, y=y, yaw=yaw), goal_x=ep.goal[0] if ep.goal else None,
                              goal_y=ep.goal[1] if ep.goal else None, collisions=ep.collisions, stuck=ep.stuck,
-                             world_size=world.scenario.size)
+                             world_size=world.scenario.size,
+                             realtime_factor=None if self.settings.fast else self._realtime_factor)
         with self._status_lock:
             self._status = reply
 

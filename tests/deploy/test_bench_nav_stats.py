@@ -3,16 +3,18 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+import pytest
 
 from common.messages import TraversabilityMap
-from deploy.bench_nav import summarize, wilson
+from deploy.bench_nav import METHOD_RTF, parse_rtf, summarize, wilson
 from deploy.mission import MissionResult, plot_missions
 
 
 def _result(outcome, t=20.0, path=22.0, straight=20.0, collisions=0, stuck=False, final=0.5):
     return MissionResult(outcome=outcome, scenario="s", seed=0, model="m", start=(0, 0, 0), goal=(20, 0), time_s=t,
                          path_length_m=path, straight_m=straight, final_distance_m=final, collisions=collisions,
-                         stuck=stuck, mean_true_mu=0.8, trajectory=np.zeros((2, 3)))
+                         stuck=stuck, mean_true_mu=0.8, realtime_factor=1.0, wall_s=t,
+                         trajectory=np.zeros((2, 3)))
 
 
 def test_wilson_interval_known_values():
@@ -56,3 +58,13 @@ def test_summary_keeps_a_thinned_trajectory():
     r.trajectory = np.stack([np.linspace(0, 2, 2001), np.zeros(2001), np.zeros(2001)], -1)
     trail = np.array(r.summary()["trajectory"])
     assert 20 <= len(trail) <= 22 and trail[0, 0] == 0.0 and trail[-1, 0] == 2.0
+
+
+def test_rtf_is_one_factor_or_one_per_method():
+    methods = ["wayfast", "geometric", "oracle"]
+    assert parse_rtf("0.8", methods) == {"wayfast": 0.8, "geometric": 0.8, "oracle": 0.8}
+    assert parse_rtf("geometric=2", methods) == {"wayfast": METHOD_RTF["wayfast"], "geometric": 2.0,
+                                                  "oracle": METHOD_RTF["oracle"]}
+    for bad in ("0", "fast", "wayfast=0.5,moon=1", "wayfast", "wayfast=-1", "geometric=1e9"):
+        with pytest.raises(SystemExit):
+            parse_rtf(bad, methods)

@@ -124,6 +124,28 @@ def test_episode_reset_through_the_queryable(sim):
         rec.close()
 
 
+def test_an_episode_runs_at_the_pace_its_request_names(sim):
+    service, client = sim(render=False, scenario="uniform:grass", realtime_factor=1.0)
+    keys = K.Keys(ROBOT)
+
+    def pace(realtime_factor):
+        reply = query(client, keys(K.SIM_EPISODE), EpisodeRequest(action="reset", realtime_factor=realtime_factor),
+                      EpisodeReply, timeout=30)
+        assert reply.ok, reply.error
+        time.sleep(0.3)  # pacing restarts at the reset
+        sim0, wall0 = service.world.time, time.monotonic()
+        time.sleep(1.5)
+        return reply.realtime_factor, (service.world.time - sim0) / (time.monotonic() - wall0)
+
+    asked, fast = pace(4.0)
+    assert asked == 4.0
+    configured, normal = pace(None)  # an episode that names no pace runs at the configured one
+    assert configured == 1.0
+    assert normal == pytest.approx(1.0, rel=0.3) and fast > 2.0 * normal, (fast, normal)
+    with pytest.raises(ValueError):
+        EpisodeRequest(action="reset", realtime_factor=0.0)
+
+
 def test_stale_command_stops_the_robot(sim):
     service, client = sim(render=False, scenario="uniform:grass", realtime_factor=1.0)
     keys = K.Keys(ROBOT)
