@@ -33,6 +33,9 @@ def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
     rx1, tx1 = rig.net.bytes("robot")
     last = probe.latest()
     dt = last["t"] - first["t"]
+    if dt <= 0:
+        raise RuntimeError(f"the laptop probe sent nothing for {seconds:.0f} s (exit code {probe.proc.poll()})\n"
+                           f"{rig.log_tails()}")
     rate = lambda key: (last["counts"][key] - first["counts"][key]) / dt
     image_bytes = (last["bytes"][IMAGE] - first["bytes"][IMAGE]) / max(1, last["counts"][IMAGE] - first["counts"][IMAGE])
     return {"state_hz_at_laptop": rate(STATE), "image_hz_at_laptop": rate(IMAGE), "goal_status_hz": rate(STATUS),

@@ -115,11 +115,12 @@ def test_bad_inputs_are_counted_and_state_stays_finite():
         problem = app.core.horizon.problem
         real_solve = problem.solve
 
-        held_mu = []  # the estimate as the first failing solve begins (a solve already running may still land)
+        # The estimate as each failing solve begins. A good solve still in flight at the swap may land
+        # during the first one, so the estimate is held from the second on.
+        held_mu = []
 
         def failing_solve(window, w0, solver="gn"):
-            if not held_mu:
-                held_mu.append(app.core.horizon.estimate.m[0])
+            held_mu.append(app.core.horizon.estimate.m[0])
             sol = real_solve(window, w0, solver)
             return Solution(states=np.full_like(sol.states, np.nan), m=np.full(3, np.nan), cost=math.inf,
                             iterations=sol.iterations, success=False, solve_ms=sol.solve_ms,
@@ -134,13 +135,13 @@ def test_bad_inputs_are_counted_and_state_stays_finite():
             return recorder.diagnostics[-1] if recorder.diagnostics else None
 
         assert wait_for(lambda: latest_diag() is not None and latest_diag().status == "degraded"
-                        and latest_diag().counters.get("nmhe/failed", 0) > 0, 3.0)
+                        and latest_diag().counters.get("nmhe/failed", 0) > 0 and len(held_mu) >= 3, 3.0)
         diag = latest_diag()
         counters = diag.counters
         assert counters.get("rejected/sensors/imu", 0) == sent["nan"] + sent["dup"] and sent["nan"] >= 5
         assert counters.get("rejected/sensors/gnss", 0) == sent["ooo"] + sent["schema"] and sent["ooo"] >= 2
         assert "nmhe" in diag.detail["estimator"]
-        assert app.core.horizon.estimate.m[0] == held_mu[0]
+        assert app.core.horizon.estimate.m[0] == held_mu[1] and set(held_mu[1:]) == {held_mu[1]}, held_mu
         assert recorder.all_finite()
         statuses = [s.status for s in recorder.states]
         assert "ok" in statuses and statuses[-1] == "degraded"

@@ -19,7 +19,8 @@ def test_link_budget_and_degradation_under_a_cap(tmp_path):
                            "--view-hz", "10", "--view-width", "424", "--view-quality", "95", "--cap", "512kbit",
                            "--seconds", "10", "--out", str(tmp_path / "bench"), "--json", str(out)],
                           capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # All of stderr: the error (which wait ran out) comes before the service logs' tails.
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr
     r = json.loads(out.read_text())
     assert set(r) >= {"goal_rtt_ms_p50", "state_hz_at_laptop", "link_bytes_per_s", "capped"}
     assert r["goal_round_trips"] == 20 and 0 < r["goal_rtt_ms_p50"] < 1000
