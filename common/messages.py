@@ -325,7 +325,8 @@ class TruthTerrain(Message):
     terrain: str
 
 
-MAX_REALTIME_FACTOR = 50.0
+# Sim seconds per wall second an episode may ask for.
+RealtimeFactor = Annotated[float, Field(gt=0, le=50.0)]
 
 
 @message("wayfast.EpisodeRequest", version=2)
@@ -337,7 +338,7 @@ class EpisodeRequest(Message):
     goal_x: Optional[float] = None
     goal_y: Optional[float] = None
     # The episode's pace (sim seconds per wall second); None: the sim's configured realtime_factor.
-    realtime_factor: Optional[float] = Field(None, gt=0, le=MAX_REALTIME_FACTOR)
+    realtime_factor: Optional[RealtimeFactor] = None
 
 
 @message("wayfast.EpisodeReply", version=2)

@@ -26,11 +26,12 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
+from pydantic import TypeAdapter, ValidationError
 
 from common.cli_options import client_settings
 from common.config import read_profile
 from common.keys import Keys
-from common.messages import MAX_REALTIME_FACTOR
+from common.messages import RealtimeFactor
 from common.session import open_session
 from deploy import oracle
 from deploy.launcher import Launcher
@@ -64,10 +65,10 @@ def parse_rtf(spec: str, methods: list[str]) -> dict[str, float]:
 
 
 def _factor(text: str) -> float:
-    value = float(text)
-    if not 0.0 < value <= MAX_REALTIME_FACTOR:
-        raise ValueError(f"a real-time factor is in (0, {MAX_REALTIME_FACTOR:g}], not {value:g}")
-    return value
+    try:
+        return TypeAdapter(RealtimeFactor).validate_python(float(text))
+    except ValidationError as exc:
+        raise ValueError(f"{text}: {exc.errors()[0]['msg']}") from None
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -171,9 +172,10 @@ def run(args: argparse.Namespace) -> int:
             print_table(scenario, table)
             plot_missions([r for rs in per_method.values() for r in rs], out / f"nav_{scenario}.png",
                           f"{scenario}: {', '.join(methods)}")
+        report["wall_s"] = time.monotonic() - started
         if args.json_path:
             Path(args.json_path).write_text(json.dumps(report, indent=2, default=float))
-        print(f"\nplots in {out}/nav_<scenario>.png")
+        print(f"\n{total} missions in {report['wall_s'] / 60:.0f} min; plots in {out}/nav_<scenario>.png")
         return 0
     finally:
         session.close()
