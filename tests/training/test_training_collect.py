@@ -28,6 +28,12 @@ def classes_along(scenario, start, goal, step=0.1):
     return {scenario.terrain_at(float(x), float(y)) for x, y in zip(xs, ys)}
 
 
+def aims_at(scenario, plan, target) -> bool:
+    """The straight drive meets the target, the border wall (which terrain_at does not know) included."""
+    beyond_border = max(abs(plan.goal[0]), abs(plan.goal[1])) > scenario.size / 2 - 0.1
+    return target in classes_along(scenario, plan.start[:2], plan.goal) or (target == "wall" and beyond_border)
+
+
 def test_exploration_drives_across_what_it_aims_at():
     scenario = terrain.make_scenario("mixed", 1)
     rng = np.random.default_rng(0)
@@ -37,7 +43,7 @@ def test_exploration_drives_across_what_it_aims_at():
         target = plan.kind.split(":")[1]
         kinds.add(target)
         assert plan.model == "blind"
-        assert target in classes_along(scenario, plan.start[:2], plan.goal)
+        assert aims_at(scenario, plan, target)
         heading = math.atan2(plan.goal[1] - plan.start[1], plan.goal[0] - plan.start[0])
         assert abs(math.remainder(heading - plan.start[2], 2 * math.pi)) < 1e-6  # starts facing it
         assert scenario.terrain_at(*plan.start[:2]) not in SOLID
@@ -68,12 +74,25 @@ def test_exploration_keeps_every_kind_in_its_share_border_wall_included():
         if plan.kind == "explore:wall":
             walls.append(plan)
     assert sum(explored.values()) == 40
-    for kind, share in EXPLORE_SHARE.items():
-        assert abs(explored[kind] - share * 40) <= 2, (kind, explored)
+    assert explored["building"] == 0  # mixed worlds have none: the other kinds share its part
+    present = {k: v for k, v in EXPLORE_SHARE.items() if k != "building"}
+    for kind, share in present.items():
+        assert abs(explored[kind] - share / sum(present.values()) * 40) <= 2, (kind, explored)
     face = scenario.size / 2 - 0.1
     for plan in walls:  # aimed through the border's inner face, the goal out of reach behind it
         assert max(abs(plan.goal[0]), abs(plan.goal[1])) > face
         assert math.dist(plan.start[:2], plan.goal) <= 10.0 + 2.0 + 1e-6
+
+
+def test_urban_exploration_pushes_into_buildings_and_walls():
+    scenario = terrain.make_scenario("urban", 1)
+    rng = np.random.default_rng(4)
+    explored = Counter()
+    for _ in range(30):
+        plan = plan_episode(scenario, rng, explore=True, explored=explored)
+        target = plan.kind.split(":")[1]
+        assert aims_at(scenario, plan, target), plan
+    assert explored["building"] >= 2 and explored["wall"] >= 2, explored
 
 
 def test_errands_stay_in_the_world_and_clear_of_obstacles():

@@ -5,7 +5,7 @@ stack is already running. Episodes follow each other without resets (sim time an
 track run on) and alternate between
 - errands: a random goal 6-15 m away, and
 - exploration, as a person with a joystick would: straight across a nearby patch of snow, mud, sand
-  or tall grass, or into an obstacle, the border wall included (recorded pushing against it, then
+  or tall grass, or into an obstacle (tree, rock, wall or building), the border wall included (recorded pushing against it, then
   backing off unrecorded); every kind keeps its share of exploration (EXPLORE_SHARE).
 Driver `controller`: MPPI drives (errands with the geometric or blind model, exploration with blind,
 so it goes through patches instead of around them); `teleop`: collect itself steers straight at
@@ -43,7 +43,7 @@ from services.perception.training.recording import RecordingWriter
 from services.perception.training.settings import CollectSettings
 
 HARD_GROUND = ("snow", "mud", "sand", "tallgrass")
-SOLID = ("tree", "rock", "wall")
+SOLID = ("tree", "rock", "wall", "building")
 # Share of exploration episodes per kind: mostly low-traction ground (what geometry cannot see), and
 # enough bumps into each kind of obstacle that the network learns them all.
 EXPLORE_SHARE = {**{k: 0.6 / len(HARD_GROUND) for k in HARD_GROUND}, **{k: 0.4 / len(SOLID) for k in SOLID}}
