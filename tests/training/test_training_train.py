@@ -96,6 +96,24 @@ def test_resume_continues_from_the_saved_epoch(tiny_data, tmp_path):
     assert card["training_data"]["epochs"] == 3
 
 
+def test_fine_tuning_starts_from_the_checkpoint_it_names(tiny_data, tmp_path):
+    base = tmp_path / "base.pt"
+    s = TrainSettings(epochs=1, batch_size=4, width=64, height=48, flip_p=0.0, jitter=0.0, half=False)
+    train(tiny_data, base, s, device="cpu", max_steps=1, progress=False, threads=1)
+    tuned = tmp_path / "tuned.pt"
+    train(tiny_data, tuned, s.model_copy(update={"init": str(base), "lr": 1e-12}), device="cpu", max_steps=1,
+          progress=False, threads=1)
+    (before, _), (after, card) = ckpt.load(base), ckpt.load(tuned)
+    # A fresh start (seeded as `base` was) would sit one Adam step (~lr = 1e-4) away from it; BatchNorm
+    # statistics move in any case, so only the weights are compared.
+    for name, weight in before.named_parameters():
+        assert torch.allclose(dict(after.named_parameters())[name], weight, atol=1e-6), name
+    assert card["training_data"]["init"] == str(base)
+    with pytest.raises(ValueError, match="rgbd TravNet"):
+        train(tiny_data, tmp_path / "rgb.pt", s.model_copy(update={"init": str(base), "variant": "rgb"}),
+              device="cpu", max_steps=1, progress=False, threads=1)
+
+
 @pytest.mark.slow
 def test_torchrun_two_processes_train_with_ddp(tiny_data, tmp_path):
     import subprocess

@@ -71,6 +71,8 @@ def register(commands, benches) -> None:
     learn.add_argument("--ship", action="store_true", help="also copy the model to the shipped default checkpoint")
     learn.add_argument("--driver", choices=("auto", "controller", "teleop"),
                        help="how collect drives (default: quick teleop, paper auto; see `wayfast collect --help`)")
+    learn.add_argument("--init", help="fine-tune this checkpoint ('default': the shipped one) instead of starting afresh")
+    learn.add_argument("--lr", type=float, help="override the preset's learning rate")
     learn.add_argument("--profile", default="sim")
     learn.set_defaults(func=cmd_learn)
 
@@ -85,6 +87,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", choices=("rgbd", "rgb"), default="rgbd")
     p.add_argument("--outputs", type=int, choices=(1, 2), default=1, help="1: mu, 2: mu and nu")
     p.add_argument("--pretrained", help="local ImageNet ResNet-18 weights for the encoder")
+    p.add_argument("--init", help="TravNet checkpoint to start from ('default': the shipped one), to fine-tune on new data")
     p.add_argument("--full-precision", action="store_true", help="store float32 weights (default float16)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, help="torch CPU threads")
@@ -121,7 +124,14 @@ def train_settings(args):
 
     return TrainSettings(epochs=args.epochs, batch_size=args.batch_size, width=args.width, height=args.height,
                          lr=args.lr, workers=args.workers, variant=args.variant, outputs=args.outputs,
-                         pretrained=args.pretrained, half=not args.full_precision, seed=args.seed)
+                         pretrained=args.pretrained, init=checkpoint_path(args.init), half=not args.full_precision,
+                         seed=args.seed)
+
+
+def checkpoint_path(name: str | None) -> str | None:
+    from services.perception.models import DEFAULT_CHECKPOINT
+
+    return str(DEFAULT_CHECKPOINT) if name == "default" else name
 
 
 def cmd_train(args) -> int:
@@ -197,4 +207,5 @@ def cmd_learn(args) -> int:
     from services.perception.training.learn import learn
 
     return learn(args.preset, args.work, minutes=args.minutes, epochs=args.epochs, start=args.start,
-                 push=not args.no_push, ship=args.ship, profile=args.profile, driver=args.driver)
+                 push=not args.no_push, ship=args.ship, profile=args.profile, driver=args.driver,
+                 init=checkpoint_path(args.init), lr=args.lr)

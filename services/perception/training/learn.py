@@ -1,14 +1,18 @@
 """`wayfast learn`: collect -> dataset -> train -> evaluate -> push, in one command.
 
-Presets (all other settings as in the paper):
-- paper: 60 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
-- quick: fits a 2-core CPU in about an hour: 12 sim minutes of driving (12-25 wall minutes with sim
-  and estimator on 2 cores; at most 1440 frames at 2 fps), training at 212x120 (half the resolution
+Both presets drive in mixed worlds (every ground class, trees and rocks) and, for a quarter of the
+time, in urban ones (walls and buildings, which mixed worlds lack). Presets (all other settings as in
+the paper):
+- paper: 60 + 20 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
+- quick: fits a 2-core CPU in about an hour: 12 + 4 sim minutes of driving (12-25 wall minutes with sim
+  and estimator on 2 cores; at most 1920 frames at 2 fps), training at 212x120 (half the resolution
   each way: 8.8 instead of 34 GFLOP per image and step) for 10 epochs with lr 5e-4 instead of 1e-4
   (few steps from scratch: no ImageNet weights offline), evaluation on 30 frames of each of two sim
   worlds whose seeds were not driven in. The checkpoint still runs at 424x240 (fully convolutional).
   It drives by teleop (straight at each goal): MPPI with 2048 samples on 2 shared cores moves the
   robot too slowly to gather much experience per sim minute.
+`--init` fine-tunes a checkpoint instead of starting from scratch (with `--from dataset` after more
+driving, say, or a few epochs at a lower `--lr`).
 """
 from __future__ import annotations
 
@@ -16,11 +20,23 @@ import argparse
 import json
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 from services.perception.training.settings import CollectSettings, DatasetSettings, TrainSettings
+
+
+@dataclass(frozen=True)
+class Drive:
+    """One collect run: a share of the driving, in worlds of one scenario."""
+
+    scenario: str
+    share: float  # of the preset's minutes
+    seeds: tuple[int, ...]
+
+
+DRIVES = (Drive("mixed", 0.75, (1, 2, 3, 4, 5)), Drive("urban", 0.25, (1, 2, 3, 4)))
 
 
 @dataclass(frozen=True)
@@ -33,14 +49,14 @@ class Preset:
     lr: float = 1e-4
     driver: str = "auto"
     eval_seeds: tuple[int, ...] = (101, 102)
-    collect_seeds: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
+    drives: tuple[Drive, ...] = DRIVES
 
 
 PRESETS = {
-    "quick": Preset(minutes=12.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
-    "paper": Preset(minutes=60.0, epochs=50, width=424, height=240, eval_frames=100),
+    "quick": Preset(minutes=16.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
+    "paper": Preset(minutes=80.0, epochs=50, width=424, height=240, eval_frames=100),
 }
-SCENARIO = "mixed"
+EVAL_SCENARIO = "mixed"
 
 
 def push_model(path: Path, profile: str = "sim", name: Optional[str] = None, timeout: float = 60.0) -> str:
@@ -77,7 +93,8 @@ STAGES = ("collect", "dataset", "train", "eval")
 
 def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[float] = None,
           epochs: Optional[int] = None, start: str = "collect", push: bool = True, ship: bool = False,
-          profile: str = "sim", driver: Optional[str] = None) -> int:
+          profile: str = "sim", driver: Optional[str] = None, init: Optional[str] = None,
+          lr: Optional[float] = None) -> int:
     """The whole pipeline in `work`; `start` resumes a run at a stage, reusing what the earlier ones left."""
     from services.perception.training.cli import _json_safe, print_summary
     from services.perception.training.collect import collect
@@ -93,9 +110,10 @@ def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[f
     timings = json.loads(summary_path.read_text()).get("timings", {}) if summary_path.exists() else {}
     t0 = time.time()
     if "collect" in todo:
-        settings = CollectSettings(scenario=SCENARIO, minutes=minutes or p.minutes, seeds=p.collect_seeds,
-                                   driver=driver or p.driver)
-        collect(settings, runs, log_dir=str(work / "logs"), profile=profile)
+        for drive in p.drives:
+            settings = CollectSettings(scenario=drive.scenario, minutes=(minutes or p.minutes) * drive.share,
+                                       seeds=list(drive.seeds), driver=driver or p.driver)
+            collect(settings, runs, log_dir=str(work / "logs"), profile=profile)
         timings["collect_s"] = round(time.time() - t0)
     recordings = sorted(runs.glob("*.mcap"))
     if not recordings:
@@ -108,18 +126,20 @@ def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[f
         print(f"dataset: {len(manifest['frames'])} frames, mu histogram {manifest['mu_histogram']}")
     if "train" in todo:
         t0 = time.time()
-        train(data, model, TrainSettings(epochs=epochs or p.epochs, width=p.width, height=p.height, lr=p.lr))
+        train(data, model, TrainSettings(epochs=epochs or p.epochs, width=p.width, height=p.height, lr=lr or p.lr,
+                                         init=init))
         timings["train_s"] = round(time.time() - t0)
-    summary_path.write_text(json.dumps({"preset": preset, "timings": timings}, indent=2))  # a resume keeps them
+    recipe = {"preset": preset, "init": init, "lr": lr or p.lr, "epochs": epochs or p.epochs}
+    summary_path.write_text(json.dumps({**recipe, "timings": timings}, indent=2))  # a resume keeps them
     t0 = time.time()
     results = {}
     for i, seed in enumerate(p.eval_seeds):
-        results[seed] = evaluate(str(model), str(data) if i == 0 else None, SCENARIO, seed, p.eval_frames,
+        results[seed] = evaluate(str(model), str(data) if i == 0 else None, EVAL_SCENARIO, seed, p.eval_frames,
                                  str(work / f"report-seed{seed}"))
-        print(f"-- sim world {SCENARIO} seed {seed} (not driven in)")
+        print(f"-- sim world {EVAL_SCENARIO} seed {seed} (not driven in)")
         print_summary(results[seed])
     timings["eval_s"] = round(time.time() - t0)
-    summary = {"preset": preset, "timings": timings, "eval": results}
+    summary = {**recipe, "timings": timings, "eval": results}
     (work / "learn.json").write_text(json.dumps(_json_safe(summary), indent=2, default=str))
     if ship:
         DEFAULT_CHECKPOINT.parent.mkdir(parents=True, exist_ok=True)

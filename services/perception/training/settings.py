@@ -48,6 +48,7 @@ class TrainSettings(BaseModel):
     jitter: float = Field(0.2, ge=0, le=1)  # brightness/contrast/saturation amplitude
     half: bool = True  # store weights as float16 (the shipped checkpoint stays small)
     pretrained: str | None = None  # local ImageNet ResNet-18 weights file (never downloaded)
+    init: str | None = None  # a TravNet checkpoint to start from (fine-tuning on new data); same variant and outputs
 
 
 class CollectSettings(BaseModel):

@@ -194,9 +194,7 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
     dev = pick_device(device, dist_info)
     bin_weights = torch.tensor(weights_np, dtype=torch.float32, device=dev)
 
-    net = TravNet(s.variant, s.outputs)
-    if s.pretrained:
-        load_imagenet_file(net.encoder, s.pretrained)
+    net = start_network(s)
     net.to(dev)
     optimizer = torch.optim.Adam(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     start_epoch, history = 0, []
@@ -262,7 +260,7 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
                      "labeled_pixels": int(sum(e["labeled_pixels"] for e in train_entries)),
                      "mu_histogram": [int(v) for v in histogram], "lds_weights": [round(float(w), 4) for w in weights_np],
                      "epochs": len(history), "resolution": [s.width, s.height], "batch_size": s.batch_size,
-                     "lr": s.lr, "weight_decay": s.weight_decay, "augmentation": {"flip_p": s.flip_p, "jitter": s.jitter},
+                     "lr": s.lr, "weight_decay": s.weight_decay, "init": s.init, "augmentation": {"flip_p": s.flip_p, "jitter": s.jitter},
                      "label_settings": manifest.get("settings", {}).get("labels", {})}
     if dist_info.main:
         ckpt.save(net.cpu(), out, training_data, validation, half=s.half)
@@ -271,6 +269,20 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
 
         dist.destroy_process_group()
     return {"history": history, "validation": validation, "training_data": training_data}
+
+
+def start_network(s: TrainSettings) -> TravNet:
+    """A fresh TravNet (ImageNet encoder weights if given), or the one in `s.init` to fine-tune."""
+    if s.init:
+        net, card = ckpt.load(s.init)
+        if card["variant"] != s.variant or len(card["outputs"]) != s.outputs:
+            raise ValueError(f"{s.init} is a {card['variant']} TravNet with {len(card['outputs'])} output(s); "
+                             f"training asks for {s.variant} with {s.outputs}")
+        return net.train()
+    net = TravNet(s.variant, s.outputs)
+    if s.pretrained:
+        load_imagenet_file(net.encoder, s.pretrained)
+    return net
 
 
 def rebin(histogram, n_bins: int) -> np.ndarray:
