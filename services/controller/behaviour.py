@@ -43,6 +43,23 @@ class _Recovery:
     direction: float  # of rotation, +1 counter-clockwise
 
 
+@dataclass
+class _Progress:
+    """The watchdog's references: straight-line and route distance to the goal at their last
+    improvement by `step`, and when either improved. Around a building the route shortens while the
+    straight line does not; without a route, route is inf."""
+
+    distance: float
+    route: float
+    since: float
+
+    def update(self, distance: float, route: float, now: float, step: float) -> None:
+        if distance < self.distance - step:
+            self.distance, self.since = distance, now
+        if route < self.route - step or (math.isinf(self.route) and math.isfinite(route)):
+            self.route, self.since = route, now
+
+
 class Navigator:
     def __init__(self, settings: ControllerSettings, optimizer: MppiOptimizer):
         self.settings, self.optimizer = settings, optimizer
@@ -52,11 +69,11 @@ class Navigator:
         self.detail = ""
         self.distance: Optional[float] = None
         self._state: Optional[State] = None
-        self._turning = False
+        self._turning = 0.0  # direction of a turn in place toward the goal, 0 when not turning
         self._recovery: Optional[_Recovery] = None
         self._changed = False
         self._stopped = True
-        self._progress: Optional[tuple[float, float]] = None  # (best distance to the goal, when reached)
+        self._progress: Optional[_Progress] = None
 
     # ------------------------------------------------------------------ goals
     def request(self, req: GoalRequest, state: Optional[State]) -> GoalReply:
@@ -75,7 +92,7 @@ class Navigator:
             tolerance = req.tolerance if req.tolerance is not None else self.settings.goal_tolerance
             self.goal = Goal(float(req.x), float(req.y), float(tolerance))
             self.distance = math.hypot(req.x - state.pose.x, req.y - state.pose.y)
-            self._turning, self._recovery, self._progress = False, None, None
+            self._turning, self._recovery, self._progress = 0.0, None, None
             self.optimizer.reset(self._last_command())
             self._set_status("active", f"goal from {req.client or 'a client'}")
             return GoalReply(accepted=True, status=self.goal_status())
@@ -151,24 +168,30 @@ class Navigator:
         if mu_map is None or not -s.stale_after_s <= map_age <= s.stale_after_s:
             return self._stop("traversability map stale or missing")
         # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
-        if self._progress is None or self.distance < self._progress[0] - s.progress_step:
-            self._progress = (self.distance, now)
-        elif now - self._progress[1] > s.recovery_timeout_s:
+        aim = self.optimizer.aim((g.x, g.y), (p.x, p.y))
+        route = self._route_distance((p.x, p.y))
+        if self._progress is None:
+            self._progress = _Progress(self.distance, route, now)
+        self._progress.update(self.distance, route, now, s.progress_step)
+        if now - self._progress.since > s.recovery_timeout_s:
             self._recovery = None
             self._set_status("failed", f"no progress toward the goal for {s.recovery_timeout_s:.0f} s")
             return self._stop("no progress")
 
-        bearing = float(wrap_angle(math.atan2(g.y - p.y, g.x - p.x) - p.yaw))
+        bearing = float(wrap_angle(math.atan2(aim[1] - p.y, aim[0] - p.x) - p.yaw))
         if self._recovery is None:
-            # A goal far off the camera's axis over ground the map has not seen (mu = 0 there, so
-            # every rollout toward it stalls): face it first. Seen ground (remembered) is left to MPPI.
-            if abs(bearing) > s.turn_in_place_angle and not self._seen_toward_goal(mu_map, p):
-                self._turning = True
+            # A goal (or the route's next point) far off the camera's axis over ground the map has not
+            # seen (mu = 0 there, so every rollout toward it stalls): face it first. Seen ground
+            # (remembered) is left to MPPI.
+            # The direction is kept for the whole turn: a route round a symmetric obstacle can flip
+            # sides as the view sweeps, and following each flip would leave the robot rocking in place.
+            if abs(bearing) > s.turn_in_place_angle and not self._seen_toward(aim, mu_map, p):
+                self._turning = self._turning or math.copysign(1.0, bearing)
             elif abs(bearing) < s.turn_in_place_done_angle:
-                self._turning = False
+                self._turning = 0.0
             if self._turning:
                 self._set_status("active", "turning toward the goal")
-                return Decision(0.0, math.copysign(s.recovery_omega, bearing), "recovery", reason="goal outside view")
+                return Decision(0.0, self._turning * s.recovery_omega, "recovery", reason="goal outside view")
 
         (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu)
         if self._feasible(plan, state):
@@ -187,11 +210,10 @@ class Navigator:
         self._set_status("active", "recovering: no feasible rollout")
         return Decision(0.0, self._recovery.direction * s.recovery_omega, "recovery", plan, "no feasible rollout")
 
-    def _seen_toward_goal(self, mu_map: MuMap, pose) -> bool:
-        """Whether the map saw the ground 1 to 2 m from the robot toward the goal."""
-        g = self.goal
-        heading = math.atan2(g.y - pose.y, g.x - pose.x)
-        reach = np.minimum(np.array([1.0, 1.5, 2.0]), max(self.distance, 0.5))
+    def _seen_toward(self, aim, mu_map: MuMap, pose) -> bool:
+        """Whether the map saw the ground 1 to 2 m from the robot toward `aim`."""
+        heading = math.atan2(aim[1] - pose.y, aim[0] - pose.x)
+        reach = np.minimum(np.array([1.0, 1.5, 2.0]), max(math.hypot(aim[0] - pose.x, aim[1] - pose.y), 0.5))
         points = np.stack([pose.x + reach * math.cos(heading), pose.y + reach * math.sin(heading)], -1)
         return float(mu_map.sample(points)[VALID].mean()) > 0.5
 
@@ -200,9 +222,18 @@ class Navigator:
         if not plan.feasible:
             return False
         g, start, end = self.goal, plan.trajectory[0], plan.trajectory[-1]
+        if self.optimizer.route is not None and math.hypot(g.x - start[0], g.y - start[1]) > self.settings.route_lookahead:
+            # around an obstacle the way to the goal can lead away from it for a while
+            gain = self._route_distance(start[:2]) - self._route_distance(end[:2])
+            return gain >= self.settings.min_progress
         before = math.hypot(g.x - start[0], g.y - start[1])
         after = math.hypot(g.x - end[0], g.y - end[1])
         return after <= g.tolerance or before - after >= self.settings.min_progress
+
+    def _route_distance(self, xy) -> float:
+        """Metres to the goal along the route, as time at v_max (inf without a route)."""
+        route = self.optimizer.route
+        return math.inf if route is None else float(route.seconds[route.cell(xy)]) * self.settings.v_max
 
     def _stop(self, reason: str) -> Decision:
         self._progress = None  # time spent stopped (estop, stale inputs) is no lack of progress

@@ -22,7 +22,8 @@ from services.controller.settings import ControllerSettings
 
 @dataclass
 class Reference:
-    """The line toward the goal, relative to the rollouts' origin: xy [T + 1, 2], its heading, goal distance."""
+    """The path to follow, relative to the rollouts' origin: xy [T + 1, 2] one point per step (the line
+    toward the goal, or the route), the heading to hold, and the distance to the goal."""
 
     xy: torch.Tensor
     yaw: float

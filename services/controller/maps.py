@@ -201,8 +201,8 @@ class MapMemory:
         mu[dst_r, dst_c], seen[dst_r, dst_c] = self.mu[src_r, src_c], self.seen_at[src_r, src_c]
         self.mu, self.seen_at, self.origin = mu, seen, self.origin + shift * self.resolution
 
-    def update(self, latest: MuMap, robot_xy, stamp: float) -> "GridMuMap":
-        """Fold `latest` in and return the remembered map as a BEV lookup."""
+    def fold(self, latest: MuMap, robot_xy, stamp: float) -> np.ndarray:
+        """Fold `latest` in; returns which cells are remembered (seen within keep_s)."""
         if stamp < self._last_stamp - CLOCK_JUMP_S:  # a sim reset: what was seen is another episode's
             self.mu, self.seen_at, self.origin = np.zeros_like(self.mu), np.full_like(self.seen_at, -np.inf), None
         self._last_stamp = stamp
@@ -212,7 +212,11 @@ class MapMemory:
         fresh = valid > 0.5
         self.mu[fresh] = known[fresh] / valid[fresh]
         self.seen_at[fresh] = stamp
-        remembered = (stamp - self.seen_at) <= self.keep_s
+        return (stamp - self.seen_at) <= self.keep_s
+
+    def update(self, latest: MuMap, robot_xy, stamp: float) -> "GridMuMap":
+        """Fold `latest` in and return the remembered map as a BEV lookup."""
+        remembered = self.fold(latest, robot_xy, stamp)
         return GridMuMap(self.mu, self.origin[0], self.origin[1], self.resolution, stamp, self.footprint,
                          self.clearance_mu, self.device, valid=remembered)
 

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from scipy.signal import savgol_filter
 
+from services.controller.cost_to_go import CostToGo, along, time_to_goal
 from services.controller.critics import CriticInput, Reference, build_critics
 from services.controller.maps import MapMemory, MuMap, footprint_ring, map_from_message
 from services.controller.motion import Rollouts, limit_controls, rollout
@@ -84,20 +85,86 @@ class MppiOptimizer:
         self.critics = build_critics(s)
         self.generator = torch.Generator(self.device).manual_seed(s.seed)
         self.memory: Optional[MapMemory] = None
+        self.route_memory: Optional[MapMemory] = None
+        self._route_cells: Optional[tuple] = None  # (mu, remembered, origin, resolution, stamp) after the last fold
+        self.route: Optional[CostToGo] = None
+        self._route_for: Optional[tuple[float, float, float]] = None  # (goal x, goal y, map stamp)
         self.reset()
 
     def prepare_map(self, msg) -> MuMap:
         """A received TraversabilityMap as this optimizer's lookup (its footprint, clearance and device).
 
-        Image-space maps are folded into the map memory (when memory_s > 0) and the memory is returned."""
+        Image-space maps are folded into the map memory (when memory_s > 0) and the memory is returned;
+        every map is also folded into the route's memory (when route is on)."""
         s = self.settings
-        if msg.kind == "image" and s.memory_s > 0:
+        stamp = msg.source_stamp or msg.header.stamp
+        if msg.kind == "image":
+            at = (msg.pose.x, msg.pose.y)
+        else:  # a BEV grid is centred on the robot
+            at = (msg.origin_x + msg.resolution * (msg.mu.shape[1] - 1) / 2,
+                  msg.origin_y + msg.resolution * (msg.mu.shape[0] - 1) / 2)
+        if msg.kind == "image" and (s.memory_s > 0 or s.route):
             latest = map_from_message(msg, device=self.device)
-            if self.memory is None:
-                self.memory = MapMemory(s.memory_size, s.memory_resolution, s.memory_s, self.footprint,
-                                        s.clearance_mu, self.device)
-            return self.memory.update(latest, (msg.pose.x, msg.pose.y), msg.source_stamp or msg.header.stamp)
-        return map_from_message(msg, self.footprint, s.clearance_mu, self.device)
+            self._fold_route(latest, at, stamp)
+            if s.memory_s > 0:
+                if self.memory is None:
+                    self.memory = MapMemory(s.memory_size, s.memory_resolution, s.memory_s, self.footprint,
+                                            s.clearance_mu, self.device)
+                return self.memory.update(latest, at, stamp)
+            return map_from_message(msg, self.footprint, s.clearance_mu, self.device)
+        grid = map_from_message(msg, self.footprint, s.clearance_mu, self.device)
+        self._fold_route(grid, at, stamp)
+        return grid
+
+    def _fold_route(self, latest: MuMap, at, stamp: float) -> None:
+        """The route's own memory: wider and longer-lived than MPPI's, so a building the camera saw a
+        while ago still bends the route after it has left the view."""
+        s = self.settings
+        if not s.route:
+            return
+        if self.route_memory is None:
+            self.route_memory = MapMemory(s.route_memory_size, s.route_memory_resolution, s.route_memory_s)
+        m = self.route_memory
+        remembered = m.fold(latest, at, stamp)
+        # One snapshot, swapped in whole: maps are folded on their own thread while the control thread plans.
+        self._route_cells = (m.mu.copy(), remembered, m.origin.copy(), m.resolution, stamp)
+
+    def update_route(self, goal) -> Optional[CostToGo]:
+        """The time-to-goal field over the route memory, recomputed for a new goal or every route_every_s."""
+        s = self.settings
+        if not s.route or self._route_cells is None:
+            self.route = None
+            return None
+        mu, remembered, origin, resolution, stamp = self._route_cells
+        key, goal = self._route_for, (float(goal[0]), float(goal[1]))
+        if self.route is None or key[:2] != goal or not 0 <= stamp - key[2] < s.route_every_s:
+            self.route = time_to_goal(mu, remembered, origin, resolution, goal, s.v_max, s.route_unknown_mu,
+                                      s.clearance_mu, s.route_blocked_mu, s.route_inflation)
+            self._route_for = (*goal, stamp)
+        return self.route
+
+    def aim(self, goal, xy) -> tuple[float, float]:
+        """Where the robot should look from xy: `route_lookahead` metres down the route, or the goal
+        itself (without a route, and for the last metres)."""
+        route = self.update_route(goal)
+        if route is None or math.hypot(goal[0] - xy[0], goal[1] - xy[1]) <= self.settings.route_lookahead:
+            return float(goal[0]), float(goal[1])
+        return tuple(float(c) for c in route.carrot(xy, goal, self.settings.route_lookahead))
+
+    def _reference(self, goal, origin) -> Reference:
+        """The route from the robot at the reference speed, one point per step, heading for the carrot
+        (the straight line without a route, and for the last metres)."""
+        s, T = self.settings, self.T
+        speed = s.reference_speed or s.v_max
+        gx, gy = goal[0] - origin[0], goal[1] - origin[1]
+        route = self.update_route(goal)
+        if route is None or math.hypot(gx, gy) <= s.route_lookahead:
+            return Reference.toward((gx, gy), T, self.dt, speed, self.device)
+        path = route.polyline(origin, goal, T * self.dt * speed + s.route_lookahead) - np.asarray(origin)
+        points = along(path, np.arange(T + 1) * (speed * self.dt))
+        carrot = along(path, np.array([s.route_lookahead]))[0]
+        return Reference(torch.as_tensor(points, dtype=torch.float32, device=self.device),
+                         math.atan2(carrot[1], carrot[0]), math.hypot(gx, gy))
 
     def reset(self, last_command=(0.0, 0.0)) -> None:
         """Forget the warm start (new goal, after a stop); the next samples start from `last_command`."""
@@ -125,8 +192,7 @@ class MppiOptimizer:
         eps = V - U.unsqueeze(-1)  # the noise that survived the limits
 
         r = rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
-        reference = Reference.toward((goal[0] - x0, goal[1] - y0), T, self.dt, s.reference_speed or s.v_max,
-                                     self.device)
+        reference = self._reference(goal, origin)
         inputs = CriticInput(r, V, reference)
         cost = self.critics[0](inputs)
         for critic in self.critics[1:]:

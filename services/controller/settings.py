@@ -48,6 +48,17 @@ class ControllerSettings(ServiceSettings):
     memory_size: float = Field(12.0, gt=0)  # m, side of that grid around the robot
     memory_resolution: float = Field(0.1, gt=0)  # m per cell
     near_field_radius: float = Field(1.2, ge=0)  # m: never-seen ground this close to the robot gets the estimator's mu
+    # Route: time to the goal over the map memory (services.controller.cost_to_go); the reference
+    # points `route_lookahead` metres down it instead of straight at the goal.
+    route: bool = True
+    route_lookahead: float = Field(3.0, gt=0)  # m
+    route_unknown_mu: float = Field(0.7, gt=0, le=1)  # mu assumed on ground the memory has not seen
+    route_blocked_mu: float = Field(0.02, gt=0, le=1)  # mu given to obstacle-like cells: slow, not impassable
+    route_every_s: float = Field(0.5, gt=0)  # s between recomputations for the same goal
+    route_inflation: float = Field(0.7, ge=0)  # m around obstacle-like cells the route treats as blocked
+    route_memory_s: float = Field(120.0, gt=0)  # s the route remembers what the maps saw
+    route_memory_size: float = Field(40.0, gt=0)  # m, side of the route's grid around the robot
+    route_memory_resolution: float = Field(0.25, gt=0)  # m per cell
 
     # ---------------------------------------------------------------- behaviour
     goal_tolerance: float = Field(0.3, gt=0)  # m, default when a request gives none

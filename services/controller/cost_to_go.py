@@ -1,0 +1,112 @@
+"""Time to the goal over the remembered map: what MPPI needs to see past its horizon.
+
+MPPI looks a few seconds ahead, so a building or a long wall across the line to the goal is a
+local minimum for it. Dijkstra over the BEV memory (8-connected, each move costing its length over
+v_max * mu) gives the time to the goal from every cell: unseen cells at `unknown_mu`, obstacle-like
+ones (mu < clearance_mu) at `blocked_mu`, slow but not impassable, so that a map mistake cannot
+wall the robot in. A goal off the grid is reached through the grid's border: each border cell
+starts at its straight-line time to the goal over unknown ground.
+
+The route from the robot, followed down the field, is MPPI's reference path, and a point a few
+metres down it (the carrot) is where the navigator turns the robot to look.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+from scipy.ndimage import distance_transform_edt
+from scipy.sparse.csgraph import dijkstra
+
+# 8-connected moves, each pair once (the graph is undirected): (d_row, d_col).
+_MOVES = ((0, 1), (1, 0), (1, 1), (1, -1))
+_EPS = 1e-6  # Dijkstra drops zero-weight edges: the goal's own start time is offset by this
+
+
+@dataclass
+class CostToGo:
+    """Seconds to the goal [rows, cols] on a world grid (row along +y, col along +x), and the route."""
+
+    seconds: np.ndarray
+    predecessor: np.ndarray  # flat index of the next cell toward the goal; < 0 at the start cells
+    origin: np.ndarray  # world (x, y) of cell (0, 0)
+    resolution: float
+
+    def cell(self, xy) -> tuple[int, int]:
+        rows, cols = self.seconds.shape
+        col, row = np.round((np.asarray(xy, float) - self.origin) / self.resolution).astype(int)
+        return int(np.clip(row, 0, rows - 1)), int(np.clip(col, 0, cols - 1))
+
+    def polyline(self, xy, goal, length: float) -> np.ndarray:
+        """The fastest route from xy as points [N, 2]: xy, the cell centres down the route for about
+        `length` metres, and the goal itself if the route gets there (it ends at the goal's cell, or
+        at the border cell a goal off the grid is reached through)."""
+        cols = self.seconds.shape[1]
+        row, col = self.cell(xy)
+        node, travelled, points = row * cols + col, 0.0, [np.asarray(xy, float)]
+        while travelled < length:
+            nxt = self.predecessor[node]
+            if nxt < 0:
+                points.append(np.asarray(goal, float))
+                break
+            node = nxt
+            points.append(self.origin + self.resolution * np.array([node % cols, node // cols], float))
+            travelled += float(np.linalg.norm(points[-1] - points[-2]))
+        return np.stack(points)
+
+    def carrot(self, xy, goal, lookahead: float) -> np.ndarray:
+        """The point `lookahead` metres down the route from xy (the goal if that is nearer along it)."""
+        return along(self.polyline(xy, goal, lookahead), np.array([lookahead]))[0]
+
+
+def along(polyline: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """Points [len(distances), 2] at those arc lengths down a polyline (its end beyond it)."""
+    if len(polyline) < 2:
+        return np.repeat(polyline[:1], len(distances), 0)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(polyline, axis=0), axis=1))])
+    d = np.clip(distances, 0.0, arc[-1])
+    return np.stack([np.interp(d, arc, polyline[:, 0]), np.interp(d, arc, polyline[:, 1])], -1)
+
+
+def time_to_goal(mu: np.ndarray, valid: np.ndarray, origin, resolution: float, goal, v_max: float,
+                 unknown_mu: float, clearance_mu: float, blocked_mu: float, inflation: float = 0.0) -> CostToGo:
+    rows, cols = mu.shape
+    n = rows * cols
+    m = np.where(valid, mu, unknown_mu).astype(np.float64)
+    blocked = m < clearance_mu
+    if inflation > 0 and blocked.any():
+        blocked = distance_transform_edt(~blocked, sampling=resolution) <= inflation
+    m = np.where(blocked, blocked_mu, m)
+    pace = 1.0 / (v_max * m)  # s per metre in each cell
+    index = np.arange(n).reshape(rows, cols)
+    heads, tails, weights = [], [], []
+    for dr, dc in _MOVES:
+        a = index[max(0, -dr):rows - max(0, dr), max(0, -dc):cols - max(0, dc)]
+        b = index[max(0, dr):rows + min(0, dr), max(0, dc):cols + min(0, dc)]
+        length = resolution * math.hypot(dr, dc)
+        heads.append(a.ravel())
+        tails.append(b.ravel())
+        weights.append(0.5 * length * (pace.flat[a.ravel()] + pace.flat[b.ravel()]))
+
+    origin = np.asarray(origin, float)
+    goal = np.asarray(goal, float)
+    gcol, grow = np.round((goal - origin) / resolution).astype(int)
+    if 0 <= grow < rows and 0 <= gcol < cols:
+        starts, start_s = np.array([grow * cols + gcol]), np.array([_EPS])
+    else:
+        border = np.unique(np.concatenate([index[0], index[-1], index[:, 0], index[:, -1]]))
+        xy = origin + resolution * np.stack([border % cols, border // cols], -1)
+        starts = border
+        start_s = np.linalg.norm(xy - goal, axis=1) / (v_max * unknown_mu) + _EPS
+    source = n  # one extra node, joined to every start cell by its start time
+    heads.append(np.full(len(starts), source))
+    tails.append(starts)
+    weights.append(start_s)
+    graph = scipy.sparse.coo_matrix((np.concatenate(weights), (np.concatenate(heads), np.concatenate(tails))),
+                                    shape=(n + 1, n + 1)).tocsr()
+    seconds, predecessor = dijkstra(graph, directed=False, indices=source, return_predecessors=True)
+    predecessor = predecessor[:n].copy()
+    predecessor[predecessor == source] = -1
+    return CostToGo((seconds[:n] - _EPS).reshape(rows, cols), predecessor, origin, resolution)

@@ -1,0 +1,85 @@
+"""The route (time to the goal over the map) takes MPPI around what its horizon cannot see past."""
+import math
+
+import numpy as np
+import pytest
+from controller_sim import drive
+
+from common.messages import TraversabilityMap
+from common.robot_model import step_numpy
+from services.controller.cost_to_go import time_to_goal
+from services.controller.maps import GridMuMap
+from services.controller.optimizer import MppiOptimizer
+from services.controller.settings import ControllerSettings
+
+
+
+def _walled(n=121, res=0.1, half_width=3.0):
+    """A 12 m grid around (0, 0), all grass but for a wall across x = 2.5 m, |y| < half_width."""
+    mu = np.full((n, n), 0.95, np.float32)
+    coords = np.arange(n) * res - 6.0
+    rows = np.abs(coords) < half_width
+    cols = np.abs(coords - 2.5) < 0.25
+    mu[np.ix_(rows, cols)] = 0.0
+    return mu
+
+
+def test_time_to_goal_goes_around_a_wall():
+    mu = _walled()
+    ctg = time_to_goal(mu, np.ones_like(mu, bool), (-6.0, -6.0), 0.1, (20.0, 0.0), 1.0, 0.7, 0.2, 0.02)
+    carrot = ctg.carrot((0.0, 0.0), (20.0, 0.0), 3.0)
+    assert abs(carrot[1]) > 1.5  # heads for an end of the wall, not into it
+    inflated = time_to_goal(mu, np.ones_like(mu, bool), (-6.0, -6.0), 0.1, (20.0, 0.0), 1.0, 0.7, 0.2, 0.02,
+                            inflation=0.7)
+    # the inflated route passes the wall's end (y = 3) with room for the robot
+    passing = [inflated.carrot((0.0, 0.0), (20.0, 0.0), d) for d in np.arange(0.5, 8.0, 0.25)]
+    at_wall = [p for p in passing if abs(p[0] - 2.5) < 0.3]
+    assert at_wall and min(abs(p[1]) for p in at_wall) > 3.0 + 0.6
+    assert ctg.seconds[ctg.cell((4.0, 0.0))] < ctg.seconds[ctg.cell((0.0, 0.0))]
+    # without the wall, the carrot lies on the straight line
+    open_ctg = time_to_goal(np.full_like(mu, 0.95), np.ones_like(mu, bool), (-6.0, -6.0), 0.1, (20.0, 0.0), 1.0,
+                            0.7, 0.2, 0.02)
+    assert abs(open_ctg.carrot((0.0, 0.0), (20.0, 0.0), 3.0)[1]) < 0.2
+
+
+def test_goal_inside_the_grid_is_where_the_route_ends():
+    mu = np.full((61, 61), 0.9, np.float32)
+    ctg = time_to_goal(mu, np.ones_like(mu, bool), (-3.0, -3.0), 0.1, (1.0, 2.0), 1.0, 0.7, 0.2, 0.02)
+    assert ctg.seconds[ctg.cell((1.0, 2.0))] == 0.0
+    assert np.allclose(ctg.carrot((0.0, 0.0), (1.0, 2.0), 100.0), (1.0, 2.0))
+    assert math.isclose(ctg.seconds[ctg.cell((0.0, 0.0))], math.hypot(1, 2) / 0.9, rel_tol=0.1)
+
+
+@pytest.mark.parametrize("route", [True, False])
+def test_mppi_drives_around_a_wall_across_the_line_to_the_goal(route):
+    s = ControllerSettings(samples=1024, seed=3, route=route)
+    opt = MppiOptimizer(s, device="cpu")
+    truth = GridMuMap(_walled(), -6.0, -6.0, 0.1)
+    seen = opt.prepare_map(TraversabilityMap(kind="bev", mu=_walled(), origin_x=-6.0, origin_y=-6.0, resolution=0.1))
+    x = np.array([0.0, 0.0, 0.0])
+    for _ in range(120):
+        (v, omega), _ = opt.step(x, seen, (20.0, 0.0))
+        mu = float(truth.sample(x[None, :2])[0, 0])
+        x = step_numpy(x, np.array([v, omega]), mu, 1.0, s.dt)
+        if x[0] > 3.5:
+            break
+    # without the route, MPPI's 3 s horizon stops in front of the wall
+    assert (x[0] > 3.5) == route, f"route={route}: at {x}"
+
+
+@pytest.mark.parametrize("route", [True, False])
+def test_navigator_goes_round_a_wall_it_sees_only_through_the_camera(route):
+    """A 6 m wall 4 m ahead, across the line to a goal 8 m away, seen in image-space maps: the route
+    takes the robot round an end of it (away from the goal for a while, which the watchdog must
+    allow); without it the robot stalls in front of the wall and the watchdog fails the mission."""
+    def world(x, y):
+        return np.where((np.abs(x - 4.0) < 0.2) & (np.abs(y) < 3.0), 0.0, 0.95).astype(np.float32)
+
+    s = ControllerSettings(samples=1024, device="cpu", seed=0, route=route, recovery_timeout_s=10.0)
+    path, _, nav = drive(world, (0.0, 0.0, 0.0), (8.0, 0.0), "image", s, seconds=40.0)
+    clearance = np.hypot(np.maximum(np.abs(path[:, 0] - 4.0) - 0.2, 0), np.maximum(np.abs(path[:, 1]) - 3.0, 0))
+    if route:
+        assert nav.status == "reached", (nav.detail, path[-1])
+        assert clearance.min() > 0.8 * s.footprint_radius, path[clearance.argmin()]
+    else:
+        assert nav.status == "failed" and path[:, 0].max() < 3.8, (nav.detail, path[-1])
