@@ -5,7 +5,10 @@ local minimum for it. Dijkstra over the BEV memory (8-connected, each move costi
 v_max * mu) gives the time to the goal from every cell: unseen cells at `unknown_mu`, obstacle-like
 ones (mu < clearance_mu) at `blocked_mu`, slow but not impassable, so that a map mistake cannot
 wall the robot in. A goal off the grid is reached through the grid's border: each border cell
-starts at its straight-line time to the goal over unknown ground.
+starts at its straight-line time to the goal over unknown ground. Cells along the last route can
+be made cheaper (`keep`, `keep_pace`), so that a new route replaces it only when clearly faster: among
+trees or round a symmetric wall, two ways are often about as fast, and a route that flips between
+them as the view changes sends the robot one way, then the other.
 
 The route from the robot, followed down the field, is MPPI's reference path, and a point a few
 metres down it (the carrot) is where the navigator turns the robot to look.
@@ -14,10 +17,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import scipy.sparse
-from scipy.ndimage import distance_transform_edt
+from scipy.ndimage import binary_dilation, distance_transform_edt
 from scipy.sparse.csgraph import dijkstra
 
 # 8-connected moves, each pair once (the graph is undirected): (d_row, d_col).
@@ -71,7 +75,10 @@ def along(polyline: np.ndarray, distances: np.ndarray) -> np.ndarray:
 
 
 def time_to_goal(mu: np.ndarray, valid: np.ndarray, origin, resolution: float, goal, v_max: float,
-                 unknown_mu: float, clearance_mu: float, blocked_mu: float, inflation: float = 0.0) -> CostToGo:
+                 unknown_mu: float, clearance_mu: float, blocked_mu: float, inflation: float = 0.0,
+                 keep: Optional[np.ndarray] = None, keep_pace: float = 1.0) -> CostToGo:
+    """`keep`: world points [N, 2] of the last route, whose cells (and their neighbours) cost
+    `keep_pace` times their own."""
     rows, cols = mu.shape
     n = rows * cols
     m = np.where(valid, mu, unknown_mu).astype(np.float64)
@@ -80,6 +87,13 @@ def time_to_goal(mu: np.ndarray, valid: np.ndarray, origin, resolution: float, g
         blocked = distance_transform_edt(~blocked, sampling=resolution) <= inflation
     m = np.where(blocked, blocked_mu, m)
     pace = 1.0 / (v_max * m)  # s per metre in each cell
+    origin = np.asarray(origin, float)
+    if keep is not None and len(keep) and keep_pace < 1.0:
+        cells = np.round((np.asarray(keep, float) - origin) / resolution).astype(int)
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+        kept = np.zeros((rows, cols), bool)
+        kept[cells[inside, 1], cells[inside, 0]] = True
+        pace = np.where(binary_dilation(kept), keep_pace * pace, pace)
     index = np.arange(n).reshape(rows, cols)
     heads, tails, weights = [], [], []
     for dr, dc in _MOVES:
@@ -90,7 +104,6 @@ def time_to_goal(mu: np.ndarray, valid: np.ndarray, origin, resolution: float, g
         tails.append(b.ravel())
         weights.append(0.5 * length * (pace.flat[a.ravel()] + pace.flat[b.ravel()]))
 
-    origin = np.asarray(origin, float)
     goal = np.asarray(goal, float)
     gcol, grow = np.round((goal - origin) / resolution).astype(int)
     if 0 <= grow < rows and 0 <= gcol < cols:

@@ -129,8 +129,9 @@ class MppiOptimizer:
         # One snapshot, swapped in whole: maps are folded on their own thread while the control thread plans.
         self._route_cells = (m.mu.copy(), remembered, m.origin.copy(), m.resolution, stamp)
 
-    def update_route(self, goal) -> Optional[CostToGo]:
-        """The time-to-goal field over the route memory, recomputed for a new goal or every route_every_s."""
+    def update_route(self, goal, xy) -> Optional[CostToGo]:
+        """The time-to-goal field over the route memory, recomputed for a new goal or every route_every_s;
+        for the same goal, the last route from xy is kept unless another is clearly faster."""
         s = self.settings
         if not s.route or self._route_cells is None:
             self.route = None
@@ -138,15 +139,17 @@ class MppiOptimizer:
         mu, remembered, origin, resolution, stamp = self._route_cells
         key, goal = self._route_for, (float(goal[0]), float(goal[1]))
         if self.route is None or key[:2] != goal or not 0 <= stamp - key[2] < s.route_every_s:
+            same_goal = self.route is not None and key[:2] == goal
+            keep = self.route.polyline(xy, goal, s.route_memory_size / 2) if same_goal else None
             self.route = time_to_goal(mu, remembered, origin, resolution, goal, s.v_max, s.route_unknown_mu,
-                                      s.clearance_mu, s.route_blocked_mu, s.route_inflation)
+                                      s.clearance_mu, s.route_blocked_mu, s.route_inflation, keep, s.route_keep_pace)
             self._route_for = (*goal, stamp)
         return self.route
 
     def aim(self, goal, xy) -> tuple[float, float]:
         """Where the robot should look from xy: `route_lookahead` metres down the route, or the goal
         itself (without a route, and for the last metres)."""
-        route = self.update_route(goal)
+        route = self.update_route(goal, xy)
         if route is None or math.hypot(goal[0] - xy[0], goal[1] - xy[1]) <= self.settings.route_lookahead:
             return float(goal[0]), float(goal[1])
         return tuple(float(c) for c in route.carrot(xy, goal, self.settings.route_lookahead))
@@ -157,7 +160,7 @@ class MppiOptimizer:
         s, T = self.settings, self.T
         speed = s.reference_speed or s.v_max
         gx, gy = goal[0] - origin[0], goal[1] - origin[1]
-        route = self.update_route(goal)
+        route = self.update_route(goal, origin)
         if route is None or math.hypot(gx, gy) <= s.route_lookahead:
             return Reference.toward((gx, gy), T, self.dt, speed, self.device)
         path = route.polyline(origin, goal, T * self.dt * speed + s.route_lookahead) - np.asarray(origin)

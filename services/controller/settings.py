@@ -56,6 +56,7 @@ class ControllerSettings(ServiceSettings):
     route_blocked_mu: float = Field(0.02, gt=0, le=1)  # mu given to obstacle-like cells: slow, not impassable
     route_every_s: float = Field(0.5, gt=0)  # s between recomputations for the same goal
     route_inflation: float = Field(0.7, ge=0)  # m around obstacle-like cells the route treats as blocked
+    route_keep_pace: float = Field(0.8, gt=0, le=1)  # pace on the last route's cells: a new one must beat that
     route_memory_s: float = Field(120.0, gt=0)  # s the route remembers what the maps saw
     route_memory_size: float = Field(40.0, gt=0)  # m, side of the route's grid around the robot
     route_memory_resolution: float = Field(0.25, gt=0)  # m per cell

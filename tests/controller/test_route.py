@@ -42,6 +42,28 @@ def test_time_to_goal_goes_around_a_wall():
     assert abs(open_ctg.carrot((0.0, 0.0), (20.0, 0.0), 3.0)[1]) < 0.2
 
 
+def _wall(low: float, high: float, n=121, res=0.1):
+    mu = np.full((n, n), 0.95, np.float32)
+    coords = np.arange(n) * res - 6.0
+    mu[np.ix_((coords > low) & (coords < high), np.abs(coords - 2.5) < 0.25)] = 0.0
+    return mu
+
+
+def test_a_route_keeps_its_side_of_a_wall_unless_the_other_is_clearly_faster():
+    args = ((-6.0, -6.0), 0.1, (20.0, 0.0), 1.0, 0.7, 0.2, 0.02)
+    side = lambda ctg: math.copysign(1.0, ctg.carrot((0.0, 0.0), (20.0, 0.0), 3.0)[1])
+    seen = np.ones((121, 121), bool)
+    north = time_to_goal(_wall(-3.4, 3.0), seen, *args)  # the wall's north end is the nearer one
+    assert side(north) > 0
+    last = north.polyline((0.0, 0.0), (20.0, 0.0), 20.0)
+    # The view changes and the south end is now a little nearer: the route stays north of the wall ...
+    slightly = _wall(-3.0, 3.4)
+    assert side(time_to_goal(slightly, seen, *args)) < 0
+    assert side(time_to_goal(slightly, seen, *args, keep=last, keep_pace=0.8)) > 0
+    # ... until the south way is clearly faster.
+    assert side(time_to_goal(_wall(-1.0, 5.9), seen, *args, keep=last, keep_pace=0.8)) < 0
+
+
 def test_goal_inside_the_grid_is_where_the_route_ends():
     mu = np.full((61, 61), 0.9, np.float32)
     ctg = time_to_goal(mu, np.ones_like(mu, bool), (-3.0, -3.0), 0.1, (1.0, 2.0), 1.0, 0.7, 0.2, 0.02)
