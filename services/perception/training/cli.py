@@ -35,6 +35,8 @@ def register(commands, benches) -> None:
     build.add_argument("-o", "--out", default="data")
     build.add_argument("--fps", type=float, default=2.0)
     build.add_argument("--horizon", type=float, default=8.0, help="seconds of future path per frame")
+    build.add_argument("--append", action="store_true",
+                       help="add to the dataset in OUT (same settings); recordings it holds are not labeled again")
     build.add_argument("--quiet", action="store_true")
     build.set_defaults(func=cmd_dataset_build)
 
@@ -113,10 +115,16 @@ def cmd_dataset_build(args) -> int:
         print(f"no such recording: {', '.join(missing)}")
         return 2
     settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon))
-    m = build(paths, args.out, settings, progress=not args.quiet)
-    print(f"{len(m['frames'])} labeled frames from {len(paths)} recording(s), {m['labeled_pixels']} labeled pixels "
-          f"(skipped {m['skipped']}); mu histogram {m['mu_histogram']} -> {args.out}/manifest.json, preview.png")
-    return 0 if m["frames"] else 1
+    try:
+        m = build(paths, args.out, settings, progress=not args.quiet, append=args.append)
+    except ValueError as exc:  # appending to a dataset of other settings, or to something that is not one
+        print(f"cannot build: {exc}")
+        return 2
+    print(f"{len(m['frames'])} labeled frames from {len(m['recordings'])} recording(s), {m['labeled_pixels']} labeled "
+          f"pixels (skipped {m['skipped']}); mu histogram {m['mu_histogram']} -> {args.out}/manifest.json, preview.png")
+    for name, reason in m["unreadable"].items():
+        print(f"  left out {name}: {reason}")
+    return 0 if m["frames"] and not m["unreadable"] else 1
 
 
 def train_settings(args):

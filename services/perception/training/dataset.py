@@ -95,16 +95,32 @@ def load_manifest(folder: str | os.PathLike) -> dict:
 
 
 def build(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
-          settings: DatasetSettings = DatasetSettings(), progress: bool = True) -> dict:
-    """Label every recording into `out`; returns the manifest (also written as out/manifest.json)."""
+          settings: DatasetSettings = DatasetSettings(), progress: bool = True, append: bool = False) -> dict:
+    """Label every recording into `out`; returns the manifest (also written as out/manifest.json).
+
+    append: add to the dataset already in `out` (built with the same settings); recordings it holds
+    are not labeled again. A recording that cannot be read is left out and named in `unreadable`."""
     out = Path(out)
     frames_dir = out / "frames"
-    frames_dir.mkdir(parents=True, exist_ok=True)
-    entries, skipped = [], {"no_pose_or_future": 0, "too_few_labels": 0}
-    previews: list[tuple[str, RgbdFrame, FrameLabel]] = []
+    entries, skipped, unreadable, first_index = [], {"no_pose_or_future": 0, "too_few_labels": 0}, {}, 0
     paths = [Path(p) for p in paths]
-    for index, path in enumerate(tqdm(paths, desc="recordings", unit="file", disable=not progress)):
-        frames, states = recording.load(path)
+    if append and (out / MANIFEST).exists():
+        old = load_manifest(out)
+        if old["settings"] != settings.model_dump():
+            raise ValueError(f"{out} was built with other settings ({old['settings']}); build a new dataset")
+        entries, unreadable = old["frames"], old.get("unreadable", {})
+        skipped = {k: skipped[k] + old["skipped"].get(k, 0) for k in skipped}
+        first_index = 1 + max((int(e["id"].split("_")[0]) for e in entries), default=-1)
+        paths = [p for p in paths if p.stem not in set(old["recordings"])]
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    previews: list[tuple[str, RgbdFrame, FrameLabel]] = []
+    for index, path in enumerate(tqdm(paths, desc="recordings", unit="file", disable=not progress), first_index):
+        try:
+            frames, states = recording.load(path)
+        except recording.RecordingError as exc:
+            unreadable[path.stem] = str(exc)
+            tqdm.write(f"left out: {exc}")
+            continue
         tracks = split_tracks(states, settings.labels.max_jump_m)
         chosen = list(select_frames(frames, tracks, settings.fps))
         for n, (frame, track) in enumerate(tqdm(chosen, desc=path.name, unit="frame", leave=False,
@@ -128,7 +144,7 @@ def build(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": settings.model_dump(),
                 "recordings": sorted({e["recording"] for e in entries}), "frames": entries,
                 "mu_histogram": histogram, "labeled_pixels": int(sum(e["labeled_pixels"] for e in entries)),
-                "skipped": skipped}
+                "skipped": skipped, "unreadable": unreadable}
     tmp = out / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, out / MANIFEST)

@@ -124,6 +124,8 @@ def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[f
         manifest = build(recordings, data, DatasetSettings())
         timings["dataset_s"] = round(time.time() - t0)
         print(f"dataset: {len(manifest['frames'])} frames, mu histogram {manifest['mu_histogram']}")
+        for name, reason in manifest["unreadable"].items():
+            print(f"  left out {name}: {reason}")
     if "train" in todo:
         t0 = time.time()
         train(data, model, TrainSettings(epochs=epochs or p.epochs, width=p.width, height=p.height, lr=lr or p.lr,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import struct
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional
@@ -37,15 +38,23 @@ class Sample:
     message: Message
 
 
-def read(path: str | os.PathLike, keys: tuple[str, ...] = WANTED) -> Iterator[Sample]:
-    """Decoded samples of the given relative keys, in log-time order; undecodable payloads are skipped."""
+class RecordingError(ValueError):
+    """A recording none of whose wanted messages can be read (another wire format, say)."""
+
+
+def read(path: str | os.PathLike, keys: tuple[str, ...] = WANTED,
+         errors: Optional[Counter] = None) -> Iterator[Sample]:
+    """Decoded samples of the given relative keys, in log-time order; undecodable payloads are skipped
+    (and counted by reason in `errors`)."""
     for key, log_time, encoding, data in _raw(Path(path)):
         rel = relative_key(key)
         if rel not in keys:
             continue
         try:
             msg = decode_any(data, encoding)
-        except DecodeError:
+        except DecodeError as exc:
+            if errors is not None:
+                errors[f"{encoding}: {exc}"[:200]] += 1
             continue
         yield Sample(rel, log_time, msg)
 
@@ -72,13 +81,18 @@ def _raw(path: Path):
 
 
 def load(path: str | os.PathLike) -> tuple[list[tuple[int, RgbdFrame]], list[tuple[int, State]]]:
-    """(frames, states) of a recording, each as (log_time_ns, message) in log-time order."""
-    frames, states = [], []
-    for s in read(path):
+    """(frames, states) of a recording, each as (log_time_ns, message) in log-time order.
+
+    RecordingError if it holds frames or states but none of them decodes."""
+    frames, states, errors = [], [], Counter()
+    for s in read(path, errors=errors):
         if isinstance(s.message, RgbdFrame) and s.key == K.RGBD:
             frames.append((s.log_time_ns, s.message))
         elif isinstance(s.message, State) and s.key == K.STATE:
             states.append((s.log_time_ns, s.message))
+    if errors and not frames and not states:
+        reason = errors.most_common(1)[0][0]
+        raise RecordingError(f"{Path(path).name}: none of its {sum(errors.values())} messages decode ({reason})")
     return frames, states
 
 
