@@ -162,3 +162,34 @@ def test_dataset_reads_the_gateway_recorder_layout(tmp_path):
     log.close()
     frames, states = recording.load(tmp_path / "gw.mcap")
     assert len(frames) == 41 and len(states) == len(stamps)
+
+
+def test_dataset_append_labels_only_new_recordings_and_names_unreadable_ones(tmp_path):
+    mcap_log = pytest.importorskip("services.gateway.mcap_log")
+    from common.codec import encode
+
+    scene = Scene(width=96, height=64)
+    a, b = tmp_path / "run-a.mcap", tmp_path / "run-b.mcap"
+    write_recording(a, scene, mu_patch, duration=4.0)
+    write_recording(b, scene, lambda x: 0.5, duration=4.0)
+    old_format = tmp_path / "run-old.mcap"  # an earlier wire format: the payloads, under an encoding no longer read
+    log = mcap_log.McapLog(old_format)
+    for t, x, m in zip(*straight_run(mu_patch, duration=2.0)):
+        log.add("wayfast/wf1/state", "application/msgpack;wayfast.State/0", encode(state(t, x, m)), int(t * 1e9))
+    log.close()
+    with pytest.raises(recording.RecordingError, match="none of its 101 messages decode"):
+        recording.load(old_format)
+
+    settings = DatasetSettings(min_labeled_pixels=10, preview_frames=0)
+    data = tmp_path / "data"
+    first = dataset.build([a], data, settings, progress=False)
+    ids = [e["id"] for e in first["frames"]]
+    grown = dataset.build([a, b, old_format], data, settings, progress=False, append=True)
+    assert [e["id"] for e in grown["frames"][:len(ids)]] == ids  # run-a kept, not labeled again
+    assert grown["recordings"] == ["run-a", "run-b"] and len(grown["frames"]) > len(ids)
+    assert {e["id"].split("_")[0] for e in grown["frames"][len(ids):]} == {"001"}
+    assert list(grown["unreadable"]) == ["run-old"]
+    newest = dataset.read_frame(data, grown["frames"][-1]["id"])
+    assert newest["mu"][newest["mask"]].mean() == pytest.approx(0.5, abs=0.01)  # run-b's label, under its own id
+    with pytest.raises(ValueError, match="other settings"):
+        dataset.build([b], data, settings.model_copy(update={"fps": 4.0}), progress=False, append=True)
