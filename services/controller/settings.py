@@ -52,7 +52,9 @@ class ControllerSettings(ServiceSettings):
     # points `route_lookahead` metres down it instead of straight at the goal.
     route: bool = True
     route_lookahead: float = Field(3.0, gt=0)  # m
-    route_unknown_mu: float = Field(0.7, gt=0, le=1)  # mu assumed on ground the memory has not seen
+    # mu assumed on ground the memory has not seen: as slow as snow, so that the route does not send the
+    # robot turning toward every unseen patch round the slow ground it sees (it finds more snow there).
+    route_unknown_mu: float = Field(0.3, gt=0, le=1)
     route_blocked_mu: float = Field(0.02, gt=0, le=1)  # mu given to obstacle-like cells: slow, not impassable
     route_every_s: float = Field(0.5, gt=0)  # s between recomputations for the same goal
     route_inflation: float = Field(0.7, ge=0)  # m around obstacle-like cells the route treats as blocked
@@ -64,7 +66,9 @@ class ControllerSettings(ServiceSettings):
     # ---------------------------------------------------------------- behaviour
     goal_tolerance: float = Field(0.3, gt=0)  # m, default when a request gives none
     max_goal_distance: float = Field(200.0, gt=0)  # m from the robot
-    feasible_mu: float = Field(0.25, ge=0, le=1)  # best rollout's mean mu below this: no feasible rollout
+    # best rollout's mean mu below this: no feasible rollout. Obstacle-like, as clearance_mu: slow ground
+    # (mud 0.25, snow 0.28, read a little lower in places by a learned model) is the traversability cost's.
+    feasible_mu: float = Field(0.2, ge=0, le=1)
     min_progress: float = Field(0.1, ge=0)  # m closer to the goal the optimal plan must get, else it is stuck
     turn_in_place_angle: float = Field(0.7, gt=0)  # rad: goal bearing beyond this (camera half-FOV) -> rotate first
     turn_in_place_done_angle: float = Field(0.3, gt=0)  # rad: ... until within this

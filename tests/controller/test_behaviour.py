@@ -85,3 +85,18 @@ def test_a_low_traction_estimate_at_a_standstill_does_not_keep_the_robot_from_dr
     decisions = [nav.tick(0.1 * k, state, 0.0, grass_ahead, 0.0, False) for k in range(20)]
     assert all(d.mode == "tracking" for d in decisions), [d.reason for d in decisions]
     assert decisions[-1].v > 0.5
+
+
+@pytest.mark.parametrize("ahead_mu, drives", [(0.22, True), (0.05, False)])
+def test_slow_ground_is_driven_and_obstacle_like_ground_is_not(ahead_mu, drives):
+    # Snow is 0.28 in the sim and a learned model reads it a little lower in places; feasibility must
+    # leave that to the traversability cost and keep "no feasible rollout" for obstacle-like ground.
+    s = ControllerSettings(samples=1024, device="cpu", seed=0)
+    nav = Navigator(s, MppiOptimizer(s, "cpu"))
+    state = make_state(0.0, 0.0, 0.0)
+    state.mu = 0.3
+    assert nav.request(GoalRequest(action="set", x=15.0, y=0.0), state).accepted
+    ahead = nav.optimizer.prepare_map(
+        image_message(lambda x, y: np.full_like(x, ahead_mu, np.float32), Pose3(x=0.0, y=0.0, yaw=0.0)))
+    modes = {nav.tick(0.1 * k, state, 0.0, ahead, 0.0, False).mode for k in range(10)}
+    assert modes == ({"tracking"} if drives else {"recovery"}), modes

@@ -4,15 +4,16 @@ Both presets drive in mixed worlds (every ground class, trees and rocks) and, fo
 time, in urban ones (walls and buildings, which mixed worlds lack). Presets (all other settings as in
 the paper):
 - paper: 60 + 20 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
-- quick: fits a 2-core CPU in about an hour: 12 + 4 sim minutes of driving (12-25 wall minutes with sim
-  and estimator on 2 cores; at most 1920 frames at 2 fps), training at 212x120 (half the resolution
+- quick: fits a 2-core CPU in one to two hours: 12 + 4 sim minutes of driving (16-35 wall minutes with
+  sim and estimator on 2 cores; at most 1920 frames at 2 fps), training at 212x120 (half the resolution
   each way: 8.8 instead of 34 GFLOP per image and step) for 10 epochs with lr 5e-4 instead of 1e-4
   (few steps from scratch: no ImageNet weights offline), evaluation on 30 frames of each of two sim
   worlds whose seeds were not driven in. The checkpoint still runs at 424x240 (fully convolutional).
   It drives by teleop (straight at each goal): MPPI with 2048 samples on 2 shared cores moves the
   robot too slowly to gather much experience per sim minute.
-`--init` fine-tunes a checkpoint instead of starting from scratch (with `--from dataset` after more
-driving, say, or a few epochs at a lower `--lr`).
+`--init` fine-tunes a checkpoint instead of starting from scratch: after more driving is appended to
+the dataset (`wayfast dataset build --append`), `--from train --init default` and a few epochs at a
+lower `--lr`.
 """
 from __future__ import annotations
 
