@@ -66,9 +66,10 @@ class ControllerSettings(ServiceSettings):
     # ---------------------------------------------------------------- behaviour
     goal_tolerance: float = Field(0.3, gt=0)  # m, default when a request gives none
     max_goal_distance: float = Field(200.0, gt=0)  # m from the robot
-    # best rollout's mean mu below this: no feasible rollout. Obstacle-like, as clearance_mu: slow ground
-    # (mud 0.25, snow 0.28, read a little lower in places by a learned model) is the traversability cost's.
-    feasible_mu: float = Field(0.2, ge=0, le=1)
+    # best rollout's mean mu below this: no feasible rollout. Well below slow ground (mud 0.25, snow 0.28,
+    # which a learned model may read lower in places), which is the traversability cost's; obstacles are
+    # the clearance critic's and the route's.
+    feasible_mu: float = Field(0.1, ge=0, le=1)
     min_progress: float = Field(0.1, ge=0)  # m closer to the goal the optimal plan must get, else it is stuck
     turn_in_place_angle: float = Field(0.7, gt=0)  # rad: goal bearing beyond this (camera half-FOV) -> rotate first
     turn_in_place_done_angle: float = Field(0.3, gt=0)  # rad: ... until within this

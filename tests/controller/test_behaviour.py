@@ -87,9 +87,9 @@ def test_a_low_traction_estimate_at_a_standstill_does_not_keep_the_robot_from_dr
     assert decisions[-1].v > 0.5
 
 
-@pytest.mark.parametrize("ahead_mu, drives", [(0.22, True), (0.05, False)])
+@pytest.mark.parametrize("ahead_mu, drives", [(0.22, True), (0.03, False)])
 def test_slow_ground_is_driven_and_obstacle_like_ground_is_not(ahead_mu, drives):
-    # Snow is 0.28 in the sim and a learned model reads it a little lower in places; feasibility must
+    # Snow is 0.28 in the sim and a learned model may read it lower in places; feasibility must
     # leave that to the traversability cost and keep "no feasible rollout" for obstacle-like ground.
     s = ControllerSettings(samples=1024, device="cpu", seed=0)
     nav = Navigator(s, MppiOptimizer(s, "cpu"))
