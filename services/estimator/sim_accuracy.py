@@ -174,7 +174,8 @@ DEFAULT_LANES = (("mixed", 0), ("snowfield", 0))  # mud and sand in the first, s
 
 
 def sim_accuracy(settings: EstimatorSettings, *, timeout_s: float = 400.0, speed: float = 0.8,
-                 compass_offset: float = 0.35, lanes=DEFAULT_LANES, plot: Optional[Path] = None) -> dict:
+                 compass_offset: float = 0.35, lanes=DEFAULT_LANES, plot: Optional[Path] = None,
+                 realtime_factor: float = 0.5) -> dict:
     """Drive one lane per (scenario, seed); the episode resets between lanes restart the estimator."""
     bench_port, sim_port = free_port(), free_port()
     node = Node("estimator_bench", ServiceSettings(
@@ -183,7 +184,9 @@ def sim_accuracy(settings: EstimatorSettings, *, timeout_s: float = 400.0, speed
     recorder = _Recorder(node)
     first_scenario, first_seed = lanes[0]
     sim = _spawn("services.sim", [
+        # Half real time: the estimator gets the CPU it has on a robot, not what two shared cores leave it.
         "clock=sim", f"robot={settings.robot}", f"scenario={first_scenario}", f"seed={first_seed}", "render=false",
+        f"realtime_factor={realtime_factor}",
         f"compass_offset={compass_offset}", "zenoh.mode=peer", f'zenoh.listen=["{endpoint(sim_port)}"]',
         f'zenoh.connect=["{endpoint(bench_port)}"]'])
     estimator = None
