@@ -1,4 +1,4 @@
-"""The estimator against the MuJoCo sim's physics: both as processes on loopback Zenoh (slow, ~2 min)."""
+"""The estimator against the MuJoCo sim's physics: both as processes on loopback Zenoh (slow, ~4.5 min: the sim at half real time)."""
 import pytest
 
 from services.estimator.settings import EstimatorSettings
@@ -9,7 +9,7 @@ from services.estimator.sim_accuracy import sim_accuracy
 def test_traction_estimate_in_the_sim_meets_the_targets(tmp_path):
     """Issue targets: median |mu - truth| <= 0.1 on steady patches, settled within 1.5 s of a new patch,
     dtheta within 0.05 rad after 10 s of driving, position RMSE <= 1.5 GNSS sigma."""
-    figures = sim_accuracy(EstimatorSettings(), timeout_s=400.0, plot=tmp_path / "sim_accuracy.png")
+    figures = sim_accuracy(EstimatorSettings(), timeout_s=600.0, plot=tmp_path / "sim_accuracy.png")
     assert (tmp_path / "sim_accuracy.png").is_file()
     assert len(figures["settle_s_each"]) >= 3, figures["terrain_sequence"]
     assert any(t in ("snow", "mud") for t in figures["terrain_sequence"])
