@@ -29,6 +29,11 @@ BUILTINS = ("geometric", "blind")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "travnet_default.pt"
 
 
+def checkpoint_path(name: str) -> Path:
+    """A checkpoint file by path, or `default` for the shipped one."""
+    return DEFAULT_CHECKPOINT if name == "default" else Path(name)
+
+
 @dataclass
 class Prediction:
     mu: np.ndarray

@@ -137,9 +137,9 @@ def train_settings(args):
 
 
 def checkpoint_path(name: str | None) -> str | None:
-    from services.perception.models import DEFAULT_CHECKPOINT
+    from services.perception.models import checkpoint_path
 
-    return str(DEFAULT_CHECKPOINT) if name == "default" else name
+    return str(checkpoint_path(name)) if name else None
 
 
 def cmd_train(args) -> int:

@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from services.perception import checkpoint as ckpt
-from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, TravNetModel, builtin
+from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, TravNetModel, builtin, checkpoint_path
 from services.perception.training.dataset import frame_camera, load_manifest, overlay, read_frame
 from services.perception.training.labels import camera_of
 from services.perception.training.train import split_by_recording
@@ -33,7 +33,7 @@ def resolve_model(name: str, device: str = "cpu") -> Model:
     """A checkpoint path, `default` (the shipped checkpoint) or a built-in name."""
     if name in BUILTINS:
         return builtin(name)
-    path = DEFAULT_CHECKPOINT if name == "default" else Path(name)
+    path = checkpoint_path(name)
     if not path.exists():
         raise FileNotFoundError(f"no checkpoint {path} (give a file, 'default' or one of {', '.join(BUILTINS)})")
     net, card = ckpt.load(path)
