@@ -103,7 +103,7 @@ def print_table(scenario: str, table: dict) -> None:
     print(f"\n{scenario}")
     print(f"  {'method':10} {'success':>8} {'95% CI':>13} {'time s':>7} {'path/straight':>13} {'coll':>5} "
           f"{'stuck':>5} {'true mu':>7}")
-    fmt = lambda v, f: "-" if v is None else format(v, f)
+    fmt = lambda v, f: format("-", f">{f.split('.')[0]}") if v is None else format(v, f)
     for method, s in table.items():
         print(f"  {method:10} {s['success_rate']:8.0%} {s['success_ci95'][0]:6.0%}-{s['success_ci95'][1]:<6.0%} "
               f"{fmt(s['time_to_goal_s'], '7.1f')} {fmt(s['path_ratio'], '13.2f')} {s['collisions']:5d} "

@@ -7,6 +7,8 @@ import importlib
 import os
 import sys
 
+from deploy.launcher import interrupt_on_sigterm
+
 COMMAND_MODULES = [
     "deploy.commands",
     "services.sim.cli",
@@ -39,7 +41,12 @@ def main(argv=None) -> int:
     # unless the user chose another MuJoCo GL backend.
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    interrupt_on_sigterm()
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("wayfast: interrupted; everything it started is stopped", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -182,6 +182,15 @@ class Launcher:
                 child.log_file = None
 
 
+def interrupt_on_sigterm() -> None:
+    """Make SIGTERM raise KeyboardInterrupt, as SIGINT does, so the `finally` of a foreground command
+    (a benchmark, the demo, a collection) stops the stack it started before the process exits."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def profile_on_port(profile: str, port: int, path: str | Path, **sections) -> Path:
     """A copy of `profile` whose router listens, and whose services connect, on loopback `port`
     (so a test or benchmark stack never meets another stack on the machine); `sections` update

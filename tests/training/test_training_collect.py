@@ -1,6 +1,7 @@
 """Collection parts: exploration plans cross hard terrain, the recorder thins frames and never records
 truth (real Zenoh on loopback), and a trained checkpoint is pushed to a real perception node."""
 import math
+import shutil
 import time
 
 import numpy as np
@@ -198,3 +199,6 @@ def test_learn_glues_build_train_eval_and_ship(tmp_path, monkeypatch):
     assert card["training_data"]["resolution"] == [64, 48]
     summary = (tmp_path / "work" / "learn.json").read_text()
     assert "mean_mu_by_terrain" in summary and "masked_mae" in summary
+    # A resume past the dataset stage needs only the dataset, not the recordings it was built from.
+    shutil.rmtree(runs)
+    assert ln.learn("quick", tmp_path / "work", start="eval", push=False) == 0

@@ -91,7 +91,7 @@ def test_hidden_path_is_not_labeled(run):
     assert label.mask[int(round(uv[0, 1])), int(round(uv[0, 0]))]
 
 
-def test_collision_face_gets_mu_near_zero():
+def test_collision_face_gets_mu_near_zero_and_the_ground_at_its_foot_does_not():
     # The robot drives into a wall at x = 2.3 and stays stuck there (mu -> 0).
     wall_x = 2.3
     scene = Scene(boxes=[Box((wall_x, -1.5, 0.0), (wall_x + 0.2, 1.5, 1.0))])
@@ -106,9 +106,12 @@ def test_collision_face_gets_mu_near_zero():
     on_wall = label.mask & wall_pixels
     assert on_wall.sum() >= 5
     assert label.mu[on_wall].max() < 0.1
-    # Ground well before the wall keeps mu ~1; nothing behind the wall is labeled.
-    uv, _ = ground_pixels(scene, [(1.0, 0.0)], 0.0)
-    assert label.mu[int(round(uv[0, 1])), int(round(uv[0, 0]))] == pytest.approx(1.0, abs=0.05)
+    # Ground before the wall keeps the mu it was driven with, up to the wall's foot, where the stuck
+    # robot stood: the face stopped it, not the ground.
+    uv, _ = ground_pixels(scene, [(1.0, 0.0), (wall_x - 0.1, 0.0)], 0.0)
+    for u, v in np.round(uv).astype(int):
+        assert label.mask[v, u]
+        assert label.mu[v, u] == pytest.approx(1.0, abs=0.05)
 
 
 def test_no_label_without_pose_or_future(run):

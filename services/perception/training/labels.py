@@ -24,7 +24,7 @@ from common.messages import CameraInfo, RgbdFrame, State
 from common.robot_model import wrap_angle
 from services.perception.training.settings import LabelSettings
 
-STUCK_MU = 0.2  # poses slower than this are against something: their footprint reaches a little ahead
+STUCK_MU = 0.2  # a pose with less traction than this is pushing against something
 
 
 @dataclass
@@ -102,7 +102,7 @@ def camera_of(info: CameraInfo) -> PinholeCamera:
 
 @dataclass
 class SweptGrid:
-    """Mean mu, nu and path height over the cells the robot's footprint covered (a local world grid)."""
+    """Mean mu, nu and path height over the cells a set of footprints covered (a local world grid)."""
 
     origin_x: float
     origin_y: float
@@ -111,6 +111,34 @@ class SweptGrid:
     nu_sum: np.ndarray
     z_sum: np.ndarray
     count: np.ndarray
+
+    @staticmethod
+    def around(path: dict[str, np.ndarray], margin: float, resolution: float) -> "SweptGrid":
+        x0, y0 = path["x"].min() - margin, path["y"].min() - margin
+        w = int(math.ceil((path["x"].max() + margin - x0) / resolution))
+        h = int(math.ceil((path["y"].max() + margin - y0) / resolution))
+        return SweptGrid(x0, y0, resolution, np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w)),
+                         np.zeros((h, w), np.int32))
+
+    def add(self, x: float, y: float, z: float, yaw: float, mu: float, nu: float,
+            back: float, front: float, half_w: float, reach: int) -> None:
+        """Add the cells of the rectangle [back, front] x [-half_w, half_w] in the pose's frame."""
+        h, w = self.count.shape
+        offsets = np.arange(-reach, reach + 1)
+        ci, ri = int((x - self.origin_x) / self.resolution), int((y - self.origin_y) / self.resolution)
+        cols, rows = np.clip(ci + offsets, 0, w - 1), np.clip(ri + offsets, 0, h - 1)
+        cx = self.origin_x + (cols + 0.5) * self.resolution - x
+        cy = self.origin_y + (rows + 0.5) * self.resolution - y
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx = c * cx[None, :] + s * cy[:, None]
+        ly = -s * cx[None, :] + c * cy[:, None]
+        inside = (lx >= back) & (lx <= front) & (np.abs(ly) <= half_w)
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        rr, cc = rr[inside], cc[inside]
+        np.add.at(self.mu_sum, (rr, cc), mu)
+        np.add.at(self.nu_sum, (rr, cc), nu)
+        np.add.at(self.z_sum, (rr, cc), z)
+        np.add.at(self.count, (rr, cc), 1)
 
     def lookup(self, xs: np.ndarray, ys: np.ndarray):
         """(covered mask, mu, nu, path z) at world points."""
@@ -125,35 +153,30 @@ class SweptGrid:
         return covered, self.mu_sum[r, c] / safe, self.nu_sum[r, c] / safe, self.z_sum[r, c] / safe
 
 
-def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> SweptGrid:
-    """Rasterize the footprint of every path pose; cells keep the mean of the poses that covered them."""
+@dataclass
+class Swept:
+    """What the path touched: the ground its footprints drove over, and the faces it got stuck against."""
+
+    ground: SweptGrid
+    faces: SweptGrid
+
+
+def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
+    """Rasterize the path's poses: a moving pose labels its footprint, a stuck one (mu < STUCK_MU) only
+    the band about its front edge where the face it pushes against stands; the ground under a stuck
+    robot is not what stopped it, so a stuck pose leaves it to the poses that drove there."""
     half_l, half_w = settings.footprint_length_m / 2, settings.footprint_width_m / 2
-    margin = math.hypot(half_l, half_w) + 0.2
-    res = settings.grid_resolution_m
-    x0, y0 = path["x"].min() - margin, path["y"].min() - margin
-    w = int(math.ceil((path["x"].max() + margin - x0) / res))
-    h = int(math.ceil((path["y"].max() + margin - y0) / res))
-    mu_sum, nu_sum, z_sum = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
-    count = np.zeros((h, w), np.int32)
-    reach = int(math.ceil(margin / res))
-    offsets = np.arange(-reach, reach + 1)
+    reach_m = settings.obstacle_reach_m
+    margin = math.hypot(half_l + reach_m, half_w) + 0.2
+    ground = SweptGrid.around(path, margin, settings.grid_resolution_m)
+    faces = SweptGrid.around(path, margin, settings.grid_resolution_m)
+    reach = int(math.ceil(margin / settings.grid_resolution_m))
     for x, y, z, yaw, mu, nu in zip(path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
-        ci, ri = int((x - x0) / res), int((y - y0) / res)
-        cols, rows = np.clip(ci + offsets, 0, w - 1), np.clip(ri + offsets, 0, h - 1)
-        cx = x0 + (cols + 0.5) * res - x
-        cy = y0 + (rows + 0.5) * res - y
-        c, s = math.cos(yaw), math.sin(yaw)
-        lx = c * cx[None, :] + s * cy[:, None]
-        ly = -s * cx[None, :] + c * cy[:, None]
-        front = half_l + (settings.obstacle_reach_m if mu < STUCK_MU else 0.0)
-        inside = (lx >= -half_l) & (lx <= front) & (np.abs(ly) <= half_w)
-        rr, cc = np.meshgrid(rows, cols, indexing="ij")
-        rr, cc = rr[inside], cc[inside]
-        np.add.at(mu_sum, (rr, cc), mu)
-        np.add.at(nu_sum, (rr, cc), nu)
-        np.add.at(z_sum, (rr, cc), z)
-        np.add.at(count, (rr, cc), 1)
-    return SweptGrid(x0, y0, res, mu_sum, nu_sum, z_sum, count)
+        if mu < STUCK_MU:
+            faces.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w, reach)
+        else:
+            ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w, reach)
+    return Swept(ground, faces)
 
 
 @dataclass
@@ -203,10 +226,16 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
         usable = returned | beyond
     else:
         usable = returned
-    grid = sweep(path, settings)
-    covered, mu, nu, path_z = grid.lookup(points[..., 0], points[..., 1])
+    swept = sweep(path, settings)
+    on_path, mu, nu, path_z = swept.ground.lookup(points[..., 0], points[..., 1])
     height = points[..., 2] - path_z
-    mask = usable & covered & (height >= -settings.ground_tolerance_m) & (height <= settings.robot_height_m)
+    on_path &= (height >= -settings.ground_tolerance_m) & (height <= settings.robot_height_m)
+    # A face is what stands above the ground by the stuck robot's front, never the ground at its foot.
+    at_face, face_mu, face_nu, face_z = swept.faces.lookup(points[..., 0], points[..., 1])
+    face_height = points[..., 2] - face_z
+    at_face &= (face_height > settings.ground_tolerance_m) & (face_height <= settings.robot_height_m)
+    mu, nu = np.where(at_face, face_mu, mu), np.where(at_face, face_nu, nu)
+    mask = usable & (on_path | at_face)
     pose = {"x": now["x"], "y": now["y"], "z": now["z"], "roll": now["roll"], "pitch": now["pitch"],
             "yaw": float(wrap_angle(now["yaw"]))}
     return FrameLabel(np.where(mask, mu, 0).astype(np.float32), np.where(mask, nu, 0).astype(np.float32),

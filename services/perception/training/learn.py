@@ -116,11 +116,11 @@ def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[f
                                        seeds=list(drive.seeds), driver=driver or p.driver)
             collect(settings, runs, log_dir=str(work / "logs"), profile=profile)
         timings["collect_s"] = round(time.time() - t0)
-    recordings = sorted(runs.glob("*.mcap"))
-    if not recordings:
-        print(f"no recordings in {runs}")
-        return 1
     if "dataset" in todo:
+        recordings = sorted(runs.glob("*.mcap"))
+        if not recordings:
+            print(f"no recordings in {runs}")
+            return 1
         t0 = time.time()
         manifest = build(recordings, data, DatasetSettings())
         timings["dataset_s"] = round(time.time() - t0)

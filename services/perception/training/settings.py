@@ -17,7 +17,7 @@ class LabelSettings(BaseModel):
     robot_height_m: float = Field(0.35, gt=0)  # seen points up to this height above the path are in the swept volume
     ground_tolerance_m: float = Field(0.05, ge=0)  # and down to this far below it
     grid_resolution_m: float = Field(0.02, gt=0)  # cell of the swept-footprint raster
-    obstacle_reach_m: float = Field(0.08, ge=0)  # a stuck pose's footprint reaches this far ahead (to the obstacle face)
+    obstacle_reach_m: float = Field(0.08, ge=0)  # a stuck pose labels what stands within this of its front edge (the face)
     max_pose_gap_s: float = Field(0.25, gt=0)  # a frame further than this from any state gets no pose
     max_jump_m: float = Field(1.0, gt=0)  # a pose step longer than this ends a segment (episode reset)
     beyond_range_margin: float = Field(0.05, ge=0)  # relative: a no-return pixel is "beyond range" past (1 - this) x the farthest return
