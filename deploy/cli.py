@@ -7,7 +7,7 @@ import importlib
 import os
 import sys
 
-from deploy.launcher import interrupt_on_sigterm
+from deploy.launcher import interrupt_on_signals
 
 COMMAND_MODULES = [
     "deploy.commands",
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     # unless the user chose another MuJoCo GL backend.
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
-    interrupt_on_sigterm()
+    interrupt_on_signals()
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -16,7 +16,7 @@ from pathlib import Path
 from common.cli_options import client_settings
 from common.keys import Keys
 from common.session import open_session
-from deploy.launcher import Launcher, interrupt_on_sigterm
+from deploy.launcher import Launcher, interrupt_on_signals
 from deploy.mission import plot_missions, run_mission, wait_for_perception, wait_for_services
 
 
@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rtf", type=float, default=0.5,
                         help="sim real-time factor: at 0.5 the whole stack keeps up on a 2-core CPU")
     args = parser.parse_args(argv)
-    interrupt_on_sigterm()
+    interrupt_on_signals()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     token = os.environ.get("WAYFAST_GATEWAY_TOKEN") or secrets.token_urlsafe(16)

@@ -182,13 +182,15 @@ class Launcher:
                 child.log_file = None
 
 
-def interrupt_on_sigterm() -> None:
-    """Make SIGTERM raise KeyboardInterrupt, as SIGINT does, so the `finally` of a foreground command
-    (a benchmark, the demo, a collection) stops the stack it started before the process exits."""
+def interrupt_on_signals() -> None:
+    """Make SIGINT and SIGTERM raise KeyboardInterrupt, so the `finally` of a foreground command (a
+    benchmark, the demo, a collection) stops the stack it started before the process exits. SIGINT too:
+    a shell starts background jobs with it ignored, and Python then keeps it ignored."""
     def interrupt(signum, frame):
         raise KeyboardInterrupt(f"signal {signum}")
 
-    signal.signal(signal.SIGTERM, interrupt)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, interrupt)
 
 
 def profile_on_port(profile: str, port: int, path: str | Path, **sections) -> Path:

@@ -50,7 +50,9 @@ def test_oracle_drives_on_the_true_map_and_perception_comes_back(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_mid_mission_stops_the_bench_and_its_whole_stack(tmp_path, sig):
-    proc = subprocess.Popen(_argv(tmp_path, "geometric", time_limit=120), stdout=subprocess.PIPE,
+    # Started as a shell starts a background job, with SIGINT ignored: the bench must still stop on it.
+    background = ["sh", "-c", 'trap "" INT; exec "$@"', "sh"]
+    proc = subprocess.Popen(background + _argv(tmp_path, "geometric", time_limit=120), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:
         sim_log = tmp_path / "bench" / "logs" / "sim.log"
