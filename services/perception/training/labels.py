@@ -121,9 +121,10 @@ class SweptGrid:
                          np.zeros((h, w), np.int32))
 
     def add(self, x: float, y: float, z: float, yaw: float, mu: float, nu: float,
-            back: float, front: float, half_w: float, reach: int) -> None:
+            back: float, front: float, half_w: float) -> None:
         """Add the cells of the rectangle [back, front] x [-half_w, half_w] in the pose's frame."""
         h, w = self.count.shape
+        reach = int(math.ceil(math.hypot(max(abs(back), abs(front)), half_w) / self.resolution)) + 1
         offsets = np.arange(-reach, reach + 1)
         ci, ri = int((x - self.origin_x) / self.resolution), int((y - self.origin_y) / self.resolution)
         cols, rows = np.clip(ci + offsets, 0, w - 1), np.clip(ri + offsets, 0, h - 1)
@@ -170,12 +171,11 @@ def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
     margin = math.hypot(half_l + reach_m, half_w) + 0.2
     ground = SweptGrid.around(path, margin, settings.grid_resolution_m)
     faces = SweptGrid.around(path, margin, settings.grid_resolution_m)
-    reach = int(math.ceil(margin / settings.grid_resolution_m))
     for x, y, z, yaw, mu, nu in zip(path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
         if mu < STUCK_MU:
-            faces.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w, reach)
+            faces.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
         else:
-            ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w, reach)
+            ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
     return Swept(ground, faces)
 
 
