@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import median_filter
 
 from common.config import load_settings
 from common.robot_model import wrap_angle
@@ -25,6 +26,9 @@ from services.estimator.synthetic import Patch, drive
 SYNTHETIC_PATCHES = [Patch(0.0, 0.97, 0.9, "grass"), Patch(10.0, 0.3, 0.5, "snow"), Patch(20.0, 0.97, 0.9, "grass"),
                      Patch(30.0, 0.25, 0.45, "mud"), Patch(40.0, 0.97, 0.9, "grass")]
 SETTLE_TOL = 0.1
+# The error is median-filtered over this span before the tolerance test: a single noisy fix (the estimate
+# is held 0.1 s between fixes) is noise on settled ground, not a lack of settling; two in a row count.
+SETTLE_SPIKE_S = 0.3
 SETTLE_LIMIT_S = 1.5
 NEXT_CHANGE_MARGIN_S = 1.0
 
@@ -80,9 +84,12 @@ def solve_times(nodes: int, duration_s: float = 20.0, settings: EstimatorSetting
 
 
 def settle_times(t: np.ndarray, mu: np.ndarray, truth_mu: np.ndarray, changes: list[float],
-                 horizon_s: float = 5.0) -> list[float]:
-    """Per change: seconds after it until |mu - truth| stays below SETTLE_TOL (until shortly before
-    the next change, at most horizon_s later)."""
+                 horizon_s: float = 5.0, spike_s: float = SETTLE_SPIKE_S) -> list[float]:
+    """Per change: seconds after it until |mu - truth|, median-filtered over spike_s, stays below
+    SETTLE_TOL (until shortly before the next change, at most horizon_s later)."""
+    err = np.abs(mu - truth_mu)
+    if spike_s > 0 and len(t) > 1:
+        err = median_filter(err, size=max(1, int(round(spike_s / float(np.median(np.diff(t)))))) | 1, mode="nearest")
     out = []
     for i, start in enumerate(changes):
         # the wheels meet the next patch before the robot's centre (the terrain label) does
@@ -90,7 +97,7 @@ def settle_times(t: np.ndarray, mu: np.ndarray, truth_mu: np.ndarray, changes: l
         sel = (t >= start) & (t < end)
         if not sel.any():
             continue
-        bad = np.nonzero(np.abs(mu[sel] - truth_mu[sel]) >= SETTLE_TOL)[0]
+        bad = np.nonzero(err[sel] >= SETTLE_TOL)[0]
         out.append(0.0 if len(bad) == 0 else float(t[sel][bad[-1]] - start) + (t[1] - t[0]))
     return out
 
@@ -110,7 +117,7 @@ class Run:
 
 def accuracy_figures(runs: list[Run]) -> dict:
     """The bench's accuracy figures, pooled over runs."""
-    steady_err, settle, dtheta, pos = [], [], [], []
+    steady_err, settle, strict, dtheta, pos = [], [], [], [], []
     for run in runs:
         t = np.asarray(run.t)
         err = np.abs(np.asarray(run.mu) - np.asarray(run.truth_mu))
@@ -119,6 +126,7 @@ def accuracy_figures(runs: list[Run]) -> dict:
             steady &= ~((t >= start) & (t < start + SETTLE_LIMIT_S))
         steady_err.append(err[steady])
         settle += settle_times(t, np.asarray(run.mu), np.asarray(run.truth_mu), run.changes)
+        strict += settle_times(t, np.asarray(run.mu), np.asarray(run.truth_mu), run.changes, spike_s=0.0)
         dtheta.append(np.abs(np.asarray(run.dtheta_err))[t > run.drive_start + 10.0])
         pos.append(np.asarray(run.pos_err)[t > run.drive_start + 3.0])
     steady_err, dtheta, pos = np.concatenate(steady_err), np.concatenate(dtheta), np.concatenate(pos)
@@ -127,6 +135,7 @@ def accuracy_figures(runs: list[Run]) -> dict:
         "mu_abs_err_p90": float(np.percentile(steady_err, 90)),
         "settle_s": float(max(settle)) if settle else math.nan,
         "settle_s_each": [round(float(x), 2) for x in settle],
+        "settle_s_strict": float(max(strict)) if strict else math.nan,  # no filter: every fix within the tolerance
         "dtheta_abs_err": float(np.median(dtheta)),
         "dtheta_abs_err_max": float(np.max(dtheta)),
         "pos_rmse_m": float(np.sqrt(np.mean(pos**2))),

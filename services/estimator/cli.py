@@ -13,6 +13,8 @@ def register(commands, benches) -> None:
     bench.add_argument("--accuracy", choices=["sim", "synthetic", "none"], default="sim",
                        help="sim: drive the MuJoCo sim (falls back to synthetic if it cannot start)")
     bench.add_argument("--sim-timeout", type=float, default=400.0, help="wall seconds allowed for the sim run")
+    bench.add_argument("--noise-seeds", type=int, default=0, metavar="N",
+                       help="also replay the sim lanes in one process over N sensor-noise draws (~20 s each)")
     bench.add_argument("--plot", type=Path, default=None, help="PNG of the sim accuracy run (default beside --json)")
     bench.add_argument("--profile", default=None, help="estimator settings profile")
     bench.add_argument("overrides", nargs="*", help="estimator setting overrides, field=value")
@@ -66,11 +68,24 @@ def run_bench(args) -> int:
     if accuracy is not None:
         figures.update(accuracy)
         print(f"\naccuracy ({accuracy['source']}):")
-        for key in ("mu_abs_err_p50", "mu_abs_err_p90", "settle_s", "settle_s_each", "dtheta_abs_err",
+        for key in ("mu_abs_err_p50", "mu_abs_err_p90", "settle_s", "settle_s_each", "settle_s_strict", "dtheta_abs_err",
                     "dtheta_abs_err_max", "pos_rmse_m", "gnss_sigma"):
             if key in accuracy:
                 print(f"  {key:20s} {accuracy[key]}")
         print("  targets: mu_abs_err_p50 <= 0.1, settle_s <= 1.5, dtheta_abs_err <= 0.05, pos_rmse <= 1.5 gnss_sigma")
+    if args.noise_seeds > 0:
+        from services.estimator.sim_replay import DEFAULT_LANES, replay_accuracy
+
+        with tqdm(total=args.noise_seeds * len(DEFAULT_LANES), desc="sim replay lanes", unit="lane") as bar:
+            replay = replay_accuracy(settings, range(args.noise_seeds), progress=lambda: bar.update(1))
+        figures["replay"] = replay
+        print("\nsim replay, one process, per sensor-noise seed:")
+        print(f"{'seed':>5} {'mu p50':>7} {'settle s':>9} {'strict s':>9} {'dtheta max':>11}  settle per patch")
+        for f in replay["per_seed"]:
+            print(f"{f['noise_seed']:>5} {f['mu_abs_err_p50']:7.3f} {f['settle_s']:9.2f} {f['settle_s_strict']:9.2f} "
+                  f"{f['dtheta_abs_err_max']:11.3f}  {f['settle_s_each']}")
+        print(f"  settle median {replay['settle_s_median']:.2f} s, max {replay['settle_s_max']:.2f} s; "
+              f"{replay['seeds_settled_within_1_5_s']} of {args.noise_seeds} seeds within 1.5 s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2))

@@ -191,6 +191,7 @@ class TractionEstimator:
         status = "degraded" if problems else "ok"
         # yaw = compass - dtheta is only as good as dtheta, which needs motion to be observed
         problems["compass_offset_observed"] = bool(self.horizon.dtheta_sigma < self.settings.heading_known_sigma)
+        problems["traction_changing"] = self.horizon.traction_changing
         return status, problems
 
     def snapshot(self, now: float) -> Optional[StateSnapshot]:

@@ -5,9 +5,12 @@ nodes without a fix (weight 0) at the nominal rate, so every model step stays sh
 with fewer than `min_fixes` fixes is not solved (the estimate is kept and ages). While the
 window fills, the problem's first nodes are padding (no measurements, zero command), so one
 problem of N nodes serves every window length. When the window slides, the solution at the new
-first node and the solved m become the arrival priors, weighted by the smaller of the settings'
-P_x, P_m and the solution's own information (so a compass offset that was not yet observable
-stays loosely held). Fixes far from the prediction are gated out; a run of them restarts.
+first node and the solved m become the arrival priors. The state's is weighted by the smaller of
+P_x and the solution's own information; m's by the smaller of P_m and the information the fixes
+that have left the window contributed (so a compass offset that was not yet observable stays
+loosely held, and no fix is counted twice). Nodes weigh less with age, fast across a traction
+change that a CUSUM on the fixes detects, slowly otherwise. Fixes far from the prediction are
+gated out; a run of them restarts.
 """
 from __future__ import annotations
 
@@ -102,6 +105,7 @@ class _Node:
     compass: Optional[float]
     est: np.ndarray  # latest solved (or predicted) state
     var: np.ndarray  # its variance (diagonal)
+    changing: bool = False  # the traction was changing over the step that ends here
 
 
 @dataclass
@@ -146,8 +150,20 @@ class MovingHorizon:
         self.nodes: deque[_Node] = deque()
         self.estimate: Optional[Estimate] = None
         self._m_var = 1.0 / np.asarray(self.cfg.initial_P_m)
+        # Information on m from the fixes that have left the window: the arrival prior's weight.
+        self._m_info = np.asarray(self.cfg.initial_P_m, float)
+        self._solved_with: tuple[np.ndarray, float] = (self._m_info, 1.0)  # (prior weight, fixes weighed)
         self._prior: Optional[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = None
         self._consecutive_outliers = 0
+        self._cusum = np.zeros(2)  # along-track innovations, ahead of and behind the prediction
+        self._cusum_since = np.full(2, math.inf)  # when each side last rose from zero: the change's onset
+        self._changing_until = -math.inf
+        self.changes_detected = 0
+
+    @property
+    def traction_changing(self) -> bool:
+        """Whether the newest node lies in a detected traction change (the window forgets fast)."""
+        return bool(self.nodes) and self.nodes[-1].changing
 
     @property
     def dtheta_sigma(self) -> float:
@@ -165,12 +181,15 @@ class MovingHorizon:
         xy, var_xy = np.asarray(xy, float)[:2], np.maximum(np.asarray(var_xy, float)[:2], 1e-8)
         if self.nodes and t <= self.nodes[-1].t:
             return Update("rejected", self.estimate, reason="fix not newer than the window's last")
-        if self.estimate is not None and self._is_outlier(t, xy, var_xy):
+        innovation = self._innovation(t, xy, var_xy) if self.estimate is not None else None
+        if innovation is not None and innovation[0]:
             self._consecutive_outliers += 1
             if self._consecutive_outliers <= self.gate.max_consecutive:
                 return Update("outlier", self.estimate, reason="fix outside the gate")
             self.reset()  # the prediction, not the fixes, must be wrong: start over from this fix
         self._consecutive_outliers = 0
+        if innovation is not None:
+            self._watch_traction(t, innovation[1])
         compass_outliers = self._append(t, xy, var_xy)
         if not solve:
             return Update("deferred", self.estimate, reason="a newer fix is waiting", compass_outliers=compass_outliers)
@@ -200,12 +219,33 @@ class MovingHorizon:
             var += 1.0 / np.asarray(self.cfg.P_q[:2]) + (h * u[0]) ** 2 * est.covariance[3, 3]
         return state, var
 
-    def _is_outlier(self, t: float, xy: np.ndarray, var_xy: np.ndarray) -> bool:
+    def _innovation(self, t: float, xy: np.ndarray, var_xy: np.ndarray) -> tuple[bool, float]:
+        """(is the fix outside the gate, its along-track innovation in sigmas) against the prediction."""
         pred, var = self.predict(t)
-        err = xy - pred[:2]
+        err, var = xy - pred[:2], var + var_xy
+        heading = np.array([math.cos(pred[2]), math.sin(pred[2])])
+        along = float(err @ heading / math.sqrt(heading**2 @ var))
         if np.linalg.norm(err) <= self.gate.gnss_floor_m:
-            return False
-        return float(np.sqrt(np.sum(err**2 / (var + var_xy)))) > self.gate.gnss_sigma
+            return False, along
+        return float(np.sqrt(np.sum(err**2 / var))) > self.gate.gnss_sigma, along
+
+    def _watch_traction(self, t: float, along: float) -> None:
+        """Two-sided CUSUM on the along-track innovations: fixes that keep landing ahead of (or behind)
+        where the estimated mu puts the robot mean the traction has changed. The steps from the change's
+        onset until change_hold_s after its detection are marked: the window forgets fast across them."""
+        k, h = self.cfg.change_drift, self.cfg.change_threshold
+        rising = self._cusum == 0.0
+        self._cusum = np.maximum(0.0, self._cusum + np.array([along, -along]) - k)
+        self._cusum_since = np.where(rising & (self._cusum > 0.0), t, self._cusum_since)
+        side = int(np.argmax(self._cusum))
+        if self._cusum[side] > h:
+            onset = self._cusum_since[side]
+            for node in self.nodes:
+                node.changing = node.changing or node.t >= onset
+            self._cusum[:] = 0.0
+            self._cusum_since[:] = math.inf
+            self._changing_until = t + self.cfg.change_hold_s
+            self.changes_detected += 1
 
     # ------------------------------------------------------------------ the window
     def _append(self, t: float, xy: np.ndarray, var_xy: np.ndarray) -> int:
@@ -238,17 +278,19 @@ class MovingHorizon:
             innovation = wrap_angle(compass - est[2] - self.estimate.m[DTHETA])
             if abs(innovation) > self.gate.compass_rad:
                 compass, outlier = None, 1
-        self.nodes.append(_Node(t, control, None if xy is None else xy.copy(), var_xy.copy(), compass, est, var))
+        self.nodes.append(_Node(t, control, None if xy is None else xy.copy(), var_xy.copy(), compass, est, var,
+                                changing=t <= self._changing_until))
         while len(self.nodes) > self.cfg.nodes:
             self.nodes.popleft()
             first = self.nodes[0]
             m = self.estimate.m if self.estimate is not None else np.asarray(self.cfg.initial_m, float)
             P_x = np.minimum(np.asarray(self.cfg.P_x), 1.0 / np.maximum(first.var, 1e-12))
-            P_m = np.minimum(np.asarray(self.cfg.P_m), 1.0 / np.maximum(self._m_var, 1e-12))
+            P_m = np.minimum(np.asarray(self.cfg.P_m), self._m_info)
             self._prior = (first.est.copy(), m.copy(), P_x, P_m)
         return outlier
 
-    def _window(self) -> tuple[Window, np.ndarray]:
+    def _window(self) -> tuple[Window, np.ndarray, tuple[np.ndarray, float]]:
+        """The problem data, the initial guess, and (the arrival weight on m, the fixes weighed in)."""
         n, nodes = self.cfg.nodes, list(self.nodes)
         pad = n - len(nodes)
         sqrt_pw = np.sqrt(np.asarray(self.cfg.P_w))
@@ -260,11 +302,17 @@ class MovingHorizon:
         dt = np.full(n - 1, self.dt_nominal)
         states = np.empty((n, 3))
         sqrt_pq = np.tile(np.sqrt(np.asarray(self.cfg.P_q)), (n - 1, 1))
+        fixes_weighed = 0.0
+        # A node's weight: one forgetting factor per later step, the short one across a traction change,
+        # so what was driven before the change fades fast and what follows it builds a long memory.
+        factors = [self.cfg.forgetting if node.changing else self.cfg.steady_forgetting for node in nodes[1:]]
+        weights = np.sqrt(np.r_[np.cumprod(factors[::-1])[::-1], 1.0])
         for j, node in enumerate(nodes):
             k = pad + j
             states[k] = node.est
-            age_weight = math.sqrt(self.cfg.forgetting ** (len(nodes) - 1 - j))
+            age_weight = float(weights[j])
             if node.gnss is not None:
+                fixes_weighed += age_weight**2
                 gnss[k] = node.gnss
                 gnss_w[k] = age_weight * (1.0 / np.sqrt(node.gnss_var) if self.cfg.use_gnss_covariance else sqrt_pw[:2])
             if node.compass is not None:
@@ -280,13 +328,14 @@ class MovingHorizon:
             x_prior = nodes[0].est
             m_prior = np.asarray(self.cfg.initial_m, float)
             P_x, P_m = np.asarray(self.cfg.initial_P_x), np.asarray(self.cfg.initial_P_m)
+        weighed = (np.asarray(P_m, float), max(fixes_weighed, 1.0))
         window = Window(gnss=gnss, gnss_sqrt_w=gnss_w, compass=compass, compass_sqrt_w=compass_w,
                         controls=controls, dt=dt, x_prior=x_prior, m_prior=m_prior, sqrt_P_x=np.sqrt(P_x),
                         sqrt_P_m=np.sqrt(P_m), sqrt_P_q=sqrt_pq)
         m0 = self.estimate.m if self.estimate is not None else m_prior
         if self.estimate is None or self._m_var[DTHETA] > 0.1**2:
             states, m0 = self._heading_from_track(states, pad, m0)
-        return window, self.problem.initial_guess(states, m0)
+        return window, self.problem.initial_guess(states, m0), weighed
 
     def _heading_from_track(self, states: np.ndarray, pad: int, m0: np.ndarray):
         """While the compass offset is unknown, start yaw and dtheta from the GNSS track, if it moved."""
@@ -311,7 +360,7 @@ class MovingHorizon:
         return states, np.array([m0[MU], m0[NU], dtheta])
 
     def _solve(self) -> Solution:
-        window, w0 = self._window()
+        window, w0, self._solved_with = self._window()
         return self.problem.solve(window, w0, self.cfg.solver)
 
     def _accept(self, solution: Solution) -> None:
@@ -320,6 +369,12 @@ class MovingHorizon:
             node.est = solution.states[pad + j].copy()
             node.var = solution.state_var(pad + j).copy()
         self._m_var = solution.m_var.copy()
+        # The next window shares all but one fix with this one: taking this posterior as its prior would
+        # count those fixes again at every slide, and m (dtheta above all, which no cap holds) would lock
+        # onto its first noisy values. The prior gains one fix's share of what this window added.
+        prior, fixes = self._solved_with
+        gained = np.maximum(1.0 / np.maximum(self._m_var, 1e-12) - prior, 0.0)
+        self._m_info = prior + gained / fixes
         last = self.nodes[-1]
         self.estimate = Estimate(t=last.t, state=last.est.copy(), m=solution.m.copy(),
                                  covariance=solution.covariance.copy(), solve_ms=solution.solve_ms,

@@ -22,10 +22,19 @@ class NmheSettings(BaseModel):
     # P_w: measurement weights (GNSS x, y, compass yaw); P_q: model residual weights (x, y, yaw) per step.
     P_w: tuple[float, float, float] = (1.0 / 0.05**2, 1.0 / 0.05**2, 1.0 / 0.02**2)
     P_q: tuple[float, float, float] = (1.0 / 0.02**2, 1.0 / 0.02**2, 1.0 / 0.01**2)
-    # Older nodes weigh less (measurements and model steps, factor per node of age): 1 is the paper's equal
-    # weighting, whose mu settles ~1.8 s after a traction step (one fit over the whole 2 s window); 0.7
-    # settles in ~1 s (sim: 0.3-1.2 s) for about twice the steady noise (median error ~0.02).
-    forgetting: float = Field(0.7, gt=0, le=1)
+    # Older nodes weigh less (measurements and model steps, a factor per step of age). 1 is the paper's equal
+    # weighting, whose mu settles ~1.8 s after a traction step (one fit over the whole 2 s window). One
+    # factor cannot serve both cases: 0.7 settles in ~1 s but doubles the noise on steady ground, 0.85
+    # halves it but lags at a patch edge. So the window keeps the long memory until a CUSUM on the fixes'
+    # along-track innovations (fixes that keep landing ahead of or behind where mu puts the robot) detects
+    # a change; the steps from its onset until change_hold_s after it take the short factor, so what was
+    # driven before the change fades within a few fixes. `wayfast bench estimator --noise-seeds 16`: settling
+    # 0.84-1.28 s in 15 draws (1.66 s in one), median mu error 0.013-0.016 (0.021-0.025 with 0.7 throughout).
+    forgetting: float = Field(0.6, gt=0, le=1, description="per step, across a detected traction change")
+    steady_forgetting: float = Field(0.85, gt=0, le=1, description="per step, on steady ground")
+    change_drift: float = Field(0.25, ge=0, description="CUSUM allowance per fix (sigmas of along-track innovation)")
+    change_threshold: float = Field(3.0, gt=0, description="CUSUM level (sigmas) at which the traction counts as changing")
+    change_hold_s: float = Field(0.5, ge=0, description="how long the short memory is kept after a detected change")
     use_gnss_covariance: bool = Field(True, description="weight each fix by its reported covariance instead of P_w")
     # Before the first window has slid, the start state and dtheta are barely known.
     initial_P_x: tuple[float, float, float] = (1.0, 1.0, 1e-4)
@@ -44,7 +53,9 @@ class GateSettings(BaseModel):
 class EkfSettings(BaseModel):
     # Random-walk process noise densities (per second) of (x, y, yaw, mu, nu, dtheta).
     # mu and nu move fast at a patch edge: their random walk lets the filter follow the NMHE within a step or two.
-    q: tuple[float, float, float, float, float, float] = (0.05**2, 0.05**2, 0.02**2, 0.5**2, 0.5**2, 1e-4**2)
+    # dtheta is constant, but each NMHE output already carries every fix that NMHE has seen: they are not
+    # independent measurements, and a filter that averaged them as such would hold its first values.
+    q: tuple[float, float, float, float, float, float] = (0.05**2, 0.05**2, 0.02**2, 0.5**2, 0.5**2, 0.01**2)
     initial_sigma: tuple[float, float, float, float, float, float] = (10.0, 10.0, 3.2, 0.5, 0.5, 3.2)
     nmhe_sigma_floor: tuple[float, float, float, float, float, float] = (0.01, 0.01, 0.005, 0.01, 0.01, 0.005)
     history_s: float = Field(2.0, gt=0, description="how far back a delayed NMHE output can be applied")

@@ -274,10 +274,11 @@ def sim_accuracy(settings: EstimatorSettings, *, timeout_s: float = 400.0, speed
         for proc in (estimator, sim):
             if proc is not None:
                 _stop(proc)
-    return _figures(runs, compass_offset, gnss_sigma, plot)
+    return figures_of_runs(runs, compass_offset, gnss_sigma, plot)
 
 
-def _figures(runs, compass_offset, gnss_sigma, plot):
+def figures_of_runs(runs, compass_offset, gnss_sigma, plot=None) -> dict:
+    """The accuracy figures of lanes driven: runs of (name, drive start, rows as take_rows gives them)."""
     series = []
     for name, drive_start, rows in runs:
         t = np.array([r[0] for r in rows])

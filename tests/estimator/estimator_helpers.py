@@ -21,7 +21,7 @@ def run_core(streams, settings=None, gnss_filter=None, sample_every_s=0.02):
                 truth, mu, nu = streams.truth_at(t)
                 rows.append(dict(t=t, x=s.x, y=s.y, yaw=s.yaw, mu=s.mu, nu=s.nu, dtheta=s.compass_offset,
                                  status=s.status, tx=truth[0], ty=truth[1], tyaw=truth[2], tmu=mu, tnu=nu,
-                                 cov=s.covariance))
+                                 cov=s.covariance, changing=s.detail.get("traction_changing", False)))
         else:
             xy = e[1] if gnss_filter is None else gnss_filter(t, e[1])
             if xy is None:

@@ -33,6 +33,20 @@ def test_settle_time_measures_the_last_excursion_before_the_next_change():
     assert settle_times(t, truth, truth, [5.0]) == [0.0]
 
 
+def test_settle_time_passes_over_one_noisy_fix_but_not_two():
+    t = np.arange(0, 10, 0.02)  # states at 50 Hz, the estimate held 0.1 s between fixes
+    truth = np.where(t < 5.0, 0.9, 0.3)
+    est = truth.copy()
+    est[(t >= 5.0) & (t < 5.5)] = 0.6
+    one_fix = est.copy()
+    one_fix[(t >= 8.0) & (t < 8.1)] += 0.2
+    two_fixes = est.copy()
+    two_fixes[(t >= 8.0) & (t < 8.2)] += 0.2
+    assert settle_times(t, one_fix, truth, [5.0]) == [pytest.approx(0.5, abs=0.05)]
+    assert settle_times(t, two_fixes, truth, [5.0]) == [pytest.approx(3.2, abs=0.1)]
+    assert settle_times(t, one_fix, truth, [5.0], spike_s=0.0) == [pytest.approx(3.1, abs=0.05)]
+
+
 def test_solve_times_compare_the_solvers_on_the_same_windows():
     r = solve_times(10, duration_s=3.0)
     assert len(r.gn_ms) == len(r.ipopt_ms) >= 25

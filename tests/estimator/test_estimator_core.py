@@ -45,6 +45,26 @@ def test_mu_settles_within_1_5_s_of_a_step(clean_run):
         assert err[0] > 0.2  # the step was really there to settle from
 
 
+def test_a_traction_change_is_detected_at_each_step_and_seldom_elsewhere(clean_run):
+    _, (est, rows) = clean_run
+    t, changing = column(rows, "t"), column(rows, "changing")
+    for start in (10.0, 20.0):
+        assert changing[(t >= start) & (t < start + 1.0)].any(), start
+    steady = steady_mask(t, [p.start_s for p in PATCHES], settle_s=2.5) & (t > 2.0)
+    assert changing[steady].mean() < 0.15, changing[steady].mean()  # 0.08: a few noise alarms of 0.5 s
+
+
+def test_an_early_wrong_compass_offset_does_not_stick():
+    """The first windows see the compass 0.2 rad off (say, a magnetic disturbance at the start). The
+    arrival prior takes only what departing fixes contribute, so later windows overrule it; a prior
+    that took each window's whole posterior would count every fix twenty times and hold the error."""
+    streams = drive(20.0, PATCHES[:1], dtheta=0.5, seed=3, gnss_sigma=0.05)
+    streams.imu = [(t, g, r, p, float(wrap_angle(c + (0.2 if t < 3.0 else 0.0)))) for t, g, r, p, c in streams.imu]
+    _, rows = run_core(streams)
+    late = np.abs(wrap_angle(column(rows, "dtheta", 12.0) - streams.dtheta))
+    assert late.max() < 0.045, late.max()  # a prior counting each fix 20 times: 0.061
+
+
 def test_compass_offset_recovered_and_pose_accurate(clean_run):
     streams, (est, rows) = clean_run
     dtheta = column(rows, "dtheta", 10.0)

@@ -6,20 +6,21 @@ and gyro; the commanded twist (vx, wz at 20 Hz) is the estimator's input, as on 
 
 Reference: the measured-over-commanded speed ratio, taken as the ratio of the mean measured and
 mean commanded forward speeds over the NMHE's own window (the last 2 s, older samples weighted down
-by the estimator's forgetting factor exactly as it weighs its nodes), clipped to [0, 1] like mu.
-That is the quantity the window can see: the estimator fits one mu to the distance travelled over
-the window, so a sample-by-sample ratio (which swings with the legged robot's gait) is not a fair
-target. Compared only where the commanded speed exceeds 0.2 m/s both now and on average over the
-window (stops and starts have no defined ratio).
+by the estimator's steady-ground forgetting factor, as it weighs its nodes while no traction change
+is detected), clipped to [0, 1] like mu. That is the quantity the window can see: the estimator fits
+one mu to the distance travelled over the window, so a sample-by-sample ratio (which swings with the
+legged robot's gait) is not a fair target. Compared only where the commanded speed exceeds 0.2 m/s
+both now and on average over the window (stops and starts have no defined ratio).
 
-Tolerance: median <= 0.08 and 90th percentile <= 0.15 (measured: median 0.053, p90 0.115).
-Justification: the NMHE weighs its nodes down by 0.7 per node (settings.nmhe.forgetting, chosen so
-mu settles within the 1.5 s the issue asks for), so its effective memory is (1 + 0.7) / (1 - 0.7)
-~ 5.7 fixes ~ 0.57 s. Over that baseline the commanded travel is ~0.5 m, and 3 cm GNSS noise alone
-gives mu a standard deviation of ~0.05 (median |error| ~ 0.67 sigma ~ 0.035). The legged robot's
-lateral velocity, which the skid-steer model cannot represent (vy up to 0.18 m/s, ~20 % of vx),
-and its gait-frequency speed oscillation add a few hundredths; near the fast ratio changes
-(0.8 -> 0.2 within ~2 s around t = 11-13 s) the window's lag adds more, hence the p90.
+Tolerance: median <= 0.06 and 90th percentile <= 0.12 (measured: median 0.033, p90 0.083).
+Justification: on steady ground the NMHE weighs its nodes down by 0.85 per node
+(settings.nmhe.steady_forgetting), so its effective memory is (1 + 0.85) / (1 - 0.85) ~ 12 fixes
+~ 1.2 s. Over that baseline the commanded travel is ~1 m, and 3 cm GNSS noise alone gives mu a
+standard deviation of ~0.03 (median |error| ~ 0.67 sigma ~ 0.02). The legged robot's lateral
+velocity, which the skid-steer model cannot represent (vy up to 0.18 m/s, ~20 % of vx), and its
+gait-frequency speed oscillation add about a hundredth; near the fast ratio changes (0.8 -> 0.2
+within ~2 s around t = 11-13 s) the estimator switches to its short memory, which the reference
+does not follow, hence the p90.
 """
 import numpy as np
 
@@ -28,7 +29,7 @@ from services.estimator.estimator import TractionEstimator
 from services.estimator.settings import EstimatorSettings
 
 
-MEDIAN_TOL, P90_TOL = 0.08, 0.15
+MEDIAN_TOL, P90_TOL = 0.06, 0.12
 
 
 def load(path):
@@ -64,7 +65,7 @@ def test_mu_follows_measured_over_commanded_speed(shared_dir):
     gnss_sigma, offset, window_s = 0.03, 1.0, 2.0
     settings = EstimatorSettings()
     assert settings.nmhe.nodes / settings.nmhe.rate_hz == window_s
-    forgetting_per_s = settings.nmhe.forgetting ** settings.nmhe.rate_hz
+    forgetting_per_s = settings.nmhe.steady_forgetting ** settings.nmhe.rate_hz
     est = TractionEstimator(settings)
     estimated, reference = [], []
     for tick in range(int(tm[-1] * 100)):

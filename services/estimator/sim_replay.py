@@ -1,0 +1,90 @@
+"""The estimator core against the MuJoCo physics in one process, over many sensor-noise draws.
+
+sim_accuracy runs the sim and the estimator as services, so each run is one draw of the sensor
+noise and of the processes' timing. Here the same lanes are driven with the sim's world and the
+estimator core stepped in lockstep (100 Hz physics and IMU, 10 Hz GNSS, 40 Hz lane-holding
+commands), once per noise seed: deterministic, about 10 s a draw, and what the settling figure's
+spread over draws is measured with. It evaluates the algorithm, not the deployment.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import numpy as np
+
+from common.messages import Pose3
+from common.robot_model import wrap_angle
+from services.estimator.estimator import TractionEstimator
+from services.estimator.settings import EstimatorSettings
+from services.estimator.sim_accuracy import DEFAULT_LANES, SimUnavailable, choose_lane, figures_of_runs
+
+STANDING_S = 1.0  # the estimator gets its first fixes before the robot moves, as after an episode reset
+COMMAND_PERIOD_S = 0.025
+GNSS_EVERY = 10  # physics steps of 10 ms
+RECORD_EVERY = 2
+
+
+def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed: int, *, speed: float = 0.8,
+               compass_offset: float = 0.35) -> tuple[str, float, list[tuple]]:
+    """One lane: (name, drive start, rows as sim_accuracy's _Recorder.take_rows gives them)."""
+    from services.sim.settings import SimSettings
+    from services.sim.world import SimWorld
+
+    world = SimWorld(scenario, seed, SimSettings(scenario=scenario, seed=seed, render=False,
+                                                 compass_offset=compass_offset), render=False)
+    try:
+        chosen = choose_lane(world.truth_map())
+        if chosen is None:
+            raise SimUnavailable(f"no obstacle-free lane across soft ground in {scenario} seed {seed}")
+        _, lane_y, x0, x1, _ = chosen
+        world.reset(start=Pose3(x=x0, y=lane_y, yaw=0.0))
+        world.rng = np.random.default_rng([noise_seed, seed])
+        est = TractionEstimator(settings)
+        rows, command, next_command, step = [], (0.0, 0.0), 0.0, 0
+        while world.pose().x < x1 - 0.5:
+            t, pose = world.time, world.pose()
+            if t >= next_command:
+                steer = float(np.clip(-1.5 * (pose.y - lane_y) - 2.5 * float(wrap_angle(pose.yaw)), -1.0, 1.0))
+                command = (0.0, 0.0) if t < STANDING_S else (speed, steer)
+                est.add_command(t, *command, now=t)
+                next_command += COMMAND_PERIOD_S
+            world.apply_command(*command)
+            world.step(0.01)
+            step += 1
+            t = world.time
+            imu = world.imu()
+            est.add_imu(t, imu.angular_velocity, imu.roll, imu.pitch, imu.compass_yaw, now=t)
+            if step % GNSS_EVERY == 0:
+                fix = world.gnss()
+                if fix is not None:
+                    est.add_gnss(t, fix.position, fix.covariance, fix.fix_quality, now=t)
+            if step % RECORD_EVERY == 0 and t > STANDING_S:
+                s, pose, (mu, _) = est.snapshot(t), world.pose(), world.traction()
+                rows.append((t, s.mu, mu, s.compass_offset, s.x - pose.x, s.y - pose.y, command[0],
+                             world.terrain_under(), s.status))
+    finally:
+        world.close()
+    return f"{scenario} seed {seed}, lane y = {lane_y:.1f} m", STANDING_S, rows
+
+
+def replay_accuracy(settings: EstimatorSettings, noise_seeds: range, *, lanes=DEFAULT_LANES,
+                    compass_offset: float = 0.35, progress: Optional[Callable[[], None]] = None) -> dict:
+    """sim_accuracy's figures per noise seed, and the settling time's spread over them."""
+    from services.sim.settings import SimSettings
+
+    gnss_sigma = SimSettings().gnss_sigma
+    per_seed = []
+    for noise_seed in noise_seeds:
+        runs = []
+        for scenario, seed in lanes:
+            runs.append(drive_lane(settings, scenario, seed, noise_seed, compass_offset=compass_offset))
+            if progress is not None:
+                progress()
+        figures = figures_of_runs(runs, compass_offset, gnss_sigma)
+        per_seed.append({"noise_seed": noise_seed, **{k: figures[k] for k in (
+            "mu_abs_err_p50", "settle_s", "settle_s_strict", "settle_s_each", "dtheta_abs_err_max", "pos_rmse_m")}})
+    settle = np.array([f["settle_s"] for f in per_seed])
+    return {"per_seed": per_seed, "settle_s_median": float(np.median(settle)), "settle_s_max": float(settle.max()),
+            "seeds_settled_within_1_5_s": int(np.sum(settle <= 1.5)),
+            "mu_abs_err_p50_median": float(np.median([f["mu_abs_err_p50"] for f in per_seed])),
+            "dtheta_abs_err_max": float(max(f["dtheta_abs_err_max"] for f in per_seed))}
