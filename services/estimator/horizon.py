@@ -158,7 +158,6 @@ class MovingHorizon:
         self._cusum = np.zeros(2)  # along-track innovations, ahead of and behind the prediction
         self._cusum_since = np.full(2, math.inf)  # when each side last rose from zero: the change's onset
         self._changing_until = -math.inf
-        self.changes_detected = 0
 
     @property
     def traction_changing(self) -> bool:
@@ -245,7 +244,6 @@ class MovingHorizon:
             self._cusum[:] = 0.0
             self._cusum_since[:] = math.inf
             self._changing_until = t + self.cfg.change_hold_s
-            self.changes_detected += 1
 
     # ------------------------------------------------------------------ the window
     def _append(self, t: float, xy: np.ndarray, var_xy: np.ndarray) -> int:

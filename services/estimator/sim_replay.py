@@ -8,7 +8,7 @@ spread over draws is measured with. It evaluates the algorithm, not the deployme
 """
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Callable, Iterable, Optional
 
 import numpy as np
 
@@ -67,7 +67,7 @@ def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed
     return f"{scenario} seed {seed}, lane y = {lane_y:.1f} m", STANDING_S, rows
 
 
-def replay_accuracy(settings: EstimatorSettings, noise_seeds: range, *, lanes=DEFAULT_LANES,
+def replay_accuracy(settings: EstimatorSettings, noise_seeds: Iterable[int], *, lanes=DEFAULT_LANES,
                     compass_offset: float = 0.35, progress: Optional[Callable[[], None]] = None) -> dict:
     """sim_accuracy's figures per noise seed, and the settling time's spread over them."""
     from services.sim.settings import SimSettings
