@@ -14,7 +14,7 @@ def register(commands, benches) -> None:
                        help="sim: drive the MuJoCo sim (falls back to synthetic if it cannot start)")
     bench.add_argument("--sim-timeout", type=float, default=400.0, help="wall seconds allowed for the sim run")
     bench.add_argument("--noise-seeds", type=int, default=0, metavar="N",
-                       help="also replay the sim lanes in one process over N sensor-noise draws (~20 s each)")
+                       help="also replay the sim lanes in one process over N sensor-noise draws (~10 s each)")
     bench.add_argument("--plot", type=Path, default=None, help="PNG of the sim accuracy run (default beside --json)")
     bench.add_argument("--profile", default=None, help="estimator settings profile")
     bench.add_argument("overrides", nargs="*", help="estimator setting overrides, field=value")
@@ -25,7 +25,7 @@ def run_bench(args) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from services.estimator.bench import load_estimator_settings, solve_times, synthetic_accuracy
+    from services.estimator.bench import SETTLE_LIMIT_S, load_estimator_settings, solve_times, synthetic_accuracy
 
     settings = load_estimator_settings(args.profile, args.overrides)
     solves = int(args.duration * settings.nmhe.rate_hz) * len(args.nodes)
@@ -85,7 +85,7 @@ def run_bench(args) -> int:
             print(f"{f['noise_seed']:>5} {f['mu_abs_err_p50']:7.3f} {f['settle_s']:9.2f} {f['settle_s_strict']:9.2f} "
                   f"{f['dtheta_abs_err_max']:11.3f}  {f['settle_s_each']}")
         print(f"  settle median {replay['settle_s_median']:.2f} s, max {replay['settle_s_max']:.2f} s; "
-              f"{replay['seeds_settled_within_1_5_s']} of {args.noise_seeds} seeds within 1.5 s")
+              f"{replay['seeds_settled_in_time']} of {args.noise_seeds} seeds within {SETTLE_LIMIT_S} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2))

@@ -186,6 +186,7 @@ class MovingHorizon:
             if self._consecutive_outliers <= self.gate.max_consecutive:
                 return Update("outlier", self.estimate, reason="fix outside the gate")
             self.reset()  # the prediction, not the fixes, must be wrong: start over from this fix
+            innovation = None  # against a prediction just discarded: no evidence of a traction change
         self._consecutive_outliers = 0
         if innovation is not None:
             self._watch_traction(t, innovation[1])

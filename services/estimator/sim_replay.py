@@ -2,7 +2,7 @@
 
 sim_accuracy runs the sim and the estimator as services, so each run is one draw of the sensor
 noise and of the processes' timing. Here the same lanes are driven with the sim's world and the
-estimator core stepped in lockstep (100 Hz physics and IMU, 10 Hz GNSS, 40 Hz lane-holding
+estimator core stepped in lockstep (the sim's clock, IMU and GNSS rates; 40 Hz lane-holding
 commands), once per noise seed: deterministic, about 10 s a draw, and what the settling figure's
 spread over draws is measured with. It evaluates the algorithm, not the deployment.
 """
@@ -15,13 +15,12 @@ import numpy as np
 from common.messages import Pose3
 from common.robot_model import wrap_angle
 from services.estimator.estimator import TractionEstimator
+from services.estimator.bench import SETTLE_LIMIT_S
 from services.estimator.settings import EstimatorSettings
 from services.estimator.sim_accuracy import DEFAULT_LANES, SimUnavailable, choose_lane, figures_of_runs
 
 STANDING_S = 1.0  # the estimator gets its first fixes before the robot moves, as after an episode reset
 COMMAND_PERIOD_S = 0.025
-GNSS_EVERY = 10  # physics steps of 10 ms
-RECORD_EVERY = 2
 
 
 def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed: int, *, speed: float = 0.8,
@@ -30,8 +29,10 @@ def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed
     from services.sim.settings import SimSettings
     from services.sim.world import SimWorld
 
-    world = SimWorld(scenario, seed, SimSettings(scenario=scenario, seed=seed, render=False,
-                                                 compass_offset=compass_offset), render=False)
+    sim = SimSettings(scenario=scenario, seed=seed, render=False, compass_offset=compass_offset)
+    world = SimWorld(scenario, seed, sim, render=False)
+    tick = 1.0 / sim.clock_hz
+    imu_every, gnss_every, truth_every = (max(1, round(sim.clock_hz / hz)) for hz in (sim.imu_hz, sim.gnss_hz, sim.truth_hz))
     try:
         chosen = choose_lane(world.truth_map())
         if chosen is None:
@@ -49,16 +50,17 @@ def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed
                 est.add_command(t, *command, now=t)
                 next_command += COMMAND_PERIOD_S
             world.apply_command(*command)
-            world.step(0.01)
+            world.step(tick)
             step += 1
             t = world.time
-            imu = world.imu()
-            est.add_imu(t, imu.angular_velocity, imu.roll, imu.pitch, imu.compass_yaw, now=t)
-            if step % GNSS_EVERY == 0:
+            if step % imu_every == 0:
+                imu = world.imu()
+                est.add_imu(t, imu.angular_velocity, imu.roll, imu.pitch, imu.compass_yaw, now=t)
+            if step % gnss_every == 0:
                 fix = world.gnss()
                 if fix is not None:
                     est.add_gnss(t, fix.position, fix.covariance, fix.fix_quality, now=t)
-            if step % RECORD_EVERY == 0 and t > STANDING_S:
+            if step % truth_every == 0 and t > STANDING_S:  # a state per truth sample, as sim_accuracy records
                 s, pose, (mu, _) = est.snapshot(t), world.pose(), world.traction()
                 rows.append((t, s.mu, mu, s.compass_offset, s.x - pose.x, s.y - pose.y, command[0],
                              world.terrain_under(), s.status))
@@ -85,6 +87,6 @@ def replay_accuracy(settings: EstimatorSettings, noise_seeds: Iterable[int], *, 
             "mu_abs_err_p50", "settle_s", "settle_s_strict", "settle_s_each", "dtheta_abs_err_max", "pos_rmse_m")}})
     settle = np.array([f["settle_s"] for f in per_seed])
     return {"per_seed": per_seed, "settle_s_median": float(np.median(settle)), "settle_s_max": float(settle.max()),
-            "seeds_settled_within_1_5_s": int(np.sum(settle <= 1.5)),
+            "seeds_settled_in_time": int(np.sum(settle <= SETTLE_LIMIT_S)),
             "mu_abs_err_p50_median": float(np.median([f["mu_abs_err_p50"] for f in per_seed])),
             "dtheta_abs_err_max": float(max(f["dtheta_abs_err_max"] for f in per_seed))}

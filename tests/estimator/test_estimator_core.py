@@ -115,6 +115,8 @@ def test_a_datum_jump_restarts_the_window():
     assert est.counts["outlier"] == settings.gate.max_consecutive
     ex = column(rows, "x", 14.0) - (column(rows, "tx", 14.0) + 20.0)
     assert np.abs(ex).max() < 0.3
+    # the 20 m jump is not a traction change: the restarted window does not take the short memory
+    assert not column(rows, "changing", 8.0, 10.0).any()
 
 
 def test_solver_failure_keeps_the_last_estimate():
