@@ -8,11 +8,25 @@ import zenoh
 from common import keys as K
 from common.messages import CmdVel, GnssFix, Imu, Pose3, State
 from common.node import Node
-from services.estimator.estimator import TractionEstimator
+from services.estimator.estimator import StateSnapshot, TractionEstimator
 from services.estimator.settings import EstimatorSettings
 
 # Diagnostics know ok / degraded / error; an estimator that is still initializing is not yet usable.
 _DIAGNOSTIC_STATUS = {"ok": "ok", "degraded": "degraded", "initializing": "degraded"}
+
+
+def commanded(msg: CmdVel) -> tuple[float, float]:
+    """(v, omega) the robot was told to drive: a stopped command is zero whatever it carries."""
+    return (0.0, 0.0) if msg.mode == "stopped" else (msg.v, msg.omega)
+
+
+def state_message(snap: StateSnapshot) -> State:
+    """The `state` message of a snapshot (unstamped: the publisher stamps it)."""
+    msg = State(pose=Pose3(x=snap.x, y=snap.y, z=snap.z, roll=snap.roll, pitch=snap.pitch, yaw=snap.yaw),
+                v=snap.v, omega=snap.omega, mu=snap.mu, nu=snap.nu, compass_offset=snap.compass_offset,
+                covariance=snap.covariance, status=snap.status)
+    msg.header.frame_id = "world"
+    return msg
 
 
 class EstimatorApp:
@@ -31,8 +45,7 @@ class EstimatorApp:
         node.every(1.0 / settings.publish_hz, self._publish, name="publish")
 
     def _on_cmd(self, msg: CmdVel) -> None:
-        v, omega = (0.0, 0.0) if msg.mode == "stopped" else (msg.v, msg.omega)
-        reason = self.core.add_command(msg.stamp, v, omega, msg.header.seq)
+        reason = self.core.add_command(msg.stamp, *commanded(msg), msg.header.seq)
         if reason:
             self.node.reject(K.CMD_VEL, reason)
 
@@ -85,11 +98,7 @@ class EstimatorApp:
             self.node.set_status("degraded", estimator={"state": "not finite, not published"})
             return
         self.node.set_status(_DIAGNOSTIC_STATUS[snap.status], estimator={"state": snap.status, **snap.detail})
-        msg = State(pose=Pose3(x=snap.x, y=snap.y, z=snap.z, roll=snap.roll, pitch=snap.pitch, yaw=snap.yaw),
-                    v=snap.v, omega=snap.omega, mu=snap.mu, nu=snap.nu, compass_offset=snap.compass_offset,
-                    covariance=snap.covariance, status=snap.status)
-        msg.header.frame_id = "world"
-        self._state.put(msg, stamp=now)
+        self._state.put(state_message(snap), stamp=now)
 
 
 def build(node: Node) -> EstimatorApp:

@@ -20,6 +20,7 @@ from common import keys as K
 from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame,
                              TraversabilityMap, TruthPose, TruthTerrain, TruthTraction, WheelSpeeds)
 from common.node import Node
+from services.sim.ros2_robot import Ros2Robot
 from services.sim.settings import SimSettings
 from services.sim.world import SimWorld
 
@@ -56,20 +57,31 @@ class SimService:
         self._status: Optional[EpisodeReply] = None
         self._frame: Optional[tuple[Future, float]] = None  # a camera frame being drawn, its capture time
         self._realtime_factor = self.settings.realtime_factor  # of the running episode; the physics thread's
-        self._pub_clock = node.publisher(K.CLOCK, Clock, express=True, drop_when_congested=True)  # never stalls physics
-        self._pub_imu = node.publisher(K.IMU, Imu)
-        self._pub_gnss = node.publisher(K.GNSS, GnssFix)
-        self._pub_rgbd = node.publisher(K.RGBD, RgbdFrame)
-        self._pub_wheels = node.publisher(K.WHEELS, WheelSpeeds)
+        self.ros2: Optional[Ros2Robot] = None
+        if self.settings.ros2.enabled:  # a ROS 2 robot: sensors and commands only on ROS 2 topics
+            self.ros2 = robot = Ros2Robot(node.session, self.settings.ros2, self._on_ros2_cmd,
+                                          lambda kind, reason: node.reject(f"ros2/cmd_vel/{kind}", reason))
+            self._pub_clock = None
+            self._pub_imu, self._pub_gnss, self._pub_rgbd, self._pub_wheels = robot.imu, robot.gnss, robot.rgbd, robot.wheels
+        else:
+            self._pub_clock = node.publisher(K.CLOCK, Clock, express=True, drop_when_congested=True)  # never stalls physics
+            self._pub_imu = node.publisher(K.IMU, Imu)
+            self._pub_gnss = node.publisher(K.GNSS, GnssFix)
+            self._pub_rgbd = node.publisher(K.RGBD, RgbdFrame)
+            self._pub_wheels = node.publisher(K.WHEELS, WheelSpeeds)
+            node.subscribe(K.CMD_VEL, CmdVel, self._on_cmd)
         self._pub_pose = node.publisher(K.TRUTH_POSE, TruthPose)
         self._pub_traction = node.publisher(K.TRUTH_TRACTION, TruthTraction)
         self._pub_terrain = node.publisher(K.TRUTH_TERRAIN, TruthTerrain)
         self._pub_map = node.publisher(K.TRUTH_MAP, TraversabilityMap)
-        node.subscribe(K.CMD_VEL, CmdVel, self._on_cmd)
         node.queryable(K.SIM_EPISODE, EpisodeRequest, self._on_episode)
-        node.thread(self._run, name="physics")
+        self._physics = node.thread(self._run, name="physics")
 
     # ------------------------------------------------------------------ inputs
+    def _on_ros2_cmd(self, msg: CmdVel) -> None:
+        self.node.stats.count("ros2/cmd_vel")  # commands that came the ROS 2 way (the sim-ros2 test counts them)
+        self._on_cmd(msg)
+
     def _on_cmd(self, msg: CmdVel) -> None:
         rob = self.settings.vehicle
         if abs(msg.v) > rob.max_speed or abs(msg.omega) > rob.max_yaw_rate:
@@ -131,7 +143,7 @@ class SimService:
                 world.step(tick)
                 now = world.time
                 self._sim_time = now
-                self._pub_clock.put(Clock(time=now), stamp=now)
+                self._publish_clock(now)
                 self._publish_frame(wait=False)
                 for sch in schedules:
                     if now + 1e-9 >= sch.next_due:
@@ -201,9 +213,15 @@ class SimService:
         self._pub_traction.put(TruthTraction(mu=mu, nu=nu, commanded_v=vc, commanded_omega=wc), stamp=t)
         self._pub_terrain.put(TruthTerrain(terrain=world.terrain_under()), stamp=t)
 
+    def _publish_clock(self, now: float) -> None:
+        if self.ros2 is not None:
+            self.ros2.put_clock(now)
+        else:
+            self._pub_clock.put(Clock(time=now), stamp=now)
+
     def _publish_episode_start(self, world: SimWorld) -> None:
         self._update_status(world)
-        self._pub_clock.put(Clock(time=world.time), stamp=world.time)
+        self._publish_clock(world.time)
 
     def _reset(self, world: SimWorld, job: _ResetJob) -> None:
         req = job.request
@@ -250,6 +268,9 @@ class SimService:
 
     def close(self) -> None:
         self.node.stop()
+        if self.ros2 is not None:
+            self._physics.join(timeout=5.0)  # it may be sending on the ROS 2 publishers
+            self.ros2.close()
 
 
 def build(node: Node) -> SimService:

@@ -6,6 +6,7 @@ from typing import Any
 from pydantic import BaseModel, Field, field_validator
 
 from common.config import ServiceSettings
+from services.sim.ros2_robot import SimRos2Settings
 
 
 class TerrainPhysics(BaseModel):
@@ -80,6 +81,7 @@ class SimSettings(ServiceSettings):
     timestep: float = Field(0.005, gt=0, le=0.01)
 
     # pacing: sim seconds per wall second (1 = real time); fast = as fast as the machine allows
+    ros2: SimRos2Settings = Field(default_factory=SimRos2Settings)  # play a ROS 2 robot (the sim-ros2 profile)
     realtime_factor: float = Field(1.0, gt=0)
     fast: bool = False
     render: bool = True  # False: no camera frames (physics-only runs)

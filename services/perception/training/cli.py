@@ -31,14 +31,15 @@ def register(commands, benches) -> None:
     ds = commands.add_parser("dataset", help="build a labeled dataset from recordings")
     actions = ds.add_subparsers(dest="dataset_action", required=True, metavar="ACTION")
     build = actions.add_parser("build", help="recordings (MCAP) -> frames, labels, masks, manifest, preview")
-    build.add_argument("recordings", nargs="+", help="MCAP files (globs are expanded)")
+    build.add_argument("recordings", nargs="+",
+                       help="MCAP recordings (globs are expanded); ROS bags too, see --topics")
     build.add_argument("-o", "--out", default="data")
     build.add_argument("--fps", type=float, default=2.0)
     build.add_argument("--horizon", type=float, default=8.0, help="seconds of future path per frame")
     build.add_argument("--append", action="store_true",
                        help="add to the dataset in OUT (same settings); recordings it holds are not labeled again")
     build.add_argument("--quiet", action="store_true")
-    build.set_defaults(func=cmd_dataset_build)
+    build.set_defaults(func=cmd_dataset_build, load=None)
 
     train = commands.add_parser("train", help="train TravNet on a dataset; writes a checkpoint with its model card")
     train.add_argument("data")
@@ -106,17 +107,19 @@ def expand(patterns: list[str]) -> list[str]:
 
 
 def cmd_dataset_build(args) -> int:
+    from services.perception.training import recording
     from services.perception.training.dataset import build
     from services.perception.training.settings import DatasetSettings, LabelSettings
 
     paths = expand(args.recordings)
-    missing = [p for p in paths if not Path(p).is_file()]
+    missing = [p for p in paths if not Path(p).exists()]
     if missing:
         print(f"no such recording: {', '.join(missing)}")
         return 2
     settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon))
     try:
-        m = build(paths, args.out, settings, progress=not args.quiet, append=args.append)
+        m = build(paths, args.out, settings, progress=not args.quiet, append=args.append,
+                  load=args.load or recording.load)
     except ValueError as exc:  # appending to a dataset of other settings, or to something that is not one
         print(f"cannot build: {exc}")
         return 2

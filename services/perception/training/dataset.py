@@ -12,14 +12,14 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Callable, Iterable, Optional
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
 from common.geometry import PinholeCamera
-from common.messages import CameraInfo, RgbdFrame
+from common.messages import CameraInfo, RgbdFrame, State
 from services.perception.training import recording
 from services.perception.training.labels import FrameLabel, Track, camera_of, label_frame, split_tracks
 from services.perception.training.settings import DatasetSettings
@@ -94,12 +94,18 @@ def load_manifest(folder: str | os.PathLike) -> dict:
     return manifest
 
 
+Loader = Callable[[Path], tuple[list[tuple[int, RgbdFrame]], list[tuple[int, State]]]]
+
+
 def build(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
-          settings: DatasetSettings = DatasetSettings(), progress: bool = True, append: bool = False) -> dict:
+          settings: DatasetSettings = DatasetSettings(), progress: bool = True, append: bool = False,
+          load: Loader = recording.load) -> dict:
     """Label every recording into `out`; returns the manifest (also written as out/manifest.json).
 
     append: add to the dataset already in `out` (built with the same settings); recordings it holds
-    are not labeled again. A recording that cannot be read is left out and named in `unreadable`."""
+    are not labeled again. A recording that cannot be read is left out and named in `unreadable`.
+    load: (frames, states) of one recording, as recording.load gives them (RecordingError when it cannot);
+    other sources (ROS bags, deploy/bags.py) reach the same labeling through it."""
     out = Path(out)
     frames_dir = out / "frames"
     entries, skipped, unreadable, first_index = [], {"no_pose_or_future": 0, "too_few_labels": 0}, {}, 0
@@ -116,7 +122,7 @@ def build(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
     previews: list[tuple[str, RgbdFrame, FrameLabel]] = []
     for index, path in enumerate(tqdm(paths, desc="recordings", unit="file", disable=not progress), first_index):
         try:
-            frames, states = recording.load(path)
+            frames, states = load(path)
         except recording.RecordingError as exc:
             unreadable[path.stem] = str(exc)
             tqdm.write(f"left out: {exc}")

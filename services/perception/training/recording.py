@@ -80,6 +80,31 @@ def _raw(path: Path):
     yield from rows
 
 
+def metadata(path: str | os.PathLike) -> dict[str, str]:
+    """The recording's `wayfast` metadata record (what its writer noted about the run); {} without one."""
+    with open(path, "rb") as f:
+        try:
+            for record in make_reader(f).iter_metadata():
+                if record.name == "wayfast":
+                    return dict(record.metadata)
+        except _TORN:
+            pass
+    return {}
+
+
+def message_count(path: str | os.PathLike, keys: tuple[str, ...] = WANTED) -> Optional[int]:
+    """Messages of the given relative keys by the recording's summary; None when it has none (a torn file)."""
+    with open(path, "rb") as f:
+        try:
+            summary = make_reader(f).get_summary()
+        except _TORN:
+            return None
+    if summary is None or summary.statistics is None:
+        return None
+    return sum(n for channel, n in summary.statistics.channel_message_counts.items()
+               if relative_key(summary.channels[channel].topic) in keys)
+
+
 def load(path: str | os.PathLike) -> tuple[list[tuple[int, RgbdFrame]], list[tuple[int, State]]]:
     """(frames, states) of a recording, each as (log_time_ns, message) in log-time order.
 

@@ -1,0 +1,257 @@
+"""The ROS 2 bridge over real Zenoh on loopback: a ROS 2 robot (rmw_zenoh wire format, rosbags CDR) on
+one side, our keys on the other. Good messages are mapped both ways; every bad input is counted with
+its reason, logged once, never passed on, and the bridge keeps working."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import keys as K
+from common.config import ServiceSettings
+from common.messages import (CameraInfo, Clock, CmdVel, Estop, GnssFix, GoalReply, GoalRequest, GoalStatus, Imu,
+                             Plan, Pose3, RgbdFrame, State, TraversabilityMap)
+from common.node import Node
+from common.ros2 import convert, rmw
+from common.ros2.types import TYPESTORE, serialize
+from common.testing import connect_zenoh, free_port, listen_zenoh
+from services.ros2.node import Ros2Bridge
+from services.ros2.settings import Ros2Settings
+
+T = TYPESTORE.types
+DATUM = convert.EnuDatum(40.0656, -88.2086, 220.0)
+
+
+def wait_for(predicate, timeout=5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+class Box:
+    def __init__(self):
+        self.items, self.lock = [], threading.Lock()
+
+    def __call__(self, item, *_):
+        with self.lock:
+            self.items.append(item)
+
+    def __len__(self):
+        return len(self.items)
+
+
+@pytest.fixture
+def rig():
+    """(bridge, robot ROS node, our probe node, its collected messages by key)."""
+    port = free_port()
+    settings = Ros2Settings(zenoh=listen_zenoh(port), diagnostics_period_s=0.2, follow_clock=True,
+                            datum={"lat": DATUM.lat, "lon": DATUM.lon, "alt": DATUM.alt}, goal_timeout_s=2.0)
+    bridge_node = Node("ros2", settings)
+    bridge = Ros2Bridge(bridge_node)
+    probe = Node("probe", ServiceSettings(zenoh=connect_zenoh(port)))
+    got = {k: Box() for k in (K.GNSS, K.IMU, K.RGBD, K.ESTOP, K.CLOCK)}
+    for key, cls in ((K.GNSS, GnssFix), (K.IMU, Imu), (K.RGBD, RgbdFrame), (K.ESTOP, Estop), (K.CLOCK, Clock)):
+        probe.subscribe(key, cls, got[key])
+    robot = rmw.RosNode(probe.session, "robot")
+    time.sleep(0.5)
+    yield bridge, robot, probe, got
+    robot.close()
+    probe.close()
+    bridge.close()
+    bridge_node.close()
+
+
+def fix(t: float, north: float = 10.0, status: int = 0, lat: float | None = None):
+    f = GnssFix(position=[0.0, north, 0.0], covariance=np.eye(3) * 1e-4)
+    f.header.stamp = t
+    msg = convert.navsatfix_from_gnss(f, DATUM)
+    msg.status.status = status
+    if lat is not None:
+        msg.latitude = lat
+    return msg
+
+
+def imu(t: float):
+    m = Imu(angular_velocity=[0.0, 0.0, 0.2], linear_acceleration=[0.0, 0.0, 9.81], roll=0.01, pitch=-0.02,
+            compass_yaw=0.5)
+    m.header.stamp = t
+    return convert.ros_imu_from_imu(m)
+
+
+def camera_frame(t: float, w: int = 848, h: int = 480) -> RgbdFrame:
+    T_bc = np.eye(4)
+    T_bc[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    f = RgbdFrame(rgb=np.full((h, w, 3), 90, np.uint8), depth=np.full((h, w), 2000, np.uint16),
+                  camera=CameraInfo(fx=600.0, fy=600.0, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h),
+                  T_base_camera=T_bc)
+    f.header.stamp = t
+    return f
+
+
+def counters(probe: Node, bridge: Ros2Bridge) -> dict:
+    return dict(bridge.node.stats.counters)
+
+
+def test_sensors_map_to_our_keys_with_their_stamps(rig):
+    bridge, robot, probe, got = rig
+    topics = bridge.settings.topics
+    gnss = robot.publisher(topics.gnss, "sensor_msgs/msg/NavSatFix")
+    imu_pub = robot.publisher(topics.imu, "sensor_msgs/msg/Imu")
+    color, depth = (robot.publisher(topics.color, "sensor_msgs/msg/Image"),
+                    robot.publisher(topics.depth, "sensor_msgs/msg/Image"))
+    info, tf = (robot.publisher(topics.camera_info, "sensor_msgs/msg/CameraInfo"),
+                robot.publisher(topics.tf_static, "tf2_msgs/msg/TFMessage", rmw.LATCHED_QOS))
+    clock = robot.publisher(topics.clock, "rosgraph_msgs/msg/Clock")
+    time.sleep(0.5)
+    gnss.publish(fix(100.0))
+    imu_pub.publish(imu(100.01))
+    frame = camera_frame(100.02)
+    tf.publish(convert.tf_static_from_rgbd(frame))
+    c, d, i = convert.ros_images_from_rgbd(frame)
+    info.publish(i)
+    depth.publish(d)
+    color.publish(c)
+    clock.publish(convert.clock_from_time(123.5))
+    assert wait_for(lambda: all(len(got[k]) for k in (K.GNSS, K.IMU, K.RGBD, K.CLOCK))), counters(probe, bridge)
+    g = got[K.GNSS].items[0]
+    assert g.stamp == pytest.approx(100.0) and g.position == pytest.approx([0.0, 10.0, 0.0], abs=0.01)
+    m = got[K.IMU].items[0]
+    assert (m.stamp, m.compass_yaw, m.pitch) == (pytest.approx(100.01), pytest.approx(0.5), pytest.approx(-0.02))
+    r = got[K.RGBD].items[0]
+    assert r.rgb.shape == (240, 424, 3) and r.depth.shape == (240, 424) and int(r.depth[120, 200]) == 2000
+    assert r.camera.fx == pytest.approx(300.0) and r.camera.width == 424  # intrinsics scaled with the image
+    assert np.allclose(r.T_base_camera, frame.T_base_camera, atol=1e-9) and r.stamp == pytest.approx(100.02)
+    assert got[K.CLOCK].items[0].time == pytest.approx(123.5)
+
+
+def test_every_bad_input_is_counted_logged_once_and_not_passed_on(rig, caplog):
+    bridge, robot, probe, got = rig
+    topics, session = bridge.settings.topics, probe.session
+    gnss = robot.publisher(topics.gnss, "sensor_msgs/msg/NavSatFix")
+    imu_pub = robot.publisher(topics.imu, "sensor_msgs/msg/Imu")
+    color, depth = (robot.publisher(topics.color, "sensor_msgs/msg/Image"),
+                    robot.publisher(topics.depth, "sensor_msgs/msg/Image"))
+    info = robot.publisher(topics.camera_info, "sensor_msgs/msg/CameraInfo")
+    time.sleep(0.5)
+    caplog.set_level(logging.WARNING, logger="wayfast.ros2")
+    for _ in range(2):  # twice: counted twice, logged once
+        session.put(gnss.key.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64, serialize(fix(1.0), "sensor_msgs/msg/NavSatFix"))
+        session.put(gnss.key, b"\x00\x01\x00\x00garbage")  # malformed CDR
+        session.put(gnss.key, b"\x07\x07\x00\x00" + bytes(64))  # an encapsulation we do not read
+        gnss.publish(fix(2.0, status=-1))  # no fix
+        gnss.publish(fix(3.0, lat=float("nan")))
+    imu_pub.publish(imu(10.0))
+    imu_pub.publish(imu(9.9))  # a stamp going back
+    frame = camera_frame(20.0)
+    c, d, i = convert.ros_images_from_rgbd(frame)
+    depth.publish(d)
+    color.publish(c)  # no CameraInfo yet
+    time.sleep(0.3)  # topics are not ordered with each other: the pair is handled before the CameraInfo
+    info.publish(i)
+    time.sleep(0.3)
+    frame = camera_frame(20.1)
+    c, d, _ = convert.ros_images_from_rgbd(frame)
+    depth.publish(d)
+    color.publish(c)  # no transform (no /tf_static)
+    time.sleep(0.3)
+    small = convert.ros_images_from_rgbd(camera_frame(20.2, 424, 240))[1]
+    color.publish(convert.ros_images_from_rgbd(camera_frame(20.2))[0])
+    depth.publish(small)  # depth of another size than its colour
+    time.sleep(0.3)
+    yuv = convert.ros_images_from_rgbd(camera_frame(20.3))[0]
+    yuv.encoding = "yuv422"
+    color.publish(yuv)
+    want = {f"{topics.gnss}/{k}": 2 for k in ("type_hash", "malformed_cdr", "unknown_encoding", "no_fix", "nan")}
+    want |= {f"{topics.imu}/stamp_backwards": 1, f"{topics.color}/unknown_encoding": 1,
+             # a pair is refused on whichever of its two images completed it
+             "camera/no_camera_info": 1, "camera/no_transform": 1, "camera/size_mismatch": 1}
+
+    def refused():
+        c = bridge.node.stats.counters
+        out = {k: c.get(f"rejected/ros2{k}", 0) for k in want if not k.startswith("camera/")}
+        for k in want:
+            if k.startswith("camera/"):
+                kind = k.split("/")[1]
+                out[k] = sum(c.get(f"rejected/ros2{t}/{kind}", 0) for t in (topics.color, topics.depth))
+        return out
+
+    assert wait_for(lambda: refused() == want), {k: (n, want[k]) for k, n in refused().items() if n != want[k]}
+    assert len(got[K.GNSS]) == 0 and len(got[K.RGBD]) == 0 and len(got[K.IMU]) == 1  # nothing bad passed on
+    logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused")]
+    assert len(logged) == len(want), logged  # once per topic and kind
+    gnss.publish(fix(4.0))  # and it still works
+    assert wait_for(lambda: len(got[K.GNSS]) == 1)
+
+
+def test_our_outputs_reach_ros2_and_a_stale_cmd_vel_stops_the_robot(rig):
+    bridge, robot, probe, got = rig
+    topics = bridge.settings.topics
+    box = {name: Box() for name in ("cmd", "odom", "path", "status", "image", "grid")}
+    for name, topic, ros_type in (("cmd", topics.cmd_vel, "geometry_msgs/msg/Twist"),
+                                  ("odom", topics.odom_out, "nav_msgs/msg/Odometry"),
+                                  ("path", topics.plan, "nav_msgs/msg/Path"),
+                                  ("status", topics.goal_status, "diagnostic_msgs/msg/DiagnosticStatus"),
+                                  ("image", topics.traversability_image, "sensor_msgs/msg/Image"),
+                                  ("grid", topics.traversability_grid, "nav_msgs/msg/OccupancyGrid")):
+        robot.subscription(topic, ros_type, box[name], lambda kind, reason: pytest.fail(f"{topic}: {reason}"))
+    pubs = {cls: probe.publisher(key, cls) for key, cls in ((K.CMD_VEL, CmdVel), (K.STATE, State), (K.PLAN, Plan),
+                                                             (K.GOAL_STATUS, GoalStatus),
+                                                             (K.TRAVERSABILITY, TraversabilityMap))}
+    time.sleep(0.5)
+    pubs[CmdVel].put(CmdVel(v=0.7, omega=-0.2))
+    pubs[State].put(State(pose=Pose3(x=1.0, y=2.0, yaw=0.3), v=0.7, covariance=np.eye(6) * 0.01))
+    pubs[Plan].put(Plan(trajectory=np.zeros((30, 3), np.float32), controls=np.zeros((30, 2), np.float32),
+                        rollouts=np.zeros((0, 30, 3), np.float32), rollout_costs=np.zeros(0, np.float32)))
+    pubs[GoalStatus].put(GoalStatus(status="failed", goal_x=3.0, goal_y=4.0, distance=2.0, detail="stuck"))
+    for _ in range(5):  # the image goes out best effort (sensor QoS), as camera-rate products do: it may drop
+        pubs[TraversabilityMap].put(TraversabilityMap(kind="image", mu=np.full((240, 424), 0.5, np.float32)))
+        pubs[TraversabilityMap].put(TraversabilityMap(kind="bev", mu=np.full((50, 40), 0.25, np.float32)))
+        if wait_for(lambda: len(box["image"]) and len(box["grid"]), timeout=1.0):
+            break
+    assert wait_for(lambda: all(len(b) for b in box.values())), str({k: len(b) for k, b in box.items()})
+    assert box["cmd"].items[0].linear.x == pytest.approx(0.7) and box["cmd"].items[0].angular.z == pytest.approx(-0.2)
+    assert box["odom"].items[0].pose.pose.position.x == pytest.approx(1.0)
+    assert box["status"].items[0].message == "failed" and len(box["path"].items[0].poses) == 30
+    assert box["image"].items[0].encoding == "32FC1" and (box["grid"].items[0].data == 75).all()
+    # No cmd_vel for longer than cmd_timeout_s: zeros are sent a bounded number of times, then silence.
+    assert wait_for(lambda: len(box["cmd"]) == 1 + bridge.settings.stop_repeats, timeout=4.0), len(box["cmd"])
+    assert all(m.linear.x == 0.0 and m.angular.z == 0.0 for m in box["cmd"].items[1:])
+    time.sleep(0.5)
+    assert len(box["cmd"]) == 1 + bridge.settings.stop_repeats
+
+
+def test_goal_pose_goes_through_the_goal_queryable_and_a_bool_latches_estop(rig):
+    bridge, robot, probe, got = rig
+    topics = bridge.settings.topics
+    requests = Box()
+
+    def serve(request: GoalRequest) -> GoalReply:
+        requests(request)
+        return GoalReply(accepted=request.x < 100, reason="" if request.x < 100 else "too far")
+
+    probe.queryable(K.GOAL, GoalRequest, serve)
+    goal = robot.publisher(topics.goal_pose, "geometry_msgs/msg/PoseStamped")
+    estop = robot.publisher(topics.estop, "std_msgs/msg/Bool")
+    time.sleep(0.5)
+
+    def pose(x: float, frame: str = "map"):
+        return T["geometry_msgs/msg/PoseStamped"](
+            header=convert.header(1.0, frame),
+            pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=x, y=2.0, z=0.0),
+                                             orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)))
+
+    goal.publish(pose(5.0))
+    goal.publish(pose(500.0))  # refused by the queryable, with its reason
+    goal.publish(pose(5.0, frame="camera_link"))  # not a world frame: never reaches it
+    estop.publish(T["std_msgs/msg/Bool"](data=True))
+    assert wait_for(lambda: len(requests) == 2 and len(got[K.ESTOP]) == 1)
+    assert [(r.action, r.x, r.y) for r in requests.items] == [("set", 5.0, 2.0), ("set", 500.0, 2.0)]
+    assert got[K.ESTOP].items[0].engaged
+    c = bridge.node.stats.counters
+    assert wait_for(lambda: c.get("rejected/goal_pose") == 1 and c.get(f"rejected/ros2{topics.goal_pose}/bad_frame") == 1)
