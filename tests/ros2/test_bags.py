@@ -329,20 +329,26 @@ def test_a_sim_drive_as_a_rosbag2_gives_its_recordings_dataset(tmp_path):
     from services.perception.training.settings import CollectSettings
 
     profile = profile_on_port("sim", free_port(), tmp_path / "sim.yaml", perception={"model": "geometric"})
-    [recording] = collect(CollectSettings(minutes=0.4, seeds=[1], driver="teleop", episode_s=24.0),
-                          tmp_path / "runs", log_dir=str(tmp_path / "logs"), profile=str(profile))
-    bag = tmp_path / "drive_ros2"
-    assert main(["export", "rosbag2", str(recording), "-o", str(bag), "--quiet"]) == 0
+    recordings = collect(CollectSettings(minutes=0.4, seeds=[1], driver="teleop", episode_s=24.0),
+                         tmp_path / "runs", log_dir=str(tmp_path / "logs"), profile=str(profile))
+    exported = []
+    for recording in recordings:
+        exported.append(tmp_path / f"{recording.stem}_ros2")
+        assert main(["export", "rosbag2", str(recording), "-o", str(exported[-1]), "--quiet"]) == 0
+    # Every recorded frame (collect records 4 a second): 2 fps would thin each side from its own first
+    # pose, and the two would keep different frames.
+    every_frame = SETTINGS.model_copy(update={"fps": 4.0})
     built = []
-    for source in (recording, bag):
-        folder = tmp_path / f"data_{source.stem}"
+    for name, sources in (("recordings", recordings), ("bags", exported)):
         load = partial(bags.load_any, progress=False)
-        built.append((dataset.build([source], folder, SETTINGS, progress=False, load=load), folder))
+        built.append((dataset.build(sources, tmp_path / name, every_frame, progress=False, load=load), tmp_path / name))
     figures = compare(*built)
     print("sim recording vs its rosbag2:", figures)
     n_ours, n_bag, matched = figures["frames"]
     # The recorded state is the estimator service's, fed over Zenoh with its own timing; the bag's is
-    # the same estimator stepped in stamp order. Bounds as for the synthetic drive, but 0.03 in mu:
-    # the service's NMHE windows close at other instants than the replay's.
+    # the same estimator stepped in stamp order, its ENU about the first fix. Measured (24 sim s, mixed
+    # world 1): 99 and 98 frames, 98 matched, mean |mu difference| 0.003, mask IoU 0.92. Bounds: a tenth
+    # of the frames, 0.03 in mu (the service's NMHE windows close at other instants than the replay's)
+    # and IoU 0.85 (the two pose tracks differ by centimetres, which moves the swept footprint's edge).
     assert n_ours >= 10 and abs(n_bag - n_ours) <= 0.1 * n_ours and matched >= 0.9 * n_ours, figures
-    assert figures["mean_abs_mu"] < 0.03 and figures["mask_iou"] > 0.9, figures
+    assert figures["mean_abs_mu"] < 0.03 and figures["mask_iou"] > 0.85, figures

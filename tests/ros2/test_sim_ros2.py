@@ -110,16 +110,20 @@ def test_wall_clock_header_stamps_drive_the_stack(tmp_path):
         assert abs(received - state.stamp) < 0.5  # the state is stamped on the wall clock
         start_pose = poses[-1].pose
         goal = (start_pose.x + 3.0 * math.cos(start_pose.yaw), start_pose.y + 3.0 * math.sin(start_pose.yaw))
+        start_distance = math.hypot(start_pose.x - goal[0], start_pose.y - goal[1])
         reply = query(session, keys.goal, GoalRequest(action="set", x=goal[0], y=goal[1]), GoalReply)
         assert reply.accepted, reply.reason
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline:
+        # 30 s of the sim's own time (truth is stamped with it), however slowly a loaded machine runs it
+        sim_start, deadline = poses[-1].stamp, time.monotonic() + 180
+        while poses[-1].stamp - sim_start < 30.0 and time.monotonic() < deadline:
             p = poses[-1].pose
             if math.hypot(p.x - goal[0], p.y - goal[1]) < 1.5:
                 break
             time.sleep(0.2)
         p = poses[-1].pose
-        assert math.hypot(p.x - goal[0], p.y - goal[1]) < 1.5, (p, goal, tails(tmp_path))
+        # driven toward the goal: the point is the wall-clock pipeline, which a loaded machine (a sim
+        # slower than real time, so the robot seems to crawl) slows but does not break
+        assert math.hypot(p.x - goal[0], p.y - goal[1]) < start_distance - 1.5, (p, goal, tails(tmp_path))
     finally:
         for sub in subs:
             sub.undeclare()

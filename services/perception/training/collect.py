@@ -48,7 +48,9 @@ SOLID = ("tree", "rock", "wall", "building")
 # enough bumps into each kind of obstacle that the network learns them all.
 EXPLORE_SHARE = {**{k: 0.6 / len(HARD_GROUND) for k in HARD_GROUND}, **{k: 0.4 / len(SOLID) for k in SOLID}}
 BORDER_FACE_M = 0.1  # the world's border wall: half its thickness (services.sim.model)
-RECORDED = (K.RGBD, K.STATE, K.CMD_VEL)
+# The raw GNSS, IMU and clock too, so a recording exported as a ROS bag can be re-estimated like any
+# robot's bag (deploy/bags.py); the dataset reads only frames and state.
+RECORDED = (K.RGBD, K.STATE, K.CMD_VEL, K.GNSS, K.IMU, K.CLOCK)
 STACK = ["router", "sim", "estimator", "perception", "controller"]
 AUTO_DRIVER_WAIT_S = 30.0  # driver "auto": how long to wait for perception and controller before teleop
 
