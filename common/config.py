@@ -20,6 +20,8 @@ import yaml
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from common.cpu import CpuBudget
+
 PROFILE_DIR = Path(__file__).resolve().parent.parent / "deploy" / "profiles"
 ZENOH_DIR = PROFILE_DIR.parent / "zenoh"
 
@@ -58,6 +60,7 @@ class ServiceSettings(BaseSettings):
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     diagnostics_period_s: float = Field(1.0, gt=0)
     log_level: str = "INFO"
+    cpu: CpuBudget = Field(default_factory=CpuBudget)  # threads, cores, nice; unset fields: common.cpu.DEFAULTS
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings):
@@ -124,16 +127,20 @@ def _deep_merge(base: dict, top: dict) -> dict:
     return out
 
 
-def load_settings(cls: type[S], service: str, profile=None, overrides: list[str] | None = None) -> S:
-    """Build `cls` for `service` from the profile, the environment and `overrides`."""
-    data = read_profile(profile)
+def profile_section(data: dict[str, Any], service: str, overrides: list[str] | None = None) -> dict[str, Any]:
+    """What a profile says to `service`: the common settings at top level under its own section, and
+    `overrides` (field=value) on top."""
     section = data.get(service) or {}
     if not isinstance(section, dict):
         raise ValueError(f"profile section {service!r} must be a mapping")
     common_keys = {k: v for k, v in data.items() if k in ServiceSettings.model_fields}
-    merged = _deep_merge(common_keys, section)
+    return _deep_merge(_deep_merge(common_keys, section), parse_overrides(overrides))
+
+
+def load_settings(cls: type[S], service: str, profile=None, overrides: list[str] | None = None) -> S:
+    """Build `cls` for `service` from the profile, the environment and `overrides`."""
     global _PROFILE_DATA
-    _PROFILE_DATA = merged
+    _PROFILE_DATA = profile_section(read_profile(profile), service)
     try:
         return cls(_env_prefix=f"WAYFAST_{service.upper()}_", **parse_overrides(overrides))
     finally:

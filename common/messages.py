@@ -214,6 +214,10 @@ class CmdVel(Message):
     v: float
     omega: float
     mode: Literal["tracking", "recovery", "stopped"] = "tracking"
+    # Stamp of the camera frame behind the traversability map this command was planned on (its
+    # `source_stamp`), so that frame-to-command latency can be measured anywhere downstream; None
+    # when no plan was made on a map (stopped, turning in place, a command from elsewhere).
+    source_stamp: Optional[float] = None
 
 
 @message("wayfast.Plan")

@@ -11,6 +11,11 @@ A node is a session and a few declarations:
 Payloads that fail to decode are counted (`rejected/<key>`), logged at most once a second per
 key, and never reach the callback. A callback that raises is counted (`errors/<key>`) and logged;
 the node keeps running.
+
+Each diagnostics message also carries the process's CPU use (`detail.cpu_percent`, percent of one
+core) and the target of each rate the service declared with `rate_target` (`detail.rate_targets_hz`,
+in wall Hz: a sim clock running at half real time halves them), so `wayfast status` can tell a
+service that keeps up from one that does not.
 """
 from __future__ import annotations
 
@@ -21,8 +26,10 @@ import time
 from collections import defaultdict
 from typing import Callable, Generic, Optional, TypeVar
 
+import psutil
 import zenoh
 
+from common import cpu
 from common import keys as K
 from common.clock import SimClock, make_clock
 from common.codec import DecodeError, decode, encode, encoding_for
@@ -150,6 +157,9 @@ class Node:
         self._threads: list[threading.Thread] = []
         self._declared: list = []
         self._last_reject_log: dict[str, float] = {}
+        self._rate_targets: dict[str, float] = {}
+        self._process = psutil.Process()
+        self._process.cpu_percent(None)  # the first reading only starts the interval
         self._owns_session = session is None
         self.session = session if session is not None else open_session(settings.zenoh)
         self.clock = make_clock(settings.clock)
@@ -157,6 +167,7 @@ class Node:
             sim_clock = self.clock
             self.subscribe(K.CLOCK, Clock, lambda m: sim_clock.update(m.time), record=False)
         self._token = self.session.liveliness().declare_token(self.keys.health(service))
+        self._pace_since = (time.monotonic(), self.clock.now())
         self._diag = self.publisher(K.diagnostics(service), Diagnostics, drop_when_congested=True,
                                     priority=zenoh.Priority.DATA_LOW)  # never stalls a service on a slow link
         self.every(settings.diagnostics_period_s, self._publish_diagnostics, name="diagnostics", wall=True)
@@ -304,10 +315,24 @@ class Node:
         self.status = status
         self.detail.update(detail)
 
+    def rate_target(self, rate: str, hz: float) -> None:
+        """Declare what `rate` (a name in rates_hz, e.g. `pub/cmd_vel`) should reach, in node-clock Hz."""
+        self._rate_targets[rate] = hz
+
+    def _clock_pace(self) -> float:
+        """Node-clock seconds per wall second since the last call (1 on wall time; 0 while a sim is paused)."""
+        wall0, node0 = self._pace_since
+        self._pace_since = wall, now = time.monotonic(), self.clock.now()
+        return max(0.0, (now - node0) / max(wall - wall0, 1e-6))
+
     def _publish_diagnostics(self) -> None:
         rates, lat, counters = self.stats.snapshot()
+        pace = self._clock_pace()
+        detail = {**self.detail, "cpu_percent": round(self._process.cpu_percent(None), 1)}
+        if self._rate_targets:
+            detail["rate_targets_hz"] = {k: round(hz * pace, 2) for k, hz in self._rate_targets.items()}
         self._diag.put(Diagnostics(service=self.service, status=self.status, rates_hz=rates,
-                                   latencies_ms=lat, counters=counters, detail=dict(self.detail)))
+                                   latencies_ms=lat, counters=counters, detail=detail))
 
     def stop(self) -> None:
         self._stop.set()
@@ -370,7 +395,10 @@ def query(session: zenoh.Session, key: str, request: Message, reply_cls: type[R]
 def run_service(service: str, settings: ServiceSettings, build: Callable[[Node], object]) -> None:
     """The body of every service's __main__: logging, a node, the service's wiring, spin."""
     logging.basicConfig(level=settings.log_level, format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s")
+    budget = cpu.budget_of(service, settings)
+    cpu.apply(budget)  # before the session and the service start their threads: they inherit it
     node = Node(service, settings)
+    node.detail["cpu_budget"] = budget.describe()
     _stop_when_orphaned(node)
     try:
         app = build(node)

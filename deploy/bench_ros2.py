@@ -75,8 +75,8 @@ def _frame(rng: np.random.Generator) -> RgbdFrame:
                      depth=rng.integers(300, 5000, (240, 424), dtype=np.uint16), camera=camera, T_base_camera=T)
 
 
-def measure(port: int, seconds: float, timings: Timings, topics: Ros2Topics) -> None:
-    """Drive both ends for `seconds`: ROS sensors out, our sensor keys in; our commands out, ROS /cmd_vel in."""
+def measure(port: int, stop: threading.Event, timings: Timings, topics: Ros2Topics) -> None:
+    """Drive both ends until `stop`: ROS sensors out, our sensor keys in; our commands out, ROS /cmd_vel in."""
     session = open_session(ZenohSettings(**listen_zenoh(port)))
     keys = K.Keys(ROBOT)
     robot = RosNode(session, "bench_robot")
@@ -136,8 +136,8 @@ def measure(port: int, seconds: float, timings: Timings, topics: Ros2Topics) -> 
     pubs["tf"].publish(convert.tf_static_from_rgbd(frame))
     state = State(pose=Pose3(x=1.0, y=2.0, yaw=0.3), v=0.8, covariance=np.eye(6) * 0.01)
     due = {name: 0.0 for name in RATES_HZ}
-    start, index = time.monotonic(), 0
-    while time.monotonic() - start < seconds:
+    index = 0
+    while not stop.is_set():
         now_m = time.monotonic()
         for name, hz in RATES_HZ.items():
             if now_m < due[name]:
@@ -192,24 +192,32 @@ def latency_table(timings: Timings) -> dict:
     return out
 
 
-def run_latency(seconds: float) -> tuple[dict, float]:
+def run_latency(seconds: float, startup_s: float = 90.0) -> tuple[dict, float]:
     port = free_port()
-    timings = Timings()
+    timings, stop = Timings(), threading.Event()
     topics = Ros2Topics()
-    measurer = threading.Thread(target=measure, args=(port, seconds + 4.0, timings, topics), daemon=True)
+    measurer = threading.Thread(target=measure, args=(port, stop, timings, topics), daemon=True)
     measurer.start()
     time.sleep(0.5)  # this side listens; the others connect to it
     bridge = subprocess.Popen([sys.executable, "-m", "services.ros2", f"robot={ROBOT}", "clock=wall",
                                f"zenoh.connect=[{endpoint(port)}]", "zenoh.listen=[]", "log_level=WARNING"])
     relay = subprocess.Popen([sys.executable, "-m", "deploy.bench_ros2", "--relay", str(port)])
     try:
-        time.sleep(4.0)  # both up and declared before the window
+        deadline = time.monotonic() + startup_s  # both paths deliver before the window opens
+        while not all(timings.us.get((path, topic)) for path in ("bridge", "relay") for topic in RATES_HZ):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the bridge and the relay did not both deliver within {startup_s:.0f} s")
+            time.sleep(0.2)
         proc = psutil.Process(bridge.pid)
         proc.cpu_percent(None)
-        timings.us.clear()
-        measurer.join(seconds + 30.0)
+        with timings.lock:
+            timings.us.clear()
+        time.sleep(seconds)
         cpu = proc.cpu_percent(None)
+        stop.set()
+        measurer.join(30.0)
     finally:
+        stop.set()
         for p in (bridge, relay):
             p.terminate()
         for p in (bridge, relay):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
 from common.cli_options import add_network_args, open_client
@@ -27,12 +28,13 @@ def register(commands, benches) -> None:
     status.add_argument("--json", dest="json_path", help="also write the status as JSON")
     status.set_defaults(func=cmd_status)
 
-    from deploy import bench_link, bench_nav, bench_ros2, certs
+    from deploy import bench_link, bench_nav, bench_ros2, bench_stack, certs
 
     certs.register(commands)
     bench_nav.register(benches)
     bench_link.register(benches)
     bench_ros2.register(benches)
+    bench_stack.register(benches)
 
     transport = benches.add_parser("transport", help="codec vs raw Zenoh latency and throughput between processes")
     transport.add_argument("--count", type=int, default=400, help="messages per latency run")
@@ -79,22 +81,45 @@ def collect_status(args: argparse.Namespace) -> dict:
             "up": name in alive,
             "status": diagnostics[name].status if name in diagnostics else None,
             "rates_hz": diagnostics[name].rates_hz if name in diagnostics else {},
+            "latencies_ms": diagnostics[name].latencies_ms if name in diagnostics else {},
             "counters": diagnostics[name].counters if name in diagnostics else {},
             "detail": diagnostics[name].detail if name in diagnostics else {},
+            "targets": rate_targets(diagnostics[name]) if name in diagnostics else [],
         }
         for name in names
     }
 
 
+# A rate below this share of its target is flagged: the service does not keep up.
+KEEPS_UP_SHARE = 0.8
+
+
+def rate_targets(d) -> list[dict]:
+    """Each rate a service declared a target for (common.node rate_target), against that target."""
+    return [{"rate": name, "hz": round(d.rates_hz.get(name, 0.0), 2), "target_hz": target,
+             "low": d.rates_hz.get(name, 0.0) < KEEPS_UP_SHARE * target}
+            for name, target in (d.detail.get("rate_targets_hz") or {}).items()]
+
+
+def _service_line(name: str, s: dict, red) -> str:
+    cpu = s["detail"].get("cpu_percent")
+    targets = ", ".join(red(f"{t['rate']} {t['hz']:.1f}/{t['target_hz']:.0f} Hz" + (" LOW" if t["low"] else ""),
+                            t["low"]) for t in s["targets"])
+    latencies = ", ".join(f"{k} {v:.0f} ms" for k, v in sorted(s["latencies_ms"].items()) if not k.startswith("sub/"))
+    rates = ", ".join(f"{k} {v:.1f} Hz" for k, v in sorted(s["rates_hz"].items()))
+    counters = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items()) if v and not k.startswith("published/"))
+    return (f"{name:<12} {'up' if s['up'] else 'DOWN':<6} {s['status'] or '-':<12} "
+            f"{'-' if cpu is None else f'{cpu:.0f}%':>5}  {targets or '-'}"
+            + (f" | p50 {latencies}" if latencies else "") + f" | {rates}" + (f" | {counters}" if counters else ""))
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     report = collect_status(args)
-    print(f"{'service':<12} {'health':<6} {'status':<12} rates / counters")
+    tty = sys.stdout.isatty()
+    red = lambda text, flagged: f"\033[31m{text}\033[0m" if flagged and tty else text
+    print(f"{'service':<12} {'health':<6} {'status':<12} {'cpu':>5}  main rate/target | latencies | rates | counters")
     for name, s in report.items():
-        rates = ", ".join(f"{k} {v:.1f} Hz" for k, v in sorted(s["rates_hz"].items()))
-        counters = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items())
-                             if v and not k.startswith("published/"))
-        print(f"{name:<12} {'up' if s['up'] else 'DOWN':<6} {s['status'] or '-':<12} {rates}"
-              + (f" | {counters}" if counters else ""))
+        print(_service_line(name, s, red))
     if args.json_path:
         with open(args.json_path, "w") as f:
             json.dump(report, f, indent=2)

@@ -6,6 +6,10 @@ logs/<name>.log. A service that exits unexpectedly is restarted with exponential
 (reset once it has stayed up for `stable_s`); one stopped on purpose with pause() stays down
 until resume(). SIGINT/SIGTERM stop every service: SIGTERM first, SIGKILL for any still alive
 after `grace_s`, so nothing is left running.
+
+Each child runs within its CPU budget (common.cpu: threads, cores, nice, from the profile section,
+the overrides and the defaults for this machine's core count): its thread counts are in its
+environment before its libraries load, and its affinity and nice level are set the moment it exists.
 """
 from __future__ import annotations
 
@@ -19,7 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, TextIO
 
-from common.config import read_profile, resolve_profile
+from common import cpu
+from common.config import profile_section, read_profile, resolve_profile
 
 MODULES = {"router": "deploy.router"}
 
@@ -32,6 +37,7 @@ def module_for(service: str) -> str:
 class Child:
     name: str
     argv: list[str]
+    budget: cpu.Budget
     proc: Optional[subprocess.Popen] = None
     restarts: int = 0
     started_at: float = 0.0
@@ -66,7 +72,8 @@ class Launcher:
             svc, _, rest = item.partition(".")
             per_service.setdefault(svc, []).append(rest)
         self.children = [
-            Child(n, [sys.executable, "-m", module_for(n), "--profile", str(path), *per_service.get(n, [])])
+            Child(n, [sys.executable, "-m", module_for(n), "--profile", str(path), *per_service.get(n, [])],
+                  cpu.budget_from_profile(n, profile_section(data, n, per_service.get(n))))
             for n in names
         ]
 
@@ -86,11 +93,15 @@ class Launcher:
         if child.log_file is None:
             child.log_file = open(self.log_dir / f"{child.name}.log", "a", buffering=1)
         child.proc = subprocess.Popen(child.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                      env=self.env, start_new_session=True)
+                                      env={**self.env, **cpu.thread_env(child.budget)}, start_new_session=True)
+        try:
+            cpu.place(child.proc.pid, child.budget)  # now, so that its imports already run within it
+        except ProcessLookupError:  # gone at once; poll() reports and restarts it
+            pass
         child.started_at = time.monotonic()
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
         child.reader.start()
-        self._emit(child, f"started pid {child.proc.pid}: {' '.join(child.argv[1:])}\n")
+        self._emit(child, f"started pid {child.proc.pid} ({child.budget.describe()}): {' '.join(child.argv[1:])}\n")
 
     def start(self) -> None:
         for child in self.children:

@@ -63,6 +63,17 @@ def _thinned(trajectory: np.ndarray, step_m: float = 0.1) -> np.ndarray:
     return trajectory[np.unique(np.r_[keep, len(trajectory) - 1])]
 
 
+def decoding(cls, handle):
+    """A Zenoh subscriber callback that hands `handle` each sample decoded as `cls` (and skips the rest)."""
+    def on_sample(sample):
+        try:
+            handle(decode(sample.payload.to_bytes(), cls, str(sample.encoding)))
+        except DecodeError:
+            pass
+
+    return on_sample
+
+
 class _Watch:
     """Latest goal status, sim time, truth pose trail and traction samples."""
 
@@ -74,22 +85,12 @@ class _Watch:
         self.true_mu: list[float] = []
         self.world: Optional[TraversabilityMap] = None
         self._subs = [
-            session.declare_subscriber(keys(K.GOAL_STATUS), self._on(GoalStatus, self._status)),
-            session.declare_subscriber(keys(K.CLOCK), self._on(Clock, self._clock)),
-            session.declare_subscriber(keys(K.TRUTH_POSE), self._on(TruthPose, self._pose)),
-            session.declare_subscriber(keys(K.TRUTH_TRACTION), self._on(TruthTraction, self._traction)),
-            session.declare_subscriber(keys(K.TRUTH_MAP), self._on(TraversabilityMap, self._world)),
+            session.declare_subscriber(keys(K.GOAL_STATUS), decoding(GoalStatus, self._status)),
+            session.declare_subscriber(keys(K.CLOCK), decoding(Clock, self._clock)),
+            session.declare_subscriber(keys(K.TRUTH_POSE), decoding(TruthPose, self._pose)),
+            session.declare_subscriber(keys(K.TRUTH_TRACTION), decoding(TruthTraction, self._traction)),
+            session.declare_subscriber(keys(K.TRUTH_MAP), decoding(TraversabilityMap, self._world)),
         ]
-
-    @staticmethod
-    def _on(cls, fn):
-        def cb(sample):
-            try:
-                fn(decode(sample.payload.to_bytes(), cls, str(sample.encoding)))
-            except DecodeError:
-                pass
-
-        return cb
 
     def _status(self, m: GoalStatus):
         self.status = m

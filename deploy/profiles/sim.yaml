@@ -17,4 +17,5 @@ gateway:
 perception:
   model: default  # the shipped TravNet (services/perception/weights); geometric if it is missing
   device: auto
-  torch_threads: 2
+# Threads, cores and nice level of each service come from common.cpu.DEFAULTS by this machine's core
+# count; a section's `cpu: {threads: 2, cores: [1], nice: 5}` overrides them.

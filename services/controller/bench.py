@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
+import threading
 import time
 from typing import Optional
 
@@ -18,14 +22,15 @@ import torch
 
 from common.geometry import PinholeCamera, camera_mount, pose_to_matrix
 from common.robot_model import step_torch
-from services.controller.critics import CriticInput, Reference
+from services.controller.critics import Reference
 from services.controller.maps import FP_DEFICIT, FP_MU, FP_VALID, MIN_DEPTH, MU, VALID, ImageMuMap, footprint_ring
-from services.controller.motion import rollout
 from services.controller.optimizer import MppiOptimizer
 from services.controller.settings import ControllerSettings
 
 SAMPLES = (1024, 4096, 16384)
 SAME_PROBLEM_SAMPLES = 4096
+CONTENDED_SAMPLES = 4096
+TRAVNET_THREADS = 1  # perception's share of the robot's 2 cores in the contended figure
 START, GOAL = (0.0, 0.0, 0.0), (6.0, 1.5)
 
 
@@ -132,16 +137,13 @@ def same_problem(settings: ControllerSettings, device: str, iterations: int) -> 
                 u_max=torch.tensor([s.v_max, s.omega_max], device=device), step_dependent_dynamics=True)
     ours = MppiOptimizer(s, device)
 
-    # Identical problem: both score the same control sequences the same.
+    # Identical problem: both score the same control sequences the same (ours on the path it is timed on).
     gen = torch.Generator(device).manual_seed(1)
     controls = torch.stack([torch.rand(s.horizon, 256, generator=gen, device=device) * s.v_max,
                             (torch.rand(s.horizon, 256, generator=gen, device=device) - 0.5) * 2 * s.omega_max])
     mppi.state = torch.zeros(3, device=device)
     theirs_cost = mppi._compute_rollout_costs(controls.permute(2, 1, 0).contiguous())[0]
-    r = rollout(controls, START[2], mu_map, START[:2], 1.0, s.dt, 1.0, s.near_field_radius, max(abs(s.v_min), s.v_max))
-    inputs = CriticInput(r, controls, Reference.toward((GOAL[0] - START[0], GOAL[1] - START[1]), s.horizon, s.dt,
-                                                       s.reference_speed or s.v_max, device))
-    ours_cost = sum(critic(inputs) for critic in ours.critics)
+    _, ours_cost = ours._rollout_cost(controls, START[2], mu_map, START[:2], 1.0, 1.0, problem.ref)
     agreement = float(((ours_cost - theirs_cost).abs() / theirs_cost.abs().clamp_min(1.0)).max())
 
     state0 = torch.zeros(3, device=device)
@@ -150,6 +152,39 @@ def same_problem(settings: ControllerSettings, device: str, iterations: int) -> 
     return {"samples": s.samples, "horizon": s.horizon, "device": device, "ours_ms_p50": mine["ms_p50"],
             "pytorch_mppi_ms_p50": theirs["ms_p50"], "speedup": theirs["ms_p50"] / mine["ms_p50"],
             "max_relative_cost_difference": agreement}
+
+
+def contended(settings: ControllerSettings, iterations: int) -> dict:
+    """MPPI at K=4096 while perception runs TravNet inference on 1 thread in its own process, as on the robot.
+
+    The load is services.perception.bench's worker, started by module name (a service does not import
+    another's package); timing starts once its inference loop has begun (its progress bar appears)."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(TRAVNET_THREADS))
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    load = subprocess.Popen([sys.executable, "-m", "services.perception.bench", "cpu", "100000", str(TRAVNET_THREADS)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    started = threading.Event()
+
+    def watch() -> None:  # tqdm's first write on stderr: the models are built and inference runs
+        while chunk := os.read(load.stderr.fileno(), 4096):
+            if b"cpu" in chunk:
+                started.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    threads_before = torch.get_num_threads()
+    try:
+        if not started.wait(300) or load.poll() is not None:
+            raise RuntimeError("the TravNet load process did not start its inference loop")
+        by_threads = {}
+        for threads in sorted({1, 2, settings.cpu_threads}):
+            torch.set_num_threads(threads)
+            by_threads[str(threads)] = time_ours(settings, "cpu", CONTENDED_SAMPLES, iterations)
+    finally:
+        torch.set_num_threads(threads_before)
+        load.terminate()
+        load.wait(10)
+    return {str(CONTENDED_SAMPLES): by_threads[str(settings.cpu_threads)], "threads": settings.cpu_threads,
+            "by_threads": by_threads, "travnet_threads": TRAVNET_THREADS, "load_average": os.getloadavg()[0]}
 
 
 def plot_plan(path: str, settings: ControllerSettings) -> None:
@@ -192,6 +227,8 @@ def run(json_path: Optional[str] = None, iterations: int = 20, threads: int = 2,
             results[device] = {}
         results[device][str(k)] = time_ours(settings, device, k, n)
     results["same_problem"] = same_problem(settings, "cpu", max(5, iterations // 2))
+    results["contended"] = contended(settings, iterations)
+    results["load_average"] = os.getloadavg()[0]
     print_table(results)
     if png_path:
         plot_plan(png_path, settings)
@@ -212,3 +249,7 @@ def print_table(r: dict) -> None:
     print(f"\nsame problem (K={sp['samples']}, {sp['device']}): ours {sp['ours_ms_p50']:.2f} ms, "
           f"pytorch_mppi {sp['pytorch_mppi_ms_p50']:.2f} ms, speedup {sp['speedup']:.1f}x "
           f"(costs agree to {sp['max_relative_cost_difference']:.1e})")
+    c = r["contended"]
+    print(f"contended (TravNet inference on {c['travnet_threads']} thread in another process): K={CONTENDED_SAMPLES} "
+          + ", ".join(f"{v['ms_p50']:.2f} ms on {n} thread(s)" for n, v in c["by_threads"].items())
+          + f"; load average {r['load_average']:.2f}")

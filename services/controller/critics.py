@@ -8,7 +8,9 @@ Every critic maps a batch of rollouts to a cost per sample [K], summed over the 
   Clearance      penalty for any footprint point on obstacle-like ground (mu below a threshold)
 (the footprint statistics come with the rollouts: services.controller.maps precomputes them per texel)
 Sums over time are written as reductions and matrix-vector products over [T, K] planes, with no
-per-step Python.
+per-step Python. On the CPU the optimizer computes the same sum fused with the rollout
+(rollout_cost.c, weights from rollout_cost.fused_weights): a critic changed here must change there,
+which tests/controller/test_rollout_cost.py checks.
 """
 from __future__ import annotations
 

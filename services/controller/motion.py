@@ -5,8 +5,9 @@ yaw' = yaw + dt nu omega, rearranged for speed: yaw never depends on mu, so ever
 cosine and sine and every displacement are computed for all (step, sample) pairs at once; only
 the mu lookup at each new position is sequential. That lookup runs in homogeneous texture
 coordinates, which are linear in position, so a step costs one projective divide, one
-`grid_sample` and one multiply-add over all K samples. tests/controller/test_motion.py checks the
-result against step_torch.
+`grid_sample` and one multiply-add over all K samples. tests/controller/test_maps_motion.py checks the
+result against step_torch. On the CPU the optimizer runs the sequential part fused with the critics
+instead (rollout_cost.c, checked against this in tests/controller/test_rollout_cost.py).
 
 Layout: controls [2, T, K] (v and omega planes), states [T + 1, K] per coordinate, positions
 relative to `origin` (the robot's position) so float32 keeps millimetres.
@@ -61,6 +62,27 @@ def limit_controls(samples: torch.Tensor, u_prev: torch.Tensor, v_min: float, v_
     return out
 
 
+def headings(controls: torch.Tensor, yaw0: float, nu: float, dt: float):
+    """yaw, cos, sin [T + 1, K] and the displacements at mu = 1, dx, dy [T, K]: none depends on mu."""
+    v, omega = controls[0], controls[1]
+    T, K = v.shape
+    yaw = torch.empty(T + 1, K, device=v.device, dtype=v.dtype)
+    yaw[0] = yaw0
+    yaw[1:] = cumsum0(omega).mul_(dt * nu).add_(yaw0)
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    dx, dy = v * cos[:T], v * sin[:T]
+    return yaw, cos, sin, dx.mul_(dt), dy.mul_(dt)
+
+
+def near_field(near_radius: float, T: int, dt: float, v_bound: Optional[float]) -> tuple[float, float, int]:
+    """(r^2, the fade's slope, the last step that cannot have left the inner 90 % of r^2)."""
+    r2 = near_radius * near_radius
+    ramp = 1.0 / max(0.1 * r2, 1e-6)  # near_mu fades out over the last 10 % of r^2
+    # Up to always_near, the fill is exactly near_mu.
+    always_near = T if v_bound is None or v_bound <= 0 else int(0.9 ** 0.5 * near_radius / (v_bound * dt))
+    return r2, ramp, always_near
+
+
 def rollout(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
             near_mu: float = 1.0, near_radius: float = 0.0, v_bound: Optional[float] = None) -> Rollouts:
     """Integrate controls [2, T, K] from (origin, yaw0); mu from `mu_map` (1 everywhere when None).
@@ -69,17 +91,9 @@ def rollout(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin
     estimator's current mu: the camera cannot see the ground under and just ahead of the robot);
     elsewhere unseen ground has mu = 0. `v_bound` (the largest |v|) lets the first steps, which
     cannot have left the near field, skip the distance test."""
-    v, omega = controls[0], controls[1]
-    T, K = v.shape
-    dev, dtype = v.device, v.dtype
-    yaw = torch.empty(T + 1, K, device=dev, dtype=dtype)
-    yaw[0] = yaw0
-    yaw[1:] = cumsum0(omega).mul_(dt * nu).add_(yaw0)
-    cos, sin = torch.cos(yaw), torch.sin(yaw)
-    dx, dy = v * cos[:T], v * sin[:T]
-    dx.mul_(dt)
-    dy.mul_(dt)
-
+    yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
+    T, K = dx.shape
+    dev, dtype = dx.device, dx.dtype
     if mu_map is None:
         mu = torch.ones(T + 1, K, device=dev, dtype=dtype)
         x, y = _positions(dx, dy, mu)
@@ -99,10 +113,7 @@ def rollout(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin
     hom_x, hom_y, hom_w = hom.unbind(0)
     grid_u, grid_v = grid.unbind(1)
     mu_t = mu.unbind(0)
-    r2 = near_radius * near_radius
-    ramp = 1.0 / max(0.1 * r2, 1e-6)  # near_mu fades out over the last 10 % of r^2
-    # Steps that cannot have left the inner 90 % of r^2, where the fill is exactly near_mu.
-    always_near = T if v_bound is None or v_bound <= 0 else int(0.9 ** 0.5 * near_radius / (v_bound * dt))
+    r2, ramp, always_near = near_field(near_radius, T, dt, v_bound)
     if near_radius > 0:
         near[: always_near + 1] = near_mu
     seen = []

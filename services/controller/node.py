@@ -1,11 +1,15 @@
-"""Wires the optimizer and navigator to Zenoh: state, traversability and estop in; cmd_vel, plan and goal status out."""
+"""Wires the optimizer and navigator to Zenoh: state, traversability and estop in; cmd_vel, plan and goal status out.
+
+A command planned on a map carries that map's camera-frame stamp (CmdVel.source_stamp), and the
+node's diagnostics report the frame-to-command latency (`latencies_ms.frame_to_cmd`, node clock at
+publish minus that stamp) and count the stops for a stale map (`stops/stale_map`).
+"""
 from __future__ import annotations
 
 import threading
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
-import torch
 import zenoh
 
 from common import keys
@@ -17,6 +21,18 @@ from services.controller.optimizer import MppiOptimizer, PlanResult
 from services.controller.settings import ControllerSettings
 
 
+# The navigator's reason for stopping on a map too old (or none) while a goal is active (behaviour.py).
+STALE_MAP_REASON = "traversability map stale or missing"
+
+
+class MapInUse(NamedTuple):
+    """The map the optimizer plans on, swapped as one reference so a control tick never mixes two maps."""
+
+    lookup: MuMap
+    stamp: float  # header stamp of the map message (node clock)
+    source_stamp: float  # stamp of the camera frame it was made from
+
+
 def plan_message(p: PlanResult) -> Plan:
     return Plan(trajectory=p.trajectory.astype(np.float32), controls=p.controls.astype(np.float32),
                 rollouts=p.rollouts.astype(np.float32), rollout_costs=p.rollout_costs.astype(np.float32),
@@ -26,12 +42,11 @@ def plan_message(p: PlanResult) -> Plan:
 class ControllerApp:
     def __init__(self, node: Node):
         s: ControllerSettings = node.settings
-        self.node, self.settings = node, s
-        torch.set_num_threads(s.cpu_threads)
+        self.node, self.settings = node, s  # torch's threads are the service's CPU budget (common.cpu)
         self.optimizer = MppiOptimizer(s)
         self.navigator = Navigator(s, self.optimizer)
-        self._map: Optional[MuMap] = None
-        self._map_stamp = float("-inf")  # header stamp of the map in use (node clock)
+        self._map: Optional[MapInUse] = None
+        self._stopped_for_stale_map = False
         self._estop = False
         self._estop_lock = threading.Lock()
 
@@ -48,6 +63,7 @@ class ControllerApp:
         node.watch_health(s.operator_service, self._on_operator)
         node.thread(self._prepare_maps, name="maps")
         node.every(1.0 / s.control_rate_hz, self._control, name="control")
+        node.rate_target(f"pub/{keys.CMD_VEL}", s.control_rate_hz)
         node.every(1.0 / s.status_rate_hz, self._publish_status, name="goal_status")
         node.log.info("MPPI on %s: K=%d T=%d dt=%.2f", self.optimizer.device, self.optimizer.K, s.horizon, s.dt)
 
@@ -63,7 +79,7 @@ class ControllerApp:
             except ValueError as exc:
                 self.node.reject(keys.TRAVERSABILITY, str(exc))
                 continue
-            self._map, self._map_stamp = mu_map, msg.header.stamp
+            self._map = MapInUse(mu_map, msg.header.stamp, msg.source_stamp)
 
     def _on_estop(self, msg: Estop) -> None:
         with self._estop_lock:
@@ -99,12 +115,21 @@ class ControllerApp:
         now = self.node.clock.now()
         with self._estop_lock:
             estop = self._estop
+        in_use = self._map
         try:
-            d = self.navigator.tick(now, self.state.get(), self.state.age(), self._map, now - self._map_stamp, estop)
+            d = self.navigator.tick(now, self.state.get(), self.state.age(), in_use and in_use.lookup,
+                                    now - in_use.stamp if in_use else float("inf"), estop)
         except Exception:
             self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))  # never leave the last command standing
             raise
-        self.cmd.put(CmdVel(v=d.v, omega=d.omega, mode=d.mode))
+        planned_on = in_use.source_stamp if d.plan is not None else None
+        self.cmd.put(CmdVel(v=d.v, omega=d.omega, mode=d.mode, source_stamp=planned_on))
+        if planned_on is not None:
+            self.node.stats.event("frame_to_cmd", latency_ms=1e3 * (self.node.clock.now() - planned_on))
+        stale_map = d.reason == STALE_MAP_REASON
+        if stale_map and not self._stopped_for_stale_map:
+            self.node.stats.count("stops/stale_map")
+        self._stopped_for_stale_map = stale_map
         if d.plan is not None:
             self.plan.put(plan_message(d.plan))
             self.node.stats.event("solve", latency_ms=d.plan.solve_ms)

@@ -22,6 +22,7 @@ from services.controller.cost_to_go import CostToGo, along, time_to_goal
 from services.controller.critics import CriticInput, Reference, build_critics
 from services.controller.maps import MapMemory, MuMap, footprint_ring, map_from_message
 from services.controller.motion import Rollouts, limit_controls, rollout
+from services.controller.rollout_cost import available as fused_available, fused_weights, rollout_cost
 from services.controller.settings import ControllerSettings
 
 
@@ -83,6 +84,7 @@ class MppiOptimizer:
         self.v_bound = max(abs(s.v_min), s.v_max)
         self.footprint = footprint_ring(s.footprint_radius, s.footprint_ring_points)
         self.critics = build_critics(s)
+        self.fused = s.fused_rollout_cost and fused_available(self.device)
         self.generator = torch.Generator(self.device).manual_seed(s.seed)
         self.memory: Optional[MapMemory] = None
         self.route_memory: Optional[MapMemory] = None
@@ -194,12 +196,8 @@ class MppiOptimizer:
         V = limit_controls(eps.add_(U.unsqueeze(-1)), self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
         eps = V - U.unsqueeze(-1)  # the noise that survived the limits
 
-        r = rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
         reference = self._reference(goal, origin)
-        inputs = CriticInput(r, V, reference)
-        cost = self.critics[0](inputs)
-        for critic in self.critics[1:]:
-            cost += critic(inputs)
+        r, cost = self._rollout_cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
         if s.control_cost_gamma > 0:
             precision_weighted = (U / self.sigma[:, :, 0] ** 2).view(1, 2 * T)
             cost.add_(torch.mm(precision_weighted, eps.view(2 * T, K))[0], alpha=s.control_cost_gamma)
@@ -219,6 +217,19 @@ class MppiOptimizer:
         if plan:
             result = self._plan(r, cost, best, U, origin, yaw0, mu_map, nu, mu_now, t0)
         return command, result
+
+    def _rollout_cost(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> tuple[Rollouts, torch.Tensor]:
+        """Rollouts of V and their cost over every critic [K]: fused on the CPU, else the torch reference."""
+        s = self.settings
+        if self.fused:
+            return rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound,
+                                reference, fused_weights(s, reference), torch.get_num_threads())
+        r = rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
+        inputs = CriticInput(r, V, reference)
+        cost = self.critics[0](inputs)
+        for critic in self.critics[1:]:
+            cost += critic(inputs)
+        return r, cost
 
     def _limited(self, u: torch.Tensor) -> tuple[float, float]:
         """First control of the plan within the acceleration limits from the last command (smoothing may nudge it)."""

@@ -30,6 +30,9 @@ class ControllerSettings(ServiceSettings):
     alpha_max: Optional[float] = Field(3.0, gt=0)  # rad/s^2; None: no limit
     seed: int = 0
     rollouts_published: int = Field(32, ge=0)  # subsample of rollouts in `plan`
+    # CPU: rollouts and the critics' cost in one pass of services/controller/rollout_cost.c (built with the
+    # system's C compiler at first use); False, or without a compiler: the torch reference (motion + critics).
+    fused_rollout_cost: bool = True
 
     # ---------------------------------------------------------------- critics
     reference_speed: Optional[float] = Field(None, gt=0)  # m/s of the reference along the line to the goal; None: v_max

@@ -43,6 +43,7 @@ class EstimatorApp:
         node.subscribe(K.GNSS, GnssFix, self._on_gnss)
         node.thread(self._solve_loop, name="nmhe")
         node.every(1.0 / settings.publish_hz, self._publish, name="publish")
+        node.rate_target(f"pub/{K.STATE}", settings.publish_hz)
 
     def _on_cmd(self, msg: CmdVel) -> None:
         reason = self.core.add_command(msg.stamp, *commanded(msg), msg.header.seq)

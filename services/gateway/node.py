@@ -181,10 +181,15 @@ class Gateway:
             for name in names:
                 diag, at = self.diagnostics.get(name, (None, 0.0))
                 rates = {k: round(v, 1) for k, v in sorted(diag.rates_hz.items())} if diag else {}
+                detail = diag.detail if diag else {}
                 out.append({"service": name, "alive": self.alive.get(name, False),
                             "status": diag.status if diag else "unknown",
                             "diagnostics_age_s": round(now - at, 1) if diag else None, "rates_hz": rates,
-                            "detail": {k: str(v) for k, v in diag.detail.items()} if diag else {}})
+                            # what the page shows as numbers: CPU use, the declared rate targets, latencies
+                            "cpu_percent": detail.get("cpu_percent"),
+                            "rate_targets_hz": detail.get("rate_targets_hz") or {},
+                            "latencies_ms": {k: round(v, 1) for k, v in diag.latencies_ms.items()} if diag else {},
+                            "detail": {k: str(v) for k, v in detail.items()}})
             return out
 
     # ------------------------------------------------------------------ operator commands (blocking; run off the loop)

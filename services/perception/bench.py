@@ -2,7 +2,9 @@
 
 Every figure is the median of timed runs after warm-up. The baseline, measured in the same run,
 is the bare ResNet-18 encoder (eager, float32, no BN folding): ratios to it stay meaningful when
-the CPU is shared with other work and absolute times are not.
+the CPU is shared with other work and absolute times are not. `travnet_rgbd` is torch eager,
+`travnet_rgbd_runtime` the same network as the service serves it where `runtime: auto` picks
+ONNX Runtime (services/perception/runtime.py), timed in the same round-robin.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from tqdm import tqdm
 
 from services.perception import checkpoint as ckpt
 from services.perception.models import GeometricModel, TravNetModel, probe_frame
+from services.perception.runtime import onnx_forward, resolve_runtime
 from services.perception.travnet import TravNet
 
 
@@ -40,7 +43,7 @@ def interleaved_ms(runs: dict[str, Callable[[], object]], iterations: int, warmu
     return {name: float(np.median(t)) for name, t in times.items()}
 
 
-def inference_figures(device: str, iterations: int) -> dict[str, dict]:
+def inference_figures(device: str, iterations: int, threads: int) -> dict[str, dict]:
     torch.manual_seed(0)
     rgb, depth, camera, T = probe_frame()
     encoder = TravNet("rgb").encoder.eval().to(device)
@@ -51,6 +54,10 @@ def inference_figures(device: str, iterations: int) -> dict[str, dict]:
         "travnet_rgbd": TravNetModel(rgbd, {}, "rgbd", device),
         "travnet_rgb": TravNetModel(rgb_only, {}, "rgb", device),
     }
+    if resolve_runtime("auto", device) == "onnxruntime":
+        with tempfile.TemporaryDirectory() as cache:  # a session holds its model in memory once made
+            forward = onnx_forward(rgbd, "bench", Path(cache), device, threads)
+        models["travnet_rgbd_runtime"] = TravNetModel(rgbd, {}, "runtime", device, forward=forward)
     runs: dict[str, Callable[[], object]] = {"baseline_resnet18_eager": lambda: encoder.features(x)}
     runs.update({name: (lambda m=m: m.predict(rgb, depth, camera, T)) for name, m in models.items()})
     if device == "cpu":
@@ -80,6 +87,7 @@ def frame_to_map_ms(frames: int, threads: int) -> tuple[float, dict]:
         env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         proc = subprocess.Popen([sys.executable, "-m", "services.perception", f"zenoh.listen=[{endpoint(port)}]",
                                  "zenoh.connect=[]", "model=travnet", f"checkpoint={path}", "device=cpu",
+                                 f"onnx_cache_dir={Path(tmp) / 'onnx'}",
                                  f"torch_threads={threads}", "log_level=WARNING"], env=env)
         client = Node("bench", ServiceSettings(zenoh=connect_zenoh(port)))
         try:
@@ -161,4 +169,4 @@ def run(args) -> int:
 
 if __name__ == "__main__":  # worker: python -m services.perception.bench DEVICE ITERATIONS THREADS -> JSON line
     torch.set_num_threads(int(sys.argv[3]))
-    print(json.dumps(inference_figures(sys.argv[1], int(sys.argv[2]))))
+    print(json.dumps(inference_figures(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))))

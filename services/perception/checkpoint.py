@@ -115,8 +115,20 @@ def _check_card(card: Any) -> dict:
     return card
 
 
-def load_bytes(data: bytes, device: str | torch.device = "cpu") -> tuple[TravNet, dict]:
-    """Checkpoint bytes -> (float32 TravNet in eval mode, card); CheckpointError on anything wrong."""
+def load_bytes(data: bytes, device: str | torch.device = "cpu", source: Optional[str] = None) -> tuple[TravNet, dict]:
+    """Checkpoint bytes -> (float32 TravNet in eval mode, card); CheckpointError on anything wrong.
+
+    `source` (a file name) starts every error's reason, so a person knows which file it was.
+    """
+    try:
+        return _load_bytes(data, device)
+    except CheckpointError as exc:
+        if source is None:
+            raise
+        raise CheckpointError(f"{source}: {exc}") from exc
+
+
+def _load_bytes(data: bytes, device: str | torch.device) -> tuple[TravNet, dict]:
     if not data:
         raise CheckpointError("empty checkpoint")
     try:
@@ -147,13 +159,14 @@ def load_bytes(data: bytes, device: str | torch.device = "cpu") -> tuple[TravNet
     return model.eval().to(device), card
 
 
-def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[TravNet, dict]:
+def read(path: str | os.PathLike) -> bytes:
+    """A checkpoint file's bytes (read once: what is loaded is what is hashed); CheckpointError if unreadable."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        return path.read_bytes()
     except OSError as exc:
         raise CheckpointError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from exc
-    try:
-        return load_bytes(data, device)
-    except CheckpointError as exc:
-        raise CheckpointError(f"{path.name}: {exc}") from exc
+
+
+def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[TravNet, dict]:
+    return load_bytes(read(path), device, Path(path).name)

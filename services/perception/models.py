@@ -96,32 +96,51 @@ class BlindModel:
         return Prediction(self._cache[key].copy(), None, cam)
 
 
+class TravNetForward(Protocol):
+    """One forward pass: rgb float32 [1, 3, H, W] in [0, 1], depth float32 [1, 1, H, W] in m -> [C, H, W]."""
+    runtime: str
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray: ...
+
+
+class TorchForward:
+    runtime = "torch"
+
+    def __init__(self, net: TravNet, device: str = "cpu", optimize: bool = True):
+        self.device, self.variant = torch.device(device), net.variant
+        self.memory_format = torch.channels_last if optimize else torch.contiguous_format
+        self.net = inference_copy(net, self.device, fuse=optimize, channels_last=optimize)
+
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(rgb).to(self.device).contiguous(memory_format=self.memory_format)
+        d = torch.from_numpy(depth).to(self.device).contiguous(memory_format=self.memory_format)
+        with torch.inference_mode():
+            return self.net(x, d if self.variant == "rgbd" else None)[0].float().cpu().numpy()
+
+
 class TravNetModel:
+    """TravNet behind the Model interface; torch eager unless given another forward pass (services.perception.runtime)."""
     kind = "checkpoint"
 
     def __init__(self, net: TravNet, card: dict, name: str = "travnet", device: str = "cpu",
-                 optimize: bool = True):
-        self.name, self.card, self.device = name, card, torch.device(device)
-        self.variant = net.variant
-        self.memory_format = torch.channels_last if optimize else torch.contiguous_format
-        self.net = inference_copy(net, self.device, fuse=optimize, channels_last=optimize)
+                 optimize: bool = True, forward: Optional[TravNetForward] = None):
+        self.name, self.card, self.variant = name, card, net.variant
+        self.forward: TravNetForward = forward or TorchForward(net, device, optimize)
 
     @staticmethod
     def from_bytes(data: bytes, name: Optional[str] = None, device: str = "cpu") -> "TravNetModel":
         net, card = ckpt.load_bytes(data, "cpu")
         return TravNetModel(net, card, name or f"travnet-{hashlib.sha256(data).hexdigest()[:8]}", device)
 
-    def tensors(self, rgb: np.ndarray, depth: np.ndarray):
-        # Arrays from the wire are read-only views; torch wants its own writable memory.
-        x = torch.from_numpy(np.array(rgb, np.uint8)).to(self.device).permute(2, 0, 1)[None].float().div_(255.0)
-        d = torch.from_numpy(np.array(depth, np.float32)).to(self.device)[None, None]
-        return x.contiguous(memory_format=self.memory_format), d.contiguous(memory_format=self.memory_format)
+    @staticmethod
+    def inputs(rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Network inputs: rgb [1, 3, H, W] scaled to [0, 1] and depth [1, 1, H, W], float32, in new memory."""
+        x = np.ascontiguousarray(np.asarray(rgb, np.uint8).transpose(2, 0, 1)[None], np.float32) / np.float32(255.0)
+        return x, np.array(depth, np.float32)[None, None]
 
     def predict(self, rgb, depth_m, camera, T_base_camera) -> Prediction:
         rgb, depth, cam = to_network_size(rgb, depth_m, camera)
-        x, d = self.tensors(rgb, depth)
-        with torch.inference_mode():
-            out = self.net(x, d if self.variant == "rgbd" else None)[0].float().cpu().numpy()
+        out = self.forward(*self.inputs(rgb, depth))
         return Prediction(np.ascontiguousarray(out[0]), np.ascontiguousarray(out[1]) if len(out) > 1 else None, cam)
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import zenoh
 
+from common import cpu
 from common import keys as K
 from common.geometry import PinholeCamera
 from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
@@ -28,8 +29,9 @@ from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, Op
 from common.node import Node
 from services.perception import checkpoint as ckpt
 from services.perception.geometric import GeometricParams
-from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, ModelCheckError, TravNetModel, builtin, check_model
+from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, ModelCheckError, builtin, check_model
 from services.perception.pose_history import PoseHistory
+from services.perception.runtime import travnet_model
 from services.perception.settings import PerceptionSettings
 
 
@@ -51,22 +53,26 @@ class ModelCatalog:
     def names(self) -> list[str]:
         return [*BUILTINS, *self.files(), *self.uploads]
 
+    def travnet(self, data: bytes, name: str, source: Optional[str] = None) -> Model:
+        s = self.settings
+        threads = cpu.budget_of("perception", s).threads  # ONNX Runtime's pool is the service's CPU budget too
+        return travnet_model(data, name, self.device, s.runtime, s.onnx_cache_dir, threads, source)
+
     def build(self, name: str) -> Model:
         if name in BUILTINS:
             return builtin(name, self.params)
         if name in self.uploads:
-            return TravNetModel.from_bytes(self.uploads[name], name, self.device)
+            return self.travnet(self.uploads[name], name)
         files = self.files()
         if name in files:
-            net, card = ckpt.load(files[name])
-            return TravNetModel(net, card, name, self.device)
+            return self.travnet(ckpt.read(files[name]), name, files[name].name)
         raise KeyError(f"no model named {name!r}; known: {', '.join(self.names())}")
 
     def upload(self, data: bytes, name: Optional[str]) -> Model:
         name = name or f"upload-{hashlib.sha256(data).hexdigest()[:8]}"
         if name in BUILTINS:
             raise ValueError(f"{name!r} is a built-in model; push the checkpoint under another name")
-        model = TravNetModel.from_bytes(data, name, self.device)
+        model = self.travnet(data, name)
         check_model(model)
         self.uploads[name] = data
         return model
@@ -85,7 +91,6 @@ def resolve_device(setting: str) -> str:
 class PerceptionApp:
     def __init__(self, node: Node, settings: PerceptionSettings):
         self.node, self.settings = node, settings
-        torch.set_num_threads(settings.torch_threads)
         self.device = resolve_device(settings.device)
         params = GeometricParams(max_range=settings.max_range_m, step_height=settings.step_height_m,
                                  ground_band=settings.ground_band_m, discontinuity_ratio=settings.discontinuity_ratio)
@@ -104,6 +109,7 @@ class PerceptionApp:
         node.queryable(K.PERCEPTION_MODEL, ModelRequest, self.handle_model_request)
         node.set_status("ok", model=self.active.name, device=self.device)
         node.thread(self._run, name="inference")
+        node.rate_target(f"pub/{K.TRAVERSABILITY}", settings.target_hz)
 
     def _initial_model(self, name: str) -> Model:
         try:

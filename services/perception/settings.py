@@ -13,7 +13,12 @@ class PerceptionSettings(ServiceSettings):
     checkpoint: Optional[str] = None  # TravNet checkpoint file offered as the model `travnet`
     model_dir: Optional[str] = None  # more checkpoints (*.pt), offered under their file stem
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    torch_threads: int = Field(2, ge=1)
+    torch_threads: int = Field(2, ge=1)  # also ONNX Runtime's intra-op threads
+    # What runs TravNet (services/perception/runtime.py): auto = ONNX Runtime on CPU and where it
+    # has TensorRT (a Jetson), torch on other CUDA machines.
+    runtime: Literal["auto", "torch", "onnxruntime"] = "auto"
+    onnx_cache_dir: str = "~/.cache/wayfast/onnx"  # ONNX exports (and TensorRT engines) by checkpoint hash
+    target_hz: float = Field(5.0, gt=0)  # maps per second it should keep up (`wayfast status` flags less)
     max_frame_age_s: float = Field(0.5, gt=0)  # frames older than this (node clock) are dropped, not run
     pose_history_s: float = Field(2.0, gt=0)  # state messages kept to interpolate the pose at a frame stamp
     max_pose_gap_s: float = Field(0.2, gt=0)  # a frame stamp further than this from any state gets no pose

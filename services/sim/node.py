@@ -70,6 +70,7 @@ class SimService:
             self._pub_rgbd = node.publisher(K.RGBD, RgbdFrame)
             self._pub_wheels = node.publisher(K.WHEELS, WheelSpeeds)
             node.subscribe(K.CMD_VEL, CmdVel, self._on_cmd)
+            node.rate_target(f"pub/{K.CLOCK}", self.settings.clock_hz)
         self._pub_pose = node.publisher(K.TRUTH_POSE, TruthPose)
         self._pub_traction = node.publisher(K.TRUTH_TRACTION, TruthTraction)
         self._pub_terrain = node.publisher(K.TRUTH_TERRAIN, TruthTerrain)

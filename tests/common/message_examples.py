@@ -52,7 +52,8 @@ STRATEGIES = {
                                overlay_jpeg=st.none() | st.binary(max_size=64), width=st.integers(1, 4000),
                                height=st.integers(1, 4000), source_stamp=st.floats(0, 1e9), model_id=text),
     m.CmdVel: st.builds(m.CmdVel, header=headers, v=finite, omega=finite,
-                        mode=st.sampled_from(["tracking", "recovery", "stopped"])),
+                        mode=st.sampled_from(["tracking", "recovery", "stopped"]),
+                        source_stamp=st.none() | st.floats(0, 1e9)),
     m.Plan: st.tuples(st.integers(1, 5), st.integers(0, 4)).flatmap(lambda tk: st.builds(
         m.Plan, header=headers, trajectory=arrays("float32", (tk[0], 3)), controls=arrays("float32", (tk[0], 2)),
         rollouts=arrays("float32", (tk[1], tk[0], 3)), rollout_costs=arrays("float32", (tk[1],)),

@@ -107,6 +107,14 @@ def test_newer_version_is_rejected():
         decode(_frame(obj), m.CmdVel)
 
 
+def test_cmd_vel_source_stamp_round_trips_and_older_commands_still_decode():
+    sent = m.CmdVel(v=0.5, omega=0.1, source_stamp=12.25)
+    assert decode(encode(sent), m.CmdVel, encoding_for(m.CmdVel)).source_stamp == 12.25
+    obj, _ = _split(encode(m.CmdVel(v=0.5, omega=0.1)))
+    del obj["source_stamp"]  # as recorded before the field existed
+    assert decode(_frame(obj), m.CmdVel).source_stamp is None
+
+
 def _tamper(msg, path, value, arrays: bytes | None = None):
     obj, tail = _split(encode(msg))
     node = obj

@@ -7,7 +7,7 @@ import pytest
 
 from common import keys
 from common.config import ServiceSettings, ZenohSettings
-from common.messages import CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, Plan, Pose3, State
+from common.messages import CmdVel, Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, Plan, Pose3, State
 from common.messages import TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
@@ -27,9 +27,14 @@ class Peer:
         self.cmds: list[tuple[float, CmdVel]] = []
         self.plans: list[Plan] = []
         self.statuses: list[GoalStatus] = []
+        self.diagnostics: list[Diagnostics] = []
+        self.map_sources: list[float] = []  # source_stamp of every map sent
         self.node.subscribe(keys.CMD_VEL, CmdVel, lambda m: self.cmds.append((time.time(), m)))
         self.node.subscribe(keys.PLAN, Plan, self.plans.append)
         self.node.subscribe(keys.GOAL_STATUS, GoalStatus, self.statuses.append)
+        self.node.subscribe(keys.diagnostics("controller"), Diagnostics, self.diagnostics.append)
+        self.maps_on = threading.Event()
+        self.maps_on.set()
         self.feeding = threading.Event()
         self.feeding.set()
         self.last_state_sent = 0.0
@@ -39,7 +44,10 @@ class Peer:
     def _feed(self):
         if self.feeding.is_set():
             self.state.put(State(pose=Pose3(x=0.0, y=0.0, yaw=0.0), covariance=np.eye(6)))
-            self.map.put(self.traversability)
+            if self.maps_on.is_set():
+                self.traversability.source_stamp = time.time() - 0.1  # as if the frame took 100 ms to a map
+                self.map_sources.append(self.traversability.source_stamp)
+                self.map.put(self.traversability)
             self.last_state_sent = time.time()
 
     def goal(self, **kw) -> GoalReply:
@@ -163,3 +171,20 @@ def test_losing_the_operator_continues_or_stops_by_setting(stack):
     else:
         time.sleep(1.0)
         assert moving(peer) and peer.goal(action="get").status.status == "active"
+
+
+def test_commands_carry_the_frame_stamp_of_the_map_they_were_planned_on(stack):
+    app, peer = stack
+    assert all(c.source_stamp is None for _, c in peer.cmds)  # no goal: stopped, planned on nothing
+    assert peer.goal(action="set", x=5.0, y=0.0).accepted
+    assert peer.wait_for(lambda: moving(peer))
+    tracking = [c for _, c in peer.cmds if c.mode == "tracking"]
+    assert tracking and all(c.source_stamp in peer.map_sources for c in tracking)
+    assert peer.wait_for(lambda: any("frame_to_cmd" in d.latencies_ms for d in peer.diagnostics), timeout=3.0)
+    latency = next(d.latencies_ms["frame_to_cmd"] for d in reversed(peer.diagnostics) if "frame_to_cmd" in d.latencies_ms)
+    assert 100.0 <= latency < 100.0 + 3 * 50.0 + 250.0  # the maps' 100 ms, up to three feed periods, a loaded machine
+    assert peer.diagnostics[-1].detail["rate_targets_hz"]["pub/cmd_vel"] == pytest.approx(20.0, rel=0.1)
+    peer.maps_on.clear()  # state stays fresh, the map goes stale: one stop for a stale map
+    assert peer.wait_for(lambda: stopped(peer), timeout=3.0)
+    assert peer.cmds[-1][1].source_stamp is None
+    assert peer.wait_for(lambda: peer.diagnostics[-1].counters.get("stops/stale_map") == 1, timeout=3.0)

@@ -112,6 +112,21 @@ def test_a_paused_service_stays_down_until_resumed(tmp_path):
     assert router.proc is None
 
 
+def test_a_child_runs_within_its_cpu_budget(tmp_path):
+    core, nice = max(os.sched_getaffinity(0)), os.getpriority(os.PRIO_PROCESS, 0) + 2
+    profile = _profile(tmp_path, free_port(), "[router]")
+    profile.write_text(profile.read_text() + f"  cpu: {{threads: 1, cores: [{len(os.sched_getaffinity(0)) - 1}]}}\n")
+    launcher = Launcher(str(profile), overrides=[f"router.cpu.nice={nice}"], log_dir=tmp_path / "logs",
+                        console=io.StringIO())
+    launcher.start()
+    try:
+        child = psutil.Process(launcher.children[0].proc.pid)
+        assert child.cpu_affinity() == [core] and child.nice() == nice
+        assert child.environ()["OMP_NUM_THREADS"] == "1" and child.environ()["OPENBLAS_NUM_THREADS"] == "1"
+    finally:
+        launcher.stop()
+
+
 def test_status_reports_down_services(tmp_path):
     port = free_port()
     profile = _profile(tmp_path, port, "[router, estimator]")

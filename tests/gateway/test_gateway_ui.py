@@ -27,6 +27,16 @@ def browser():
             b.close()
 
 
+def publish_slow_controller(robot: FakeRobot):
+    """Diagnostics of a controller short of its cmd_vel target, with its frame-to-command latency."""
+    from common import keys as K
+    from common.messages import Diagnostics
+
+    robot.node.publisher(K.diagnostics("controller"), Diagnostics).put(Diagnostics(
+        service="controller", rates_hz={"pub/cmd_vel": 6.0}, latencies_ms={"frame_to_cmd": 180.0},
+        detail={"cpu_percent": 40.0, "rate_targets_hz": {"pub/cmd_vel": 10.0}}))
+
+
 def publish_views(robot: FakeRobot):
     import numpy as np
 
@@ -140,6 +150,11 @@ def test_operator_page(browser, listen, connect, tmp_path):
             r, g, b, _ = page.evaluate("Array.from(document.getElementById('camera').getContext('2d')"
                                        ".getImageData(200, 120, 1, 1).data)")
             assert r > g and r > 100
+
+            # A service's rate short of its target is flagged; the controller's frame-to-command latency shows.
+            publish_slow_controller(robot)
+            page.wait_for_selector("#health tr[data-service=controller] .low:text('cmd_vel 6/10 Hz')", timeout=10_000)
+            page.wait_for_selector("#latency-info:text('180 ms p50')", timeout=5_000)
 
             # The model list came from perception/model.
             page.wait_for_function("document.getElementById('models').options.length === 2")

@@ -36,7 +36,8 @@ def service(tmp_path):
     torch.manual_seed(0)
     ckpt.save(TravNet("rgb"), tmp_path / "shipped.pt", validation={"mae": 0.1}, half=True)
     proc = subprocess.Popen([sys.executable, "-m", "services.perception", f"zenoh.listen=[{endpoint(port)}]",
-                             "zenoh.connect=[]", f"model_dir={tmp_path}", "device=cpu", "log_level=WARNING"],
+                             "zenoh.connect=[]", f"model_dir={tmp_path}", "device=cpu", "log_level=WARNING",
+                             f"onnx_cache_dir={tmp_path / 'onnx'}"],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield port, tmp_path, proc
@@ -56,12 +57,13 @@ def test_model_commands_over_the_network(service):
     assert any(line.startswith("* geometric") for line in lines)
     assert {line.split()[-2] for line in lines} >= {"geometric", "blind", "shipped"}
 
-    out = wayfast("model", "use", "shipped", *net)
+    swap = [*net, "--timeout", "90"]  # a checkpoint's first use exports it to ONNX: seconds, more on a loaded CPU
+    out = wayfast("model", "use", "shipped", *swap, timeout=120)
     assert out.returncode == 0 and "active: shipped" in out.stdout and "variant=rgb" in out.stdout, out.stderr
 
     torch.manual_seed(1)
     ckpt.save(TravNet("rgbd", 2), tmp_path / "new.ckpt")
-    out = wayfast("model", "push", str(tmp_path / "new.ckpt"), *net)
+    out = wayfast("model", "push", str(tmp_path / "new.ckpt"), *swap, timeout=120)
     assert out.returncode == 0 and "active: new" in out.stdout, out.stderr
 
     corrupt = tmp_path / "corrupt.ckpt"

@@ -32,9 +32,10 @@ def pose_at(t, t0):
 
 
 @pytest.fixture()
-def stack():
+def stack(tmp_path):
     port = free_port()
-    settings = PerceptionSettings(zenoh=listen_zenoh(port), model="geometric", device="cpu")
+    settings = PerceptionSettings(zenoh=listen_zenoh(port), model="geometric", device="cpu",
+                                  onnx_cache_dir=str(tmp_path / "onnx"))
     server = Node("perception", settings)
     client = None
     try:
@@ -115,6 +116,7 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     reply = query_model(client, action="swap", name="tiny", checkpoint=good)
     assert reply.ok, reply.error
     assert reply.active.name == "tiny" and reply.active.card["variant"] == "rgbd"
+    assert app.active.forward.runtime == "onnxruntime"  # runtime auto on a CPU: served through ONNX Runtime
     assert query_model(client, action="get").active.name == "tiny"
 
     frames = client.publisher(K.RGBD, RgbdFrame)

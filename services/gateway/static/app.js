@@ -194,19 +194,35 @@ function showMeta(m) {
   const tbody = $("health").querySelector("tbody");
   tbody.replaceChildren(...m.health.map((h) => {
     const tr = document.createElement("tr");
-    const rates = Object.entries(h.rates_hz).filter(([k]) => k.startsWith("pub/")).map(([k, v]) => `${k.slice(4)} ${v} Hz`).join(", ");
-    tr.innerHTML = `<td class="${h.alive ? "alive" : "dead"}">●</td><td></td><td></td><td class="small"></td>`;
+    tr.innerHTML = `<td class="${h.alive ? "alive" : "dead"}">●</td><td></td><td></td><td class="small"></td><td class="small"></td>`;
     tr.children[1].textContent = h.service;
     tr.children[2].textContent = h.alive ? h.status : "down";
-    tr.children[3].textContent = rates;
+    tr.children[3].textContent = h.cpu_percent === null || h.cpu_percent === undefined ? "" : `cpu ${fmt(h.cpu_percent, 0)}%`;
+    tr.children[4].replaceChildren(...serviceRates(h));
     tr.dataset.service = h.service; tr.dataset.alive = h.alive;
     return tr;
   }));
+  const controller = m.health.find((h) => h.service === "controller");
+  const latency = controller && controller.latencies_ms.frame_to_cmd;
+  $("latency-info").textContent = latency === undefined || latency === null ? "–" : `${fmt(latency, 0)} ms p50 (camera frame to the command planned on it)`;
   $("commands").replaceChildren(...m.commands.slice().reverse().map((c) => {
     const li = document.createElement("li");
     li.textContent = `${c.time.slice(11, 19)} ${c.command} by ${c.client}: ${c.result}`;
     return li;
   }));
+}
+
+// A service's published rates; one with a declared target reads "rate/target Hz", flagged below 80 % of it.
+function serviceRates(h) {
+  const targets = h.rate_targets_hz || {};
+  const rates = { ...Object.fromEntries(Object.keys(targets).map((k) => [k, 0])), ...h.rates_hz };  // a silent target shows as 0
+  return Object.entries(rates).filter(([k]) => k.startsWith("pub/")).map(([k, v], i) => {
+    const span = document.createElement("span");
+    const target = targets[k];
+    span.textContent = `${i ? ", " : ""}${k.slice(4)} ${v}${target === undefined ? "" : "/" + fmt(target, 0)} Hz`;
+    if (target !== undefined && v < 0.8 * target) span.className = "low";
+    return span;
+  });
 }
 
 function showLink() {

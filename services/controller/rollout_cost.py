@@ -1,0 +1,123 @@
+"""Rollouts and their cost in one fused pass on the CPU (rollout_cost.c, built with the system's C compiler).
+
+The eager path, motion.rollout then the critics, runs a few dozen small torch operations per step
+(a projective divide, a grid_sample, the near-field fill, the updates): at K = 4096 that is most of
+an iteration, in per-operation overhead and memory traffic. What does not depend on mu (headings,
+their cosine and sine, the displacements at mu = 1) stays in torch, vectorized over every step; the
+sequential rest runs here, one sample at a time with its state in registers. torch.compile was
+tried first: unrolled over T = 30 steps, inductor took ~10 min to compile and ran slower than eager.
+
+The library is compiled once per source (a hash in its name) into the user's cache and loaded with
+ctypes, which releases the GIL: samples are split across `threads` Python threads. Without a
+compiler, or on CUDA, the optimizer keeps the eager path (`available()`).
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from services.controller.critics import Reference
+from services.controller.maps import MuMap
+from services.controller.motion import Rollouts, headings, near_field
+from services.controller.settings import ControllerSettings
+
+SOURCE = Path(__file__).with_name("rollout_cost.c")
+# Portable code (no -march=native): the cache may be shared between machines, and native code (AVX-512)
+# measured no faster here.
+FLAGS = ("-O3", "-fno-math-errno", "-shared", "-fPIC")
+
+
+class _Problem(ctypes.Structure):
+    _fields_ = [("T", ctypes.c_int), ("K", ctypes.c_int), ("H", ctypes.c_int), ("W", ctypes.c_int),
+                ("always_near", ctypes.c_int), ("near_mu", ctypes.c_float), ("near_r2", ctypes.c_float),
+                ("ramp", ctypes.c_float)]
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "wayfast"
+
+
+@functools.lru_cache(maxsize=1)
+def _library() -> Optional[ctypes.CDLL]:
+    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    source = SOURCE.read_bytes()
+    digest = hashlib.sha256(source + " ".join(FLAGS).encode()).hexdigest()[:16]
+    path = _cache_dir() / f"rollout_cost-{digest}.so"
+    if not path.exists():
+        if compiler is None:
+            return None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=path.parent) as tmp:  # built aside, then renamed: processes may race
+            built = Path(tmp) / path.name
+            if subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True).returncode:
+                return None
+            os.replace(built, path)
+    lib = ctypes.CDLL(str(path))
+    lib.rollout_cost.restype = None
+    return lib
+
+
+def available(device: torch.device) -> bool:
+    return device.type == "cpu" and _library() is not None
+
+
+def fused_weights(s: ControllerSettings, reference: Reference) -> torch.Tensor:
+    """The critics' weights in rollout_cost.c's order (the heading weight fades near the goal as GoalTracking's)."""
+    return torch.tensor([s.q_position, s.q_yaw * min(1.0, reference.goal_distance / s.q_yaw_fade_distance),
+                         math.cos(reference.yaw), math.sin(reference.yaw), s.q_terminal, s.r_v, s.r_omega,
+                         s.w_traversability, s.w_clearance], dtype=torch.float32)
+
+
+@functools.lru_cache(maxsize=4)
+def _pool(threads: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(threads, thread_name_prefix="rollout_cost")
+
+
+def _ptr(t: Optional[torch.Tensor]):
+    return None if t is None else ctypes.c_void_p(t.data_ptr())
+
+
+def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
+                 near_mu: float, near_radius: float, v_bound: Optional[float], reference: Reference,
+                 weights: torch.Tensor, threads: int = 1) -> tuple[Rollouts, torch.Tensor]:
+    """motion.rollout(...) and the sum of the critics' costs [K] for controls [2, T, K] on the CPU."""
+    controls = controls.contiguous()
+    yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
+    T, K = dx.shape
+    r2, ramp, always_near = near_field(near_radius, T, dt, v_bound)
+    if mu_map is None:
+        texels, h, (rows, cols) = None, torch.eye(3), (0, 0)
+    else:
+        texels, rows, cols = mu_map.texels, *mu_map.shape
+        h = torch.tensor(mu_map.ground_to_grid(origin_xy), dtype=torch.float32)
+    near = near_radius > 0  # without a near field, rollout_cost.c's fill is 0 (near_mu = 0)
+    problem = _Problem(T, K, rows, cols, always_near, near_mu if near else 0.0, r2 if near else 0.0, ramp)
+    planes = torch.empty(5, T + 1, K)
+    cost = torch.empty(K)
+    ref = reference.xy.contiguous()
+    fixed = [ctypes.byref(problem)]
+    arrays = [_ptr(a) for a in (dx, dy, cos, sin, controls[0], controls[1], texels, h, ref, weights, *planes, cost)]
+    lib = _library()
+
+    def run(k0: int, k1: int) -> None:
+        lib.rollout_cost(*fixed, ctypes.c_int(k0), ctypes.c_int(k1), *arrays)
+
+    bounds = [K * i // threads for i in range(threads + 1)]
+    if threads <= 1:
+        run(0, K)
+    else:
+        for f in [_pool(threads).submit(run, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
+            f.result()
+    x, y, mu, footprint_mu, deficit = planes
+    return Rollouts(x, y, yaw, cos, sin, mu, footprint_mu, deficit), cost
