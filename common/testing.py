@@ -21,3 +21,15 @@ def listen_zenoh(port: int) -> dict:
 
 def connect_zenoh(port: int) -> dict:
     return {"mode": "peer", "listen": [], "connect": [endpoint(port)], "multicast_scouting": False}
+
+
+def wait_until(predicate, timeout: float = 5.0, period: float = 0.02) -> bool:
+    """Poll `predicate` until it holds or `timeout` seconds pass; its last value."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return bool(predicate())

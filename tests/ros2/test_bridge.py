@@ -17,21 +17,13 @@ from common.messages import (CameraInfo, Clock, CmdVel, Estop, GnssFix, GoalRepl
 from common.node import Node
 from common.ros2 import convert, rmw
 from common.ros2.types import TYPESTORE, serialize
-from common.testing import connect_zenoh, free_port, listen_zenoh
+from common.testing import connect_zenoh, free_port, listen_zenoh, wait_until
 from services.ros2.node import Ros2Bridge
 from services.ros2.settings import Ros2Settings
 
 T = TYPESTORE.types
 DATUM = convert.EnuDatum(40.0656, -88.2086, 220.0)
 
-
-def wait_for(predicate, timeout=5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
 
 
 class Box:
@@ -118,7 +110,7 @@ def test_sensors_map_to_our_keys_with_their_stamps(rig):
     depth.publish(d)
     color.publish(c)
     clock.publish(convert.clock_from_time(123.5))
-    assert wait_for(lambda: all(len(got[k]) for k in (K.GNSS, K.IMU, K.RGBD, K.CLOCK))), counters(probe, bridge)
+    assert wait_until(lambda: all(len(got[k]) for k in (K.GNSS, K.IMU, K.RGBD, K.CLOCK))), counters(probe, bridge)
     g = got[K.GNSS].items[0]
     assert g.stamp == pytest.approx(100.0) and g.position == pytest.approx([0.0, 10.0, 0.0], abs=0.01)
     m = got[K.IMU].items[0]
@@ -181,12 +173,12 @@ def test_every_bad_input_is_counted_logged_once_and_not_passed_on(rig, caplog):
                 out[k] = sum(c.get(f"rejected/ros2{t}/{kind}", 0) for t in (topics.color, topics.depth))
         return out
 
-    assert wait_for(lambda: refused() == want), {k: (n, want[k]) for k, n in refused().items() if n != want[k]}
+    assert wait_until(lambda: refused() == want), {k: (n, want[k]) for k, n in refused().items() if n != want[k]}
     assert len(got[K.GNSS]) == 0 and len(got[K.RGBD]) == 0 and len(got[K.IMU]) == 1  # nothing bad passed on
     logged = [r.getMessage() for r in caplog.records if r.getMessage().startswith("refused")]
     assert len(logged) == len(want), logged  # once per topic and kind
     gnss.publish(fix(4.0))  # and it still works
-    assert wait_for(lambda: len(got[K.GNSS]) == 1)
+    assert wait_until(lambda: len(got[K.GNSS]) == 1)
 
 
 def test_our_outputs_reach_ros2_and_a_stale_cmd_vel_stops_the_robot(rig):
@@ -212,15 +204,15 @@ def test_our_outputs_reach_ros2_and_a_stale_cmd_vel_stops_the_robot(rig):
     for _ in range(5):  # the image goes out best effort (sensor QoS), as camera-rate products do: it may drop
         pubs[TraversabilityMap].put(TraversabilityMap(kind="image", mu=np.full((240, 424), 0.5, np.float32)))
         pubs[TraversabilityMap].put(TraversabilityMap(kind="bev", mu=np.full((50, 40), 0.25, np.float32)))
-        if wait_for(lambda: len(box["image"]) and len(box["grid"]), timeout=1.0):
+        if wait_until(lambda: len(box["image"]) and len(box["grid"]), timeout=1.0):
             break
-    assert wait_for(lambda: all(len(b) for b in box.values())), str({k: len(b) for k, b in box.items()})
+    assert wait_until(lambda: all(len(b) for b in box.values())), str({k: len(b) for k, b in box.items()})
     assert box["cmd"].items[0].linear.x == pytest.approx(0.7) and box["cmd"].items[0].angular.z == pytest.approx(-0.2)
     assert box["odom"].items[0].pose.pose.position.x == pytest.approx(1.0)
     assert box["status"].items[0].message == "failed" and len(box["path"].items[0].poses) == 30
     assert box["image"].items[0].encoding == "32FC1" and (box["grid"].items[0].data == 75).all()
     # No cmd_vel for longer than cmd_timeout_s: zeros are sent a bounded number of times, then silence.
-    assert wait_for(lambda: len(box["cmd"]) == 1 + bridge.settings.stop_repeats, timeout=4.0), len(box["cmd"])
+    assert wait_until(lambda: len(box["cmd"]) == 1 + bridge.settings.stop_repeats, timeout=4.0), len(box["cmd"])
     assert all(m.linear.x == 0.0 and m.angular.z == 0.0 for m in box["cmd"].items[1:])
     time.sleep(0.5)
     assert len(box["cmd"]) == 1 + bridge.settings.stop_repeats
@@ -250,8 +242,8 @@ def test_goal_pose_goes_through_the_goal_queryable_and_a_bool_latches_estop(rig)
     goal.publish(pose(500.0))  # refused by the queryable, with its reason
     goal.publish(pose(5.0, frame="camera_link"))  # not a world frame: never reaches it
     estop.publish(T["std_msgs/msg/Bool"](data=True))
-    assert wait_for(lambda: len(requests) == 2 and len(got[K.ESTOP]) == 1)
+    assert wait_until(lambda: len(requests) == 2 and len(got[K.ESTOP]) == 1)
     assert [(r.action, r.x, r.y) for r in requests.items] == [("set", 5.0, 2.0), ("set", 500.0, 2.0)]
     assert got[K.ESTOP].items[0].engaged
     c = bridge.node.stats.counters
-    assert wait_for(lambda: c.get("rejected/goal_pose") == 1 and c.get(f"rejected/ros2{topics.goal_pose}/bad_frame") == 1)
+    assert wait_until(lambda: c.get("rejected/goal_pose") == 1 and c.get(f"rejected/ros2{topics.goal_pose}/bad_frame") == 1)

@@ -19,7 +19,7 @@ from common.ros2 import rmw
 from common.ros2.types import TYPESTORE, ConvertError, serialize
 from common.session import open_session
 from common.config import ZenohSettings
-from common.testing import connect_zenoh, free_port, listen_zenoh
+from common.testing import connect_zenoh, free_port, listen_zenoh, wait_until
 
 # The key expression of `ros2 topic echo /chatter` in rmw_zenoh's design document and README (Jazzy).
 CHATTER_KEY = "0/chatter/std_msgs::msg::dds_::String_/RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
@@ -99,14 +99,6 @@ def collect(node: rmw.RosNode, topic: str, ros_type: str):
     return got, rejected, event
 
 
-def wait_for(predicate, timeout=5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
 
 def test_publish_subscribe_with_attachment_and_graph(two_sessions):
     a, b = two_sessions
@@ -118,7 +110,7 @@ def test_publish_subscribe_with_attachment_and_graph(two_sessions):
     time.sleep(0.3)
     for i in range(3):
         pub.publish(string_msg(f"hello {i}"))
-    assert wait_for(lambda: len(got) == 3)
+    assert wait_until(lambda: len(got) == 3)
     assert [m.data for m, _ in got] == ["hello 0", "hello 1", "hello 2"]
     assert [r.attachment.sequence for _, r in got] == [1, 2, 3]
     assert {r.attachment.gid for _, r in got} == {pub.gid}
@@ -132,7 +124,7 @@ def test_publish_subscribe_with_attachment_and_graph(two_sessions):
     assert ("MP", "/robot1/chatter", "std_msgs::msg::dds_::String_") in topics  # `ros2 topic list -t`
     assert ("MS", "/robot1/chatter", "std_msgs::msg::dds_::String_") in topics
     talker.close()
-    assert wait_for(lambda: not any(e.node == "talker" for e in rmw.graph(b, timeout=1.0)))
+    assert wait_until(lambda: not any(e.node == "talker" for e in rmw.graph(b, timeout=1.0)))
     listener.close()
 
 
@@ -147,7 +139,7 @@ def test_wrong_type_hash_malformed_cdr_and_wrong_type_are_refused(two_sessions):
     a.put(good_key, b"\x00\x01\x00\x00\xff\xff\xff\x7f")  # a string length past the payload's end
     a.put("0/chatter/std_msgs::msg::dds_::Int32_/RIHS01_" + "1" * 64, b"\x00\x01\x00\x00\x05\x00\x00\x00")
     a.put(good_key, serialize(string_msg("fine"), "std_msgs/msg/String"))  # no attachment: still accepted
-    assert wait_for(lambda: len(rejected) == 3 and len(got) == 1)
+    assert wait_until(lambda: len(rejected) == 3 and len(got) == 1)
     assert sorted(rejected) == ["malformed_cdr", "type_hash", "wrong_type"]
     assert got[0][0].data == "fine" and got[0][1].attachment is None
     listener.close()
@@ -179,6 +171,6 @@ def test_a_latched_topic_reaches_a_late_subscriber(two_sessions):
     got = []
     late.subscription("/tf_static", "std_msgs/msg/String", lambda msg, _: got.append(msg.data),
                       lambda kind, reason: got.append(kind), rmw.LATCHED_QOS)
-    assert wait_for(lambda: got == ["latched"])
+    assert wait_until(lambda: got == ["latched"])
     late.close()
     robot.close()
