@@ -74,7 +74,7 @@ def run_bench(args) -> int:
                 print(f"  {key:20s} {accuracy[key]}")
         print("  targets: mu_abs_err_p50 <= 0.1, settle_s <= 1.5, dtheta_abs_err <= 0.05, pos_rmse <= 1.5 gnss_sigma")
     if args.noise_seeds > 0:
-        from services.estimator.sim_replay import DEFAULT_LANES, replay_accuracy
+        from deploy.estimator_replay import DEFAULT_LANES, replay_accuracy
 
         with tqdm(total=args.noise_seeds * len(DEFAULT_LANES), desc="sim replay lanes", unit="lane") as bar:
             replay = replay_accuracy(settings, range(args.noise_seeds), progress=lambda: bar.update(1))

@@ -1,8 +1,8 @@
-"""The estimator core against the sim's physics in one process (services/estimator/sim_replay.py):
+"""The estimator core against the sim's physics in one process (deploy/estimator_replay.py):
 deterministic for a noise seed, so it pins the estimator's quality where the service-level test
 (test_estimator_sim.py) draws new noise and timing every run."""
 from services.estimator.settings import EstimatorSettings
-from services.estimator.sim_replay import replay_accuracy
+from deploy.estimator_replay import replay_accuracy
 
 
 def test_one_noise_draw_meets_the_targets_on_both_lanes():

@@ -5,6 +5,9 @@ noise and of the processes' timing. Here the same lanes are driven with the sim'
 estimator core stepped in lockstep (the sim's clock, IMU and GNSS rates; 40 Hz lane-holding
 commands), once per noise seed: deterministic, about 10 s a draw, and what the settling figure's
 spread over draws is measured with. It evaluates the algorithm, not the deployment.
+
+It drives two services' code in one process (the sim's world, the estimator's core), so it lives in
+deploy/, not in either service; `wayfast bench estimator --noise-seeds N` runs it.
 """
 from __future__ import annotations
 
