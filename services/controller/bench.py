@@ -143,7 +143,7 @@ def same_problem(settings: ControllerSettings, device: str, iterations: int) -> 
                             (torch.rand(s.horizon, 256, generator=gen, device=device) - 0.5) * 2 * s.omega_max])
     mppi.state = torch.zeros(3, device=device)
     theirs_cost = mppi._compute_rollout_costs(controls.permute(2, 1, 0).contiguous())[0]
-    _, ours_cost = ours._rollout_cost(controls, START[2], mu_map, START[:2], 1.0, 1.0, problem.ref)
+    ours_cost = ours._cost(controls, START[2], mu_map, START[:2], 1.0, 1.0, problem.ref)
     agreement = float(((ours_cost - theirs_cost).abs() / theirs_cost.abs().clamp_min(1.0)).max())
 
     state0 = torch.zeros(3, device=device)

@@ -60,8 +60,13 @@ class MuMap:
         valid = torch.from_numpy(np.asarray(valid, np.float32)).to(self.device)
         base = torch.stack([mu * valid, valid])[None]
         self.texture = torch.cat([base, self._footprint_channels(base, texel_ground, footprint, clearance_mu)], 1)
-        # Channels-last for rollout_cost.c, made here on the maps thread rather than in the control loop.
-        self.texels = self.texture[0].permute(1, 2, 0).contiguous() if self.device.type == "cpu" else None
+        # rollout_cost.c's layout, made here on the maps thread rather than in the control loop: channels
+        # last, padded to 8 (one vector per texel), and a border of zero texels (grid_sample's padding).
+        self.texels = None
+        if self.device.type == "cpu":
+            h, w = self.texture.shape[-2:]
+            self.texels = torch.zeros(h + 2, w + 2, 8)
+            self.texels[1:-1, 1:-1, :len(CHANNELS)] = self.texture[0].permute(1, 2, 0)
 
     def _footprint_channels(self, base, texel_ground, footprint, clearance_mu) -> torch.Tensor:
         """Footprint statistics at every texel's ground point, from one batched lookup in `base`."""

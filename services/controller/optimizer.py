@@ -197,7 +197,7 @@ class MppiOptimizer:
         eps = V - U.unsqueeze(-1)  # the noise that survived the limits
 
         reference = self._reference(goal, origin)
-        r, cost = self._rollout_cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
+        cost = self._cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
         if s.control_cost_gamma > 0:
             precision_weighted = (U / self.sigma[:, :, 0] ** 2).view(1, 2 * T)
             cost.add_(torch.mm(precision_weighted, eps.view(2 * T, K))[0], alpha=s.control_cost_gamma)
@@ -215,21 +215,27 @@ class MppiOptimizer:
 
         result = None
         if plan:
-            result = self._plan(r, cost, best, U, origin, yaw0, mu_map, nu, mu_now, t0)
+            result = self._plan(V, cost, best, U, origin, yaw0, mu_map, nu, mu_now, reference, t0)
         return command, result
 
-    def _rollout_cost(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> tuple[Rollouts, torch.Tensor]:
-        """Rollouts of V and their cost over every critic [K]: fused on the CPU, else the torch reference."""
+    def _cost(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> torch.Tensor:
+        """The cost of V's rollouts over every critic [K]: fused on the CPU, else the torch reference."""
         s = self.settings
         if self.fused:
             return rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound,
-                                reference, fused_weights(s, reference), torch.get_num_threads())
-        r = rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
-        inputs = CriticInput(r, V, reference)
+                                reference, fused_weights(s, reference), torch.get_num_threads(), keep=False)[1]
+        inputs = CriticInput(self._rollout(V, yaw0, mu_map, origin, nu, mu_now, reference), V, reference)
         cost = self.critics[0](inputs)
         for critic in self.critics[1:]:
             cost += critic(inputs)
-        return r, cost
+        return cost
+
+    def _rollout(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> Rollouts:
+        s = self.settings
+        if self.fused:
+            return rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound,
+                                reference, fused_weights(s, reference))[0]
+        return rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
 
     def _limited(self, u: torch.Tensor) -> tuple[float, float]:
         """First control of the plan within the acceleration limits from the last command (smoothing may nudge it)."""
@@ -241,14 +247,17 @@ class MppiOptimizer:
             omega = min(max(omega, omega_last - self.domega), omega_last + self.domega)
         return v, omega
 
-    def _plan(self, r: Rollouts, cost, best, U, origin, yaw0, mu_map, nu, mu_now, t0) -> PlanResult:
+    def _plan(self, V, cost, best, U, origin, yaw0, mu_map, nu, mu_now, reference, t0) -> PlanResult:
+        """The plan's output, from the optimum's rollout, the best sample's and the published samples'
+        (rolled out again here: the cost pass keeps no trajectories)."""
         s = self.settings
-        optimal = rollout(U.unsqueeze(-1), yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
         n = min(s.rollouts_published, self.K)
         pick = torch.linspace(0, self.K - 1, n, device=self.device).long() if n else torch.zeros(0, dtype=torch.long)
+        chosen = torch.cat((U.unsqueeze(-1), V[:, :, torch.cat((torch.tensor([best], device=self.device), pick))]), 2)
+        r = self._rollout(chosen, yaw0, mu_map, origin, nu, mu_now, reference)  # [optimum, best, *published]
 
-        def world(ro: Rollouts, idx) -> np.ndarray:
-            states = torch.stack((ro.x[:, idx] + origin[0], ro.y[:, idx] + origin[1], ro.yaw[:, idx]), -1)
+        def world(idx) -> np.ndarray:
+            states = torch.stack((r.x[:, idx] + origin[0], r.y[:, idx] + origin[1], r.yaw[:, idx]), -1)
             return states.permute(1, 0, 2).cpu().numpy()
 
         # Near-field ground reads the estimator's mu for where the robot stands, which no plan can avoid:
@@ -256,14 +265,14 @@ class MppiOptimizer:
         # would keep a robot whose estimate sits low at a standstill (a start-up transient, real mud;
         # mu is unobservable until it moves) from ever trying to drive; a plan that stays inside is
         # judged by its progress alone.
-        path_mu = r.mu[1:, best]
-        ahead = r.x[1:, best] ** 2 + r.y[1:, best] ** 2 > s.near_field_radius ** 2
+        path_mu = r.mu[1:, 1]
+        ahead = r.x[1:, 1] ** 2 + r.y[1:, 1] ** 2 > s.near_field_radius ** 2
         leaves = bool(ahead.any())
         best_mean_mu = float(path_mu[ahead].mean() if leaves else path_mu.mean())
         return PlanResult(
-            trajectory=world(optimal, [0])[0],
+            trajectory=world([0])[0],
             controls=U.T.cpu().numpy(),
-            rollouts=world(r, pick),
+            rollouts=world(slice(2, None)),
             rollout_costs=cost[pick].cpu().numpy(),
             cost_min=float(cost[best]),
             cost_mean=float(cost.mean()),

@@ -1,151 +1,175 @@
 /* The sequential part of an MPPI iteration on the CPU, fused: for samples [k0, k1), every step's mu
  * lookup (bilinear, as grid_sample with align_corners and zero padding), the near-field fill, the
- * position update, and the cost of every critic, in one pass with no intermediate [T, K] planes
- * besides those motion.Rollouts keeps. The torch reference is motion.rollout followed by critics.build_critics' critics;
- * tests/controller/test_rollout_cost.py checks they agree.
+ * position update, and the cost of every critic, in one pass. The torch reference is motion.rollout
+ * followed by critics.build_critics' critics; tests/controller/test_rollout_cost.py checks they agree.
  *
- * Layout: planes [rows, K] (sample index fastest), walked step by step with samples innermost, so
- * every access but the texture's is sequential; the texture is channels-last [H, W, 5].
+ * Samples go through in tiles of TILE: a tile's state lives in small arrays that stay in L1 while
+ * the tile walks all its steps, and the arithmetic over a tile's samples is a plain loop the
+ * compiler vectorizes. The lookup cannot be vectorized over samples without gathers, so it is
+ * vectorized over channels instead: a texel is 8 floats (5 channels, 3 zero), one vector load.
+ * The texture carries a border of zero texels, so a corner outside the map reads 0 (grid_sample's
+ * zero padding) without a bounds test per corner.
+ *
+ * Layout: [T (+1), K] planes, sample index fastest; texture [H + 2, W + 2, 8] (maps.MuMap.texels).
+ * The rollouts' own planes (x, y, mu, footprint mu, deficit) are written only when asked for: the
+ * optimizer needs the costs of all K samples but the trajectories of a few.
  */
 #include <math.h>
-#include <stdlib.h>
+#include <string.h>
 
-enum { MU, VALID, FP_MU, FP_VALID, FP_DEFICIT, CHANNELS };
+enum { MU, VALID, FP_MU, FP_VALID, FP_DEFICIT, TEXEL = 8 };
 static const float MIN_DEPTH = 1e-4f; /* maps.MIN_DEPTH */
+enum { TILE = 64 };
 
 /* Critic weights, in this order (rollout_cost.fused_weights). */
 enum { Q_POSITION, Q_YAW, REF_COS, REF_SIN, Q_TERMINAL, R_V, R_OMEGA, W_TRAVERSABILITY, W_CLEARANCE, WEIGHTS };
+
+typedef float texel __attribute__((vector_size(TEXEL * sizeof(float))));
 
 typedef struct {
     int T, K, H, W, always_near;
     float near_mu, near_r2, ramp;
 } Problem;
 
-/* Branch-free: every corner is read at a clamped index and weighs 0 when it lies outside the texture
- * (NaN coordinates too: their comparisons fail), as grid_sample's zero padding. */
-static inline void lookup(const float *restrict tex, int H, int W, float gu, float gv, float out[CHANNELS]) {
-    /* grid_sample's own rounding (align_corners: (g + 1) (size - 1) / 2), so both paths agree to float32. */
-    const float ix = (gu + 1.0f) * ((float)(W - 1) / 2.0f), iy = (gv + 1.0f) * ((float)(H - 1) / 2.0f);
-    const float fx = floorf(fminf(fmaxf(ix, -2.0f), (float)W + 1.0f));
-    const float fy = floorf(fminf(fmaxf(iy, -2.0f), (float)H + 1.0f));
-    const float wx = ix - fx, wy = iy - fy;
-    const int x0 = (int)fx, y0 = (int)fy;
-#pragma GCC unroll 5
-    for (int c = 0; c < CHANNELS; c++) out[c] = 0.0f;
-#pragma GCC unroll 4
-    for (int n = 0; n < 4; n++) {
-        const int cx = x0 + (n & 1), cy = y0 + (n >> 1);
-        const float weight = ((n & 1) ? wx : 1.0f - wx) * ((n >> 1) ? wy : 1.0f - wy);
-        const int in = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H) & (ix == ix) & (iy == iy);
-        const float inside = in ? weight : 0.0f;
-        const int xc = cx < 0 ? 0 : (cx > W - 1 ? W - 1 : cx), yc = cy < 0 ? 0 : (cy > H - 1 ? H - 1 : cy);
-        const float *texel = tex + ((long)yc * W + xc) * CHANNELS;
-#pragma GCC unroll 5
-        for (int c = 0; c < CHANNELS; c++) out[c] += inside * texel[c];
-    }
+static inline texel load(const float *p) {
+    texel t;
+    memcpy(&t, p, sizeof t);
+    return t;
 }
 
-/* Per-sample state between steps, one plane each: a sample's steps are K floats apart, a power of two
- * at the usual K, so walking one sample through all its steps would hit the same cache sets each step. */
-enum { HX, HY, HW, POSITION, HEADING, EFFORT, TRAVERSABILITY, CLEARANCE, STATE };
+/* Channels at grid coordinates (gu, gv) in [-1, 1]; zero outside, and for NaN (its comparisons fail).
+ * Branch-free: samples fall inside and outside the map at random, so a branch here mispredicts. */
+static inline texel lookup(const float *restrict tex, int H, int W, float gu, float gv) {
+    /* grid_sample's own rounding (align_corners: (g + 1) (size - 1) / 2), so both paths agree to float32. */
+    const float ix = (gu + 1.0f) * ((float)(W - 1) / 2.0f), iy = (gv + 1.0f) * ((float)(H - 1) / 2.0f);
+    const int inside = (ix > -1.0f) & (ix < (float)W) & (iy > -1.0f) & (iy < (float)H);
+    /* fminf/fmaxf return the number for a NaN, so the index is always in the padded texture. */
+    const float fx = floorf(fminf(fmaxf(ix, -1.0f), (float)(W - 1)));
+    const float fy = floorf(fminf(fmaxf(iy, -1.0f), (float)(H - 1)));
+    const float wx = inside ? ix - fx : 0.0f, wy = inside ? iy - fy : 0.0f; /* finite, so 0 * out is 0 */
+    const long stride = (long)(W + 2) * TEXEL;
+    const float *c = tex + ((long)((int)fy + 1) * (W + 2) + ((int)fx + 1)) * TEXEL;
+    texel out = {0};
+    /* grid_sample's order of corners and of the weights' products, for the same rounding. */
+    out += ((1.0f - wx) * (1.0f - wy)) * load(c);
+    out += (wx * (1.0f - wy)) * load(c + TEXEL);
+    out += ((1.0f - wx) * wy) * load(c + stride);
+    out += (wx * wy) * load(c + stride + TEXEL);
+    return out * (inside ? 1.0f : 0.0f);
+}
 
 typedef struct {
     const float *restrict dx, *restrict dy, *restrict cos_yaw, *restrict sin_yaw, *restrict v, *restrict omega;
     const float *restrict tex, *restrict h, *restrict ref, *restrict w;
-    float *restrict x, *restrict y, *restrict mu, *restrict footprint_mu, *restrict deficit, *restrict state;
+    float *restrict x, *restrict y, *restrict mu, *restrict footprint_mu, *restrict deficit;
 } Planes;
 
-/* Step t for samples [k0, k0 + n): look mu up at the positions of step t, score step t (score), and
- * move to step t + 1 (move). Inlined with constant flags, so no loop over samples tests them. */
-static inline __attribute__((always_inline)) void advance(const Problem *p, const Planes *a, int t, int k0, int n,
-                                                          const int has_map, const int score, const int move) {
-    const int K = p->K;
-    const float *restrict h = a->h, *restrict w = a->w;
-    float *restrict state = a->state;
-    const float *restrict dxs = a->dx, *restrict dys = a->dy;
-    const float *restrict cos_yaw = a->cos_yaw, *restrict sin_yaw = a->sin_yaw;
-    const float *restrict v = a->v, *restrict omega = a->omega, *restrict tex = a->tex;
-    float *restrict x = a->x, *restrict y = a->y, *restrict mu = a->mu, *restrict fp = a->footprint_mu;
-    float *restrict def = a->deficit;
-    const float rx = a->ref[2 * t], ry = a->ref[2 * t + 1];
+/* A tile's state between steps; (xp, yp) is the position one step before (x, y). */
+typedef struct {
+    float hx[TILE], hy[TILE], hw[TILE], x[TILE], y[TILE], xp[TILE], yp[TILE], m[TILE], fp[TILE], def[TILE];
+    float position[TILE], heading[TILE], effort[TILE], traversability[TILE], clearance[TILE];
+} Tile;
+
+/* mu, footprint mu and deficit at the tile's positions of step t. */
+static inline __attribute__((always_inline)) void look(const Problem *p, const Planes *a, Tile *restrict s, int t,
+                                                       int n, const int has_map) {
+    if (!has_map) {
+        for (int j = 0; j < n; j++) s->m[j] = 1.0f, s->fp[j] = 1.0f, s->def[j] = 0.0f;
+        return;
+    }
     const float near_r2 = p->near_r2, ramp = p->ramp, near_mu = p->near_mu;
-    const int rows = p->H, cols = p->W;
     const int always_near = t <= p->always_near;
     for (int j = 0; j < n; j++) {
-        const long i = (long)t * K + k0 + j;
-        const float px = x[i], py = y[i];
-        float m = 1.0f, footprint_mu = 1.0f, deficit = 0.0f;
-        if (has_map) {
-            float seen[CHANNELS];
-            const float hw = state[HW * n + j], depth = hw > MIN_DEPTH ? hw : MIN_DEPTH;
-            lookup(tex, rows, cols, state[HX * n + j] / depth, state[HY * n + j] / depth, seen);
-            /* near_r2 = 0 (no near field) comes with near_mu = 0 */
-            const float fade = always_near ? 1.0f : (px * px + py * py - near_r2) * -ramp;
-            const float near = (fade < 0.0f ? 0.0f : fade > 1.0f ? 1.0f : fade) * near_mu;
-            m = (seen[MU] - near * seen[VALID]) + near;
-            footprint_mu = seen[FP_MU] + near * (1.0f - seen[FP_VALID]);
-            deficit = seen[FP_DEFICIT];
+        const float depth = fmaxf(s->hw[j], MIN_DEPTH);
+        const texel seen = lookup(a->tex, p->H, p->W, s->hx[j] / depth, s->hy[j] / depth);
+        /* near_r2 = 0 (no near field) comes with near_mu = 0 */
+        const float px = s->x[j], py = s->y[j];
+        const float fade = always_near ? 1.0f : (px * px + py * py - near_r2) * -ramp;
+        const float near = fminf(fmaxf(fade, 0.0f), 1.0f) * near_mu;
+        s->m[j] = (seen[MU] - near * seen[VALID]) + near;
+        s->fp[j] = seen[FP_MU] + near * (1.0f - seen[FP_VALID]);
+        s->def[j] = seen[FP_DEFICIT];
+    }
+}
+
+/* Score step t (score) and move to step t + 1 (move), for samples [k, k + n); keep writes the planes. */
+static inline __attribute__((always_inline)) void advance(const Problem *p, const Planes *a, Tile *restrict s,
+                                                          int t, int k, int n, const int score, const int move,
+                                                          const int keep) {
+    const long i = (long)t * p->K + k;
+    const float *restrict h = a->h, *restrict w = a->w;
+    const float rx = a->ref[2 * t], ry = a->ref[2 * t + 1];
+    if (keep) {
+        memcpy(a->x + i, s->x, n * sizeof(float));
+        memcpy(a->y + i, s->y, n * sizeof(float));
+        memcpy(a->mu + i, s->m, n * sizeof(float));
+        memcpy(a->footprint_mu + i, s->fp, n * sizeof(float));
+        memcpy(a->deficit + i, s->def, n * sizeof(float));
+    }
+    if (score) {
+        const float *restrict cos_yaw = a->cos_yaw + i, *restrict sin_yaw = a->sin_yaw + i;
+        for (int j = 0; j < n; j++) {
+            const float ex = s->x[j] - rx, ey = s->y[j] - ry;
+            const float sx = s->x[j] - s->xp[j], sy = s->y[j] - s->yp[j];
+            s->position[j] += ex * ex + ey * ey;
+            s->heading[j] += 1.0f - w[REF_COS] * cos_yaw[j] - w[REF_SIN] * sin_yaw[j];
+            s->traversability[j] += (1.0f - s->fp[j]) * sqrtf(sx * sx + sy * sy);
+            s->clearance[j] += s->def[j];
         }
-        mu[i] = m;
-        fp[i] = footprint_mu;
-        def[i] = deficit;
-        if (score) {
-            const float ex = px - rx, ey = py - ry, sx = px - x[i - K], sy = py - y[i - K];
-            state[POSITION * n + j] += ex * ex + ey * ey;
-            state[HEADING * n + j] += 1.0f - w[REF_COS] * cos_yaw[i] - w[REF_SIN] * sin_yaw[i];
-            state[TRAVERSABILITY * n + j] += (1.0f - footprint_mu) * sqrtf(sx * sx + sy * sy);
-            state[CLEARANCE * n + j] += deficit;
-        }
-        if (move) {
-            const float dx = dxs[i], dy = dys[i];
+    }
+    if (move) {
+        const float *restrict dxs = a->dx + i, *restrict dys = a->dy + i;
+        const float *restrict v = a->v + i, *restrict omega = a->omega + i;
+        for (int j = 0; j < n; j++) {
+            const float dx = dxs[j], dy = dys[j], m = s->m[j];
             /* motion.rollout's order of operations, for the same rounding. */
-            state[HX * n + j] += (dx * h[0] + dy * h[1]) * m;
-            state[HY * n + j] += (dx * h[3] + dy * h[4]) * m;
-            state[HW * n + j] += (dx * h[6] + dy * h[7]) * m;
-            x[i + K] = px + dx * m;
-            y[i + K] = py + dy * m;
-            state[EFFORT * n + j] += w[R_V] * v[i] * v[i] + w[R_OMEGA] * omega[i] * omega[i];
+            s->hx[j] += (dx * h[0] + dy * h[1]) * m;
+            s->hy[j] += (dx * h[3] + dy * h[4]) * m;
+            s->hw[j] += (dx * h[6] + dy * h[7]) * m;
+            s->xp[j] = s->x[j];
+            s->yp[j] = s->y[j];
+            s->x[j] += dx * m;
+            s->y[j] += dy * m;
+            s->effort[j] += w[R_V] * v[j] * v[j] + w[R_OMEGA] * omega[j] * omega[j];
         }
     }
 }
 
-static inline __attribute__((always_inline)) void steps(const Problem *p, const Planes *a, int k0, int n,
-                                                        const int has_map) {
-    advance(p, a, 0, k0, n, has_map, 0, 1);
-    for (int t = 1; t < p->T; t++) advance(p, a, t, k0, n, has_map, 1, 1);
-    advance(p, a, p->T, k0, n, has_map, 1, 0);
+static inline __attribute__((always_inline)) void tile(const Problem *p, const Planes *a, int k, int n,
+                                                       float *restrict cost, const int has_map, const int keep) {
+    const float *restrict h = a->h, *restrict w = a->w, *restrict ref = a->ref;
+    const int T = p->T;
+    Tile s;
+    memset(&s, 0, sizeof s);
+    for (int j = 0; j < n; j++) s.hx[j] = h[2], s.hy[j] = h[5], s.hw[j] = h[8];
+    for (int t = 0; t <= T; t++) {
+        look(p, a, &s, t, n, has_map);
+        advance(p, a, &s, t, k, n, t > 0, t < T, keep);
+    }
+    for (int j = 0; j < n; j++) {
+        const float ex = s.x[j] - ref[2 * T], ey = s.y[j] - ref[2 * T + 1];
+        cost[k + j] = w[Q_TERMINAL] * (ex * ex + ey * ey) + w[Q_POSITION] * s.position[j]
+                      + w[Q_YAW] * 2.0f * s.heading[j] + s.effort[j]
+                      + w[W_TRAVERSABILITY] * s.traversability[j] + w[W_CLEARANCE] * s.clearance[j];
+    }
 }
 
 /* dx, dy: [T, K] displacement at mu = 1 (dt v cos yaw, dt v sin yaw); cos, sin: [T + 1, K];
- * v, omega: [T, K]; tex: [H, W, 5] or NULL (mu = 1 everywhere); h: the 3x3 ground -> grid transform
- * at the origin, row-major; ref: [T + 1, 2]; w: WEIGHTS floats.
- * Out: x, y, mu, footprint_mu, deficit [T + 1, K] (motion.Rollouts' planes) and cost [K], for samples
- * [k0, k1) only. */
+ * v, omega: [T, K]; tex: [H + 2, W + 2, 8] or NULL (mu = 1 everywhere); h: the 3x3 ground -> grid
+ * transform at the origin, row-major; ref: [T + 1, 2]; w: WEIGHTS floats.
+ * Out: cost [K] and, when x is not NULL, x, y, mu, footprint_mu, deficit [T + 1, K] (motion.Rollouts'
+ * planes), for samples [k0, k1) only. */
 void rollout_cost(const Problem *p, int k0, int k1, const float *dx, const float *dy, const float *cos_yaw,
                   const float *sin_yaw, const float *v, const float *omega, const float *tex, const float *h,
                   const float *ref, const float *w, float *x, float *y, float *mu, float *footprint_mu,
                   float *deficit, float *cost) {
-    const int T = p->T, K = p->K, n = k1 - k0;
-    float *state = calloc((size_t)STATE * n, sizeof(float));
-    if (!state) return;
-    const Planes a = {dx, dy, cos_yaw, sin_yaw, v, omega, tex, h, ref, w, x, y, mu, footprint_mu, deficit, state};
-    for (int j = 0; j < n; j++) {
-        state[HX * n + j] = h[2];
-        state[HY * n + j] = h[5];
-        state[HW * n + j] = h[8];
-        x[k0 + j] = y[k0 + j] = 0.0f;
+    const Planes a = {dx, dy, cos_yaw, sin_yaw, v, omega, tex, h, ref, w, x, y, mu, footprint_mu, deficit};
+    /* Constant flags into the inlined tile, so no loop over samples tests them. */
+    for (int k = k0; k < k1; k += TILE) {
+        const int n = k1 - k < TILE ? k1 - k : TILE;
+        if (tex && x) tile(p, &a, k, n, cost, 1, 1);
+        else if (tex) tile(p, &a, k, n, cost, 1, 0);
+        else if (x) tile(p, &a, k, n, cost, 0, 1);
+        else tile(p, &a, k, n, cost, 0, 0);
     }
-    if (tex)
-        steps(p, &a, k0, n, 1);
-    else
-        steps(p, &a, k0, n, 0);
-    for (int j = 0; j < n; j++) {
-        const long end = (long)T * K + k0 + j;
-        const float ex = x[end] - ref[2 * T], ey = y[end] - ref[2 * T + 1];
-        cost[k0 + j] = w[Q_TERMINAL] * (ex * ex + ey * ey) + w[Q_POSITION] * state[POSITION * n + j]
-                       + w[Q_YAW] * 2.0f * state[HEADING * n + j] + state[EFFORT * n + j]
-                       + w[W_TRAVERSABILITY] * state[TRAVERSABILITY * n + j]
-                       + w[W_CLEARANCE] * state[CLEARANCE * n + j];
-    }
-    free(state);
 }

@@ -10,6 +10,9 @@ tried first: unrolled over T = 30 steps, inductor took ~10 min to compile and ra
 The library is compiled once per source (a hash in its name) into the user's cache and loaded with
 ctypes, which releases the GIL: samples are split across `threads` Python threads. Without a
 compiler, or on CUDA, the optimizer keeps the eager path (`available()`).
+
+Only the costs of all K samples are needed to update the plan; `keep=False` skips writing the
+rollouts' [T + 1, K] planes, and the optimizer rolls out again the few samples it publishes.
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ import functools
 import hashlib
 import math
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -33,9 +37,10 @@ from services.controller.motion import Rollouts, headings, near_field
 from services.controller.settings import ControllerSettings
 
 SOURCE = Path(__file__).with_name("rollout_cost.c")
-# Portable code (no -march=native): the cache may be shared between machines, and native code (AVX-512)
-# measured no faster here.
-FLAGS = ("-O3", "-fno-math-errno", "-shared", "-fPIC")
+# Native code (AVX2/AVX-512 here: 30 % faster than portable SSE2), so the library's name carries the
+# CPU it was built for (the cache may be shared between machines); portable flags where -march=native fails.
+FLAGS = ("-O3", "-fno-math-errno", "-ffp-contract=off", "-Wno-psabi", "-shared", "-fPIC")
+NATIVE = ("-march=native",)
 
 
 class _Problem(ctypes.Structure):
@@ -48,24 +53,39 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "wayfast"
 
 
+def _cpu() -> str:
+    """The CPU native code is built for: its model and feature flags (Linux), else the platform."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    keys = ("model name", "flags", "Features", "CPU part")
+    described = sorted({line for line in lines if line.split(":")[0].strip() in keys})
+    return "\n".join(described) or platform.platform()
+
+
+def _build(compiler: str, flags: tuple[str, ...], path: Path) -> bool:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:  # built aside, then renamed: processes may race
+        built = Path(tmp) / path.name
+        if subprocess.run([compiler, *flags, str(SOURCE), "-o", str(built), "-lm"], capture_output=True).returncode:
+            return False
+        os.replace(built, path)
+    return True
+
+
 @functools.lru_cache(maxsize=1)
 def _library() -> Optional[ctypes.CDLL]:
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     source = SOURCE.read_bytes()
-    digest = hashlib.sha256(source + " ".join(FLAGS).encode()).hexdigest()[:16]
-    path = _cache_dir() / f"rollout_cost-{digest}.so"
-    if not path.exists():
-        if compiler is None:
-            return None
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=path.parent) as tmp:  # built aside, then renamed: processes may race
-            built = Path(tmp) / path.name
-            if subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True).returncode:
-                return None
-            os.replace(built, path)
-    lib = ctypes.CDLL(str(path))
-    lib.rollout_cost.restype = None
-    return lib
+    for flags, machine in ((FLAGS + NATIVE, _cpu()), (FLAGS, "portable")):
+        digest = hashlib.sha256(source + " ".join(flags).encode() + machine.encode()).hexdigest()[:16]
+        path = _cache_dir() / f"rollout_cost-{digest}.so"
+        if path.exists() or (compiler is not None and _build(compiler, flags, path)):
+            lib = ctypes.CDLL(str(path))
+            lib.rollout_cost.restype = None
+            return lib
+    return None
 
 
 def available(device: torch.device) -> bool:
@@ -90,8 +110,8 @@ def _ptr(t: Optional[torch.Tensor]):
 
 def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
                  near_mu: float, near_radius: float, v_bound: Optional[float], reference: Reference,
-                 weights: torch.Tensor, threads: int = 1) -> tuple[Rollouts, torch.Tensor]:
-    """motion.rollout(...) and the sum of the critics' costs [K] for controls [2, T, K] on the CPU."""
+                 weights: torch.Tensor, threads: int = 1, keep: bool = True) -> tuple[Optional[Rollouts], torch.Tensor]:
+    """motion.rollout(...) (None unless keep) and the sum of the critics' costs [K] for controls [2, T, K] on the CPU."""
     controls = controls.contiguous()
     yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
     T, K = dx.shape
@@ -103,7 +123,7 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
         h = torch.tensor(mu_map.ground_to_grid(origin_xy), dtype=torch.float32)
     near = near_radius > 0  # without a near field, rollout_cost.c's fill is 0 (near_mu = 0)
     problem = _Problem(T, K, rows, cols, always_near, near_mu if near else 0.0, r2 if near else 0.0, ramp)
-    planes = torch.empty(5, T + 1, K)
+    planes = torch.empty(5, T + 1, K) if keep else [None] * 5
     cost = torch.empty(K)
     ref = reference.xy.contiguous()
     fixed = [ctypes.byref(problem)]
@@ -119,5 +139,7 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
     else:
         for f in [_pool(threads).submit(run, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
             f.result()
+    if not keep:
+        return None, cost
     x, y, mu, footprint_mu, deficit = planes
     return Rollouts(x, y, yaw, cos, sin, mu, footprint_mu, deficit), cost

@@ -69,3 +69,15 @@ def test_optimizer_plans_the_same_on_either_path():
     np.testing.assert_allclose(plan.rollout_costs, plan_ref.rollout_costs, rtol=1e-5)
     np.testing.assert_allclose(plan.rollouts, plan_ref.rollouts, atol=1e-5)
     assert math.isclose(v, v_ref, abs_tol=1e-4) and math.isclose(omega, omega_ref, abs_tol=1e-4)
+
+
+@pytest.mark.parametrize("mu_map", [IMAGE_MAP, None], ids=["image", "none"])
+def test_the_cost_only_pass_scores_as_the_full_one(mu_map):
+    """keep=False (what the optimizer runs over all K samples) writes no trajectories and the same costs."""
+    V = controls(300)  # not a multiple of the C tile, so the last tile is partial
+    reference = Reference.toward(GOAL, SETTINGS.horizon, SETTINGS.dt, 1.0, "cpu")
+    args = (V, START[2], mu_map, START[:2], 0.8, SETTINGS.dt, 0.6, 1.2, 1.0, reference, fused_weights(SETTINGS, reference))
+    full, cost = rollout_cost(*args, threads=2)
+    none, cost_only = rollout_cost(*args, threads=2, keep=False)
+    assert full is not None and none is None
+    assert torch.equal(cost, cost_only)
