@@ -4,7 +4,9 @@ Every figure is the median of timed runs after warm-up. The baseline, measured i
 is the bare ResNet-18 encoder (eager, float32, no BN folding): ratios to it stay meaningful when
 the CPU is shared with other work and absolute times are not. `travnet_rgbd` is torch eager,
 `travnet_rgbd_runtime` the same network as the service serves it where `runtime: auto` picks
-ONNX Runtime (services/perception/runtime.py), timed in the same round-robin.
+ONNX Runtime (services/perception/runtime.py), timed in the same round-robin, and, where the
+shipped checkpoint carries one (`wayfast quantize`), `travnet_rgbd_int8` its int8 model, with
+`int8_mae_delta` the masked-MAE difference to float32 its card records.
 """
 from __future__ import annotations
 
@@ -16,15 +18,15 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from services.perception import checkpoint as ckpt
-from services.perception.models import GeometricModel, TravNetModel, probe_frame
-from services.perception.runtime import onnx_forward, resolve_runtime
+from services.perception.models import DEFAULT_CHECKPOINT, GeometricModel, TravNetModel, probe_frame
+from services.perception.runtime import int8_forward, onnx_forward, resolve_runtime, torch_reference
 from services.perception.travnet import TravNet
 
 
@@ -58,6 +60,9 @@ def inference_figures(device: str, iterations: int, threads: int) -> dict[str, d
         with tempfile.TemporaryDirectory() as cache:  # a session holds its model in memory once made
             forward = onnx_forward(rgbd, "bench", Path(cache), device, threads)
         models["travnet_rgbd_runtime"] = TravNetModel(rgbd, {}, "runtime", device, forward=forward)
+        int8 = shipped_int8(threads) if device == "cpu" else None
+        if int8 is not None:
+            models["travnet_rgbd_int8"] = int8
     runs: dict[str, Callable[[], object]] = {"baseline_resnet18_eager": lambda: encoder.features(x)}
     runs.update({name: (lambda m=m: m.predict(rgb, depth, camera, T)) for name, m in models.items()})
     if device == "cpu":
@@ -69,6 +74,21 @@ def inference_figures(device: str, iterations: int, threads: int) -> dict[str, d
     base = ms["baseline_resnet18_eager"]
     return {name: {"ms_p50": round(v, 2), "hz": round(1e3 / v, 2), "ratio_to_baseline": round(v / base, 3)}
             for name, v in ms.items()}
+
+
+def shipped_int8(threads: int) -> Optional[TravNetModel]:
+    """The shipped checkpoint's int8 model as the service serves it, if it carries one."""
+    if not DEFAULT_CHECKPOINT.is_file():
+        return None
+    data = ckpt.read(DEFAULT_CHECKPOINT)
+    onnx = ckpt.int8_onnx(data)
+    if onnx is None:
+        return None
+    net, card = ckpt.load_bytes(data)
+    forward, why = int8_forward(onnx, threads, torch_reference(net), card["int8"]["probe_difference"])
+    if forward is None:
+        raise RuntimeError(f"the shipped int8 model does not serve: {why}")
+    return TravNetModel(net, card, "int8", forward=forward)
 
 
 def frame_to_map_ms(frames: int, threads: int) -> tuple[float, dict]:
@@ -152,6 +172,8 @@ def run(args) -> int:
     report = {"threads": args.threads, "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "PASSIVE"),
               "cpu": measure_in_child("cpu", args.iterations, args.threads),
               "cuda": measure_in_child("cuda", args.iterations, args.threads) if torch.cuda.is_available() else None}
+    if "travnet_rgbd_int8" in report["cpu"]:
+        report["int8_mae_delta"] = ckpt.load_bytes(ckpt.read(DEFAULT_CHECKPOINT))[1]["int8"]["mae_delta"]
     report["frame_to_map_ms_p50"], report["frame_to_map"] = frame_to_map_ms(args.frames, args.threads)
     print(f"perception at 424x240, {args.threads} CPU threads, OMP_WAIT_POLICY={report['omp_wait_policy']} "
           "(baseline: bare ResNet-18 encoder, eager)")
@@ -159,6 +181,8 @@ def run(args) -> int:
     for device in ("cpu", "cuda"):
         for name, f in (report[device] or {}).items():
             print(f"{device:<6} {name:<26} {f['ms_p50']:>8.1f} {f['hz']:>7.1f} {f['ratio_to_baseline']:>11.2f}")
+    if "int8_mae_delta" in report:
+        print(f"int8: masked MAE {report['int8_mae_delta']:+.4f} against float32 on its validation frames (model card)")
     print(f"frame-to-map through Zenoh ({report['frame_to_map']['model']}, own process): "
           f"{report['frame_to_map_ms_p50']:.1f} ms p50, of which inference "
           f"{report['frame_to_map']['inference_ms_p50']:.1f} ms")

@@ -8,9 +8,15 @@ the dtype the weights were stored in (float16 ships at half the size; loading gi
 Loading uses torch.load(weights_only=True), so a checkpoint cannot run code, and every failure
 (truncated, corrupt, wrong file, wrong card, wrong keys or shapes, non-finite weights) raises
 CheckpointError with a reason a person can act on.
+
+A checkpoint may also carry an int8 ONNX model of the same network (`wayfast quantize`): the entry
+"int8_onnx" holds its bytes as a uint8 tensor and the card's optional "int8" section says how it was
+calibrated and validated, with the sha256 of those bytes. It travels inside the one file, so a live
+model swap still takes one file and a robot needs no calibration data.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 import os
@@ -30,6 +36,9 @@ CARD_FIELDS = {
     "training_data": dict, "validation": dict, "created": str, "format_version": int, "dtype": str,
 }
 NORMALIZATION_FIELDS = ("rgb_mean", "rgb_std", "depth_mean", "depth_std", "max_depth")
+INT8_KEY = "int8_onnx"
+INT8_FIELDS = {"onnx_sha256": str, "masked_mae_float32": float, "masked_mae_int8": float, "mae_delta": float,
+               "probe_difference": float, "calibration": dict, "validation": dict, "quantization": str}
 
 
 class CheckpointError(ValueError):
@@ -107,6 +116,13 @@ def _check_card(card: Any) -> dict:
         n = Normalization.from_dict(norm)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"normalization is malformed: {exc}") from exc
+    int8 = card.get("int8")
+    if int8 is not None:
+        if not isinstance(int8, dict):
+            raise CheckpointError("the card's int8 section is not a mapping")
+        for name, kind in INT8_FIELDS.items():
+            if not isinstance(int8.get(name), kind):
+                raise CheckpointError(f"the card's int8 section lacks {name!r} ({kind.__name__})")
     values = [*n.rgb_mean, *n.rgb_std, n.depth_mean, n.depth_std, n.max_depth]
     if len(n.rgb_mean) != 3 or len(n.rgb_std) != 3 or not all(math.isfinite(v) for v in values):
         raise CheckpointError("normalization needs 3 finite RGB means and stds and finite depth stats")
@@ -157,6 +173,44 @@ def _load_bytes(data: bytes, device: str | torch.device) -> tuple[TravNet, dict]
             raise CheckpointError(f"weight {k} holds NaN or inf")
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     return model.eval().to(device), card
+
+
+def _blob(data: bytes) -> dict:
+    try:
+        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"not a readable checkpoint ({type(exc).__name__})") from exc
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise CheckpointError(f"not a {FORMAT} checkpoint")
+    return blob
+
+
+def with_int8(data: bytes, onnx: bytes, record: dict) -> bytes:
+    """Checkpoint bytes with `onnx` (an int8 model of the same weights) inside and `record` as the
+    card's int8 section (INT8_FIELDS but onnx_sha256, which is filled in here)."""
+    blob = _blob(data)
+    blob["card"] = {**blob["card"], "int8": {**record, "onnx_sha256": hashlib.sha256(onnx).hexdigest()}}
+    _check_card(blob["card"])
+    blob[INT8_KEY] = torch.frombuffer(bytearray(onnx), dtype=torch.uint8)
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    return buf.getvalue()
+
+
+def int8_onnx(data: bytes) -> Optional[bytes]:
+    """The int8 ONNX model a checkpoint carries (None if it has none); CheckpointError if it does not
+    match the sha256 its card records."""
+    blob = _blob(data)
+    record = (blob.get("card") or {}).get("int8")
+    tensor = blob.get(INT8_KEY)
+    if record is None and tensor is None:
+        return None
+    if record is None or not isinstance(tensor, torch.Tensor) or tensor.dtype != torch.uint8:
+        raise CheckpointError("the checkpoint's int8 model and its card section do not go together")
+    onnx = tensor.numpy().tobytes()
+    if hashlib.sha256(onnx).hexdigest() != record.get("onnx_sha256"):
+        raise CheckpointError("the checkpoint's int8 model does not match the sha256 its card records")
+    return onnx
 
 
 def read(path: str | os.PathLike) -> bytes:

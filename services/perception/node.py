@@ -56,7 +56,7 @@ class ModelCatalog:
     def travnet(self, data: bytes, name: str, source: Optional[str] = None) -> Model:
         s = self.settings
         threads = cpu.budget_of("perception", s).threads  # ONNX Runtime's pool is the service's CPU budget too
-        return travnet_model(data, name, self.device, s.runtime, s.onnx_cache_dir, threads, source)
+        return travnet_model(data, name, self.device, s.runtime, s.onnx_cache_dir, threads, source, s.int8)
 
     def build(self, name: str) -> Model:
         if name in BUILTINS:

@@ -16,6 +16,11 @@ Which runtime serves (setting `perception.runtime`):
   otherwise torch (the CUDA path torch already had; ORT's CUDA provider has not been measured against it).
 The TensorRT and CUDA paths are not exercised by the test suite (it runs on CPU machines).
 
+int8 (setting `perception.int8`, on by default): where the checkpoint carries an int8 model
+(`wayfast quantize`, statically quantized with calibration frames and validated against float32
+on held-out frames, its figures in the card) and ONNX Runtime serves on the CPU, the int8 model
+serves; it is checked on the probe frame against the difference from float32 it had when made.
+
 The export cache (`perception.onnx_cache_dir`) holds one file per checkpoint, named by the
 sha256 of the checkpoint's bytes, the input size and the opset, so a model swap still takes one
 checkpoint file and a checkpoint seen before loads without exporting again. Files are written
@@ -26,6 +31,7 @@ not open or does not agree is exported again, never trusted.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import tempfile
 import warnings
@@ -40,20 +46,27 @@ from services.perception import checkpoint as ckpt
 from services.perception.models import TravNetModel, probe_frame, to_network_size
 from services.perception.travnet import INPUT_HEIGHT, INPUT_WIDTH, TravNet, inference_copy
 
+log = logging.getLogger("wayfast.perception")
+
 Runtime = Literal["auto", "torch", "onnxruntime"]
 OPSET = 17
 TENSORRT, CUDA, CPU = "TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"
 # Largest difference from torch allowed on the probe frame. CPU kernels agree to ~1e-6; GPU
 # providers may use TF32 convolutions, which differ from float32 torch by ~1e-3.
 AGREEMENT_ATOL = {CPU: 1e-4, CUDA: 1e-2, TENSORRT: 1e-2}
+# The int8 model's mean difference from float32 torch on the probe frame may exceed what its card
+# recorded when it was made (`probe_difference`) by this much: other CPUs' int8 kernels round
+# differently, while a model of other weights differs by far more. The probe is no natural image,
+# so the recorded difference itself can be large; accuracy was validated on real frames.
+INT8_PROBE_SLACK = 0.01
 
 
 class OnnxForward:
     """One TravNet forward pass in an ONNX Runtime session: (rgb [1,3,H,W], depth [1,1,H,W]) -> [C, H, W]."""
     runtime = "onnxruntime"
 
-    def __init__(self, session: ort.InferenceSession):
-        self.session = session
+    def __init__(self, session: ort.InferenceSession, runtime: str = "onnxruntime"):
+        self.session, self.runtime = session, runtime
         self.input_names = [i.name for i in session.get_inputs()]
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -163,11 +176,37 @@ def onnx_forward(net: TravNet, key: str, cache_dir: Path, device: str = "cpu", t
     return forward
 
 
+def probe_difference(forward: OnnxForward, reference) -> float:
+    """Mean |forward - torch| on the probe frame."""
+    x, d, expected = reference
+    return float(np.abs(forward(x, d) - expected).mean())
+
+
+def int8_forward(onnx: bytes, threads: int, reference, recorded: float) -> tuple[Optional[OnnxForward], str]:
+    """(the int8 model's CPU session, "") if it is as close to torch on the probe frame as when it was
+    made (`recorded`), else (None, why not)."""
+    try:
+        forward = OnnxForward(ort.InferenceSession(onnx, session_options(threads), providers=[CPU]), "onnxruntime-int8")
+        difference = probe_difference(forward, reference)
+    except Exception as exc:  # ORT's own exception types, for a model it cannot load or run
+        return None, f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+    if not difference <= recorded + INT8_PROBE_SLACK:
+        return None, (f"differs from float32 by {difference:.3f} on the probe frame, where it differed by "
+                      f"{recorded:.3f} when it was made")
+    return forward, ""
+
+
 def travnet_model(data: bytes, name: str, device: str, runtime: Runtime, cache_dir: str | os.PathLike,
-                  threads: int, source: Optional[str] = None) -> TravNetModel:
+                  threads: int, source: Optional[str] = None, int8: bool = True) -> TravNetModel:
     """A served TravNet from checkpoint bytes, on the runtime the settings pick; CheckpointError if unusable."""
     net, card = ckpt.load_bytes(data, "cpu", source)
     if resolve_runtime(runtime, device) == "torch":
         return TravNetModel(net, card, name, device)
+    onnx = ckpt.int8_onnx(data) if device == "cpu" else None
+    if int8 and onnx is not None:
+        forward, why = int8_forward(onnx, threads, torch_reference(net), card["int8"]["probe_difference"])
+        if forward is not None:
+            return TravNetModel(net, card, name, device, forward=forward)
+        log.warning("%s: its int8 model does not serve (%s); float32 serves instead", source or name, why)
     forward = onnx_forward(net, hashlib.sha256(data).hexdigest(), Path(cache_dir).expanduser(), device, threads)
     return TravNetModel(net, card, name, device, forward=forward)

@@ -17,6 +17,7 @@ class PerceptionSettings(ServiceSettings):
     # What runs TravNet (services/perception/runtime.py): auto = ONNX Runtime on CPU and where it
     # has TensorRT (a Jetson), torch on other CUDA machines.
     runtime: Literal["auto", "torch", "onnxruntime"] = "auto"
+    int8: bool = True  # serve the checkpoint's int8 model (`wayfast quantize`) where it has one, on CPU ONNX Runtime
     onnx_cache_dir: str = "~/.cache/wayfast/onnx"  # ONNX exports (and TensorRT engines) by checkpoint hash
     target_hz: float = Field(5.0, gt=0)  # maps per second it should keep up (`wayfast status` flags less)
     max_frame_age_s: float = Field(0.5, gt=0)  # frames older than this (node clock) are dropped, not run

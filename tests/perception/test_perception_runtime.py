@@ -28,8 +28,9 @@ def scenes():
     return frames
 
 
-def served(data, name, cache_dir):
-    return travnet_model(data, name, "cpu", "auto", cache_dir, 2)
+def served(data, name, cache_dir, int8=False):
+    """float32 unless asked: these tests hold the export to torch's outputs (int8: tests/training/test_training_quantize.py)."""
+    return travnet_model(data, name, "cpu", "auto", cache_dir, 2, int8=int8)
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +52,13 @@ def test_served_maps_equal_torch_on_real_looking_frames(shipped):
         assert float(np.abs(got.mu - expected.mu).max()) < 1e-4
         assert got.camera == expected.camera
     assert check_model(served) > 0
+
+
+def test_the_shipped_checkpoint_serves_its_int8_model_by_default(shipped):
+    data, cache, _ = shipped
+    model = served(data, "default", cache, int8=True)
+    assert model.forward.runtime == "onnxruntime-int8" and model.card["int8"]["mae_delta"] <= 0.01
+    assert check_model(model) > 0
 
 
 def test_an_rgb_network_with_two_outputs_serves_mu_and_nu_as_torch(tmp_path):

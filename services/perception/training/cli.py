@@ -1,4 +1,4 @@
-"""`wayfast collect | dataset build | train | eval | learn`: self-supervised learning of TravNet."""
+"""`wayfast collect | dataset build | train | eval | quantize | learn`: self-supervised learning of TravNet."""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +6,7 @@ import glob
 import json
 import math
 import os
+import sys
 from pathlib import Path
 
 
@@ -62,6 +63,17 @@ def register(commands, benches) -> None:
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    q = commands.add_parser("quantize", help="add an int8 model to a checkpoint, if it keeps masked MAE within 0.01")
+    q.add_argument("model", help="checkpoint path or 'default'")
+    q.add_argument("--calibration", required=True, help="dataset folder whose frames calibrate the activations (training data)")
+    q.add_argument("--validation", required=True, help="dataset folder of held-out frames for the masked-MAE check")
+    q.add_argument("--frames", type=int, default=64, help="calibration frames")
+    q.add_argument("--max-frames", type=int, help="validation frames (default: all)")
+    q.add_argument("--max-delta", type=float, default=0.01, help="masked MAE int8 may lose against float32")
+    q.add_argument("--threads", type=int, default=2)
+    q.add_argument("-o", "--out", required=True, help="checkpoint to write (may be MODEL itself)")
+    q.set_defaults(func=cmd_quantize)
 
     learn = commands.add_parser("learn", help="collect, build, train, evaluate and push to the running perception")
     learn.add_argument("--preset", choices=("quick", "paper"), default="quick")
@@ -199,6 +211,21 @@ def print_summary(result: dict) -> None:
         print("mean predicted mu by terrain: " + ", ".join(f"{k} {v:.2f}" for k, v in result["mean_mu_by_terrain"].items()))
     for k, v in result.get("acceptance", {}).items():
         print(f"  {k}: {'PASS' if v else 'FAIL'}")
+
+
+def cmd_quantize(args) -> int:
+    from services.perception.training.quantize import quantize
+
+    try:
+        record = quantize(checkpoint_path(args.model), args.calibration, args.validation, args.out, args.frames,
+                          args.max_frames, args.threads, args.max_delta)
+    except ValueError as exc:
+        print(f"quantize: {exc}", file=sys.stderr)
+        return 1
+    print(f"{args.out}: int8 masked MAE {record['masked_mae_int8']:.4f} against float32 "
+          f"{record['masked_mae_float32']:.4f} (delta {record['mae_delta']:+.4f}) on "
+          f"{record['validation']['frames']} validation frames; calibrated on {record['calibration']['frames']}")
+    return 0
 
 
 def cmd_collect(args) -> int:
