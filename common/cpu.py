@@ -65,18 +65,19 @@ def _entry(threads: int, cores: Optional[tuple[int, ...]] = None, nice: int = 0)
 
 # The default budget of each service by core class (2: up to 3 cores, 4: 4 to 7, 8: eight or more).
 # Core entries are indices into the usable CPUs.
-# - 2 cores: perception 2 threads, everything else 1, nothing pinned. TravNet is the one big
-#   computation, and when the cores are free it uses both: served through ONNX Runtime it took
-#   126.5 ms a frame on 2 threads against 237.6 ms on 1 (`wayfast bench perception --threads 2|1`,
-#   2026-12-16, load average 2). The controller keeps 1 thread: K=4096 MPPI beside TravNet inference
-#   in another process took 3-4x longer on 2 threads than on 1 (`bench mppi`'s contended figures),
-#   its pool of two waiting at barriers for a descheduled thread. Pinning perception to a core of
-#   its own would leave the sim, estimator and controller one core between them. The gateway (the
-#   operator's view, not in the robot's loop) yields to everything.
+# - 2 cores: every service 1 thread, nothing pinned. Alone, TravNet is faster on 2 threads (int8
+#   in ONNX Runtime 94 ms a frame against 126 ms on 1, `wayfast bench perception --threads 2|1`,
+#   2026-12-16), but beside the sim, estimator and controller the whole stack is what counts:
+#   `wayfast bench stack` at rtf 1 gave perception 3.0 maps/s on 1 thread against 2.4 on 2 (float32:
+#   2.7 against 2.2), a pool of two on two busy cores waiting at its barriers for a descheduled
+#   thread. The controller keeps 1 thread for the same reason (K=4096 MPPI beside TravNet in
+#   another process: ~20 ms on 1 thread, 78-117 ms on 2, `bench mppi`'s contended figures).
+#   Pinning perception to a core of its own would leave the sim, estimator and controller one core
+#   between them. The gateway (the operator's view, not in the robot's loop) yields to everything.
 # - 4 cores: perception's 2 threads get cores 2-3 to themselves, the controller core 1, the rest 0-1.
 # - 8+ cores: perception 4 threads on 4-7, the controller 2 on 2-3, the rest on 0-1.
 DEFAULTS: dict[int, dict[str, CpuBudget]] = {
-    2: {"perception": _entry(2), "gateway": _entry(1, nice=10)},
+    2: {"perception": _entry(1), "gateway": _entry(1, nice=10)},
     4: {"perception": _entry(2, (2, 3)), "controller": _entry(1, (1,)), "gateway": _entry(1, (0, 1), nice=10)},
     8: {"perception": _entry(4, (4, 5, 6, 7)), "controller": _entry(2, (2, 3)),
         "gateway": _entry(1, (0, 1), nice=10)},

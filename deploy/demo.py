@@ -27,8 +27,9 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default="default", help="perception model: default (shipped TravNet), geometric, blind")
     parser.add_argument("--time-limit", type=float, default=240.0, help="sim seconds")
     parser.add_argument("--out", default="out/demo")
-    parser.add_argument("--rtf", type=float, default=0.5,
-                        help="sim real-time factor: at 0.5 the whole stack keeps up on a 2-core CPU")
+    parser.add_argument("--rtf", type=float, default=1.0,
+                        help="sim real-time factor (real time: on 2 cores beside the sim, TravNet makes ~3 maps/s "
+                             "and the robot slows where its map runs late; 0.5 gives it twice the CPU per sim second)")
     args = parser.parse_args(argv)
     interrupt_on_signals()
     out = Path(args.out)

@@ -165,7 +165,7 @@ class Navigator:
         if self.distance <= g.tolerance:
             self._set_status("reached", f"within {g.tolerance:.2f} m")
             return self._stop("goal reached")
-        if mu_map is None or not -s.stale_after_s <= map_age <= s.stale_after_s:
+        if mu_map is None or not -s.map_stale_after_s <= map_age <= s.map_stale_after_s:
             return self._stop("traversability map stale or missing")
         # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
         aim = self.optimizer.aim((g.x, g.y), (p.x, p.y))

@@ -79,7 +79,12 @@ class ControllerSettings(ServiceSettings):
     recovery_omega: float = Field(0.8, gt=0)  # rad/s rotating in place
     recovery_timeout_s: float = Field(30.0, gt=0)  # no progress_step closer to the goal for this long -> failed
     progress_step: float = Field(0.25, gt=0)  # m
-    stale_after_s: float = Field(0.5, gt=0)  # state or map older than this (node clock) -> stop
+    stale_after_s: float = Field(0.5, gt=0)  # state older than this (node clock) -> stop
+    # Map older than this (since it arrived) -> stop. Longer than the state's: the map shows ground
+    # 1-6 m ahead, which a robot at 1 m/s reaches a second or more later, while a stale pose is wrong
+    # at once. On 2 CPU cores TravNet's maps come at 2.5-3 Hz beside the sim, and arrival gaps over
+    # 0.5 s stopped the robot about once a second (`wayfast bench stack`).
+    map_stale_after_s: float = Field(1.0, gt=0)
     drive_when_degraded: bool = True  # an estimator reporting `degraded` still drives; `initializing` never does
     # When the operator's gateway (its `health/<operator_service>` token) goes, e.g. the field link
     # drops: continue toward the accepted goal, or stop (the goal is canceled).

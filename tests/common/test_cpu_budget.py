@@ -21,10 +21,8 @@ def test_defaults_give_every_service_threads_within_the_machine(n_cpus):
     for b in budgets.values():
         assert 1 <= b.threads <= n_cpus
         assert b.cores is None or (set(b.cores) <= set(cpus) and len(b.cores) >= 1)
-    if n_cpus < 4:  # two cores: none pinned; perception's pool of 2, every other service one thread
-        assert all(b.cores is None for b in budgets.values())
-        assert budgets["perception"].threads == 2
-        assert all(b.threads == 1 for s, b in budgets.items() if s != "perception")
+    if n_cpus < 4:  # two cores: none pinned, one thread each (a pool of two waits on busy cores)
+        assert all(b.cores is None and b.threads == 1 for b in budgets.values())
     else:  # perception's pool has cores that no other service's budget includes
         others = {c for s, b in budgets.items() if s != "perception" for c in b.cores}
         assert len(budgets["perception"].cores) == budgets["perception"].threads

@@ -39,12 +39,22 @@ def test_bad_inputs_stop_the_robot(nav, open_map, case):
     assert nav.tick(0.0, state, 0.0, open_map, 0.0, False).mode == "tracking"
     if case == "initializing":
         state.status = "initializing"
-    map_age = {"stale map": 0.9, "map from before a clock reset": -30.0}.get(case, 0.0)
+    map_age = {"stale map": 1.1, "map from before a clock reset": -30.0}.get(case, 0.0)
     d = nav.tick(0.1, state, 0.9 if case == "stale state" else 0.0, None if case == "no map" else open_map,
                  map_age, case == "estop")
     assert (d.v, d.omega, d.mode) == (0.0, 0.0, "stopped")
     assert nav.status == "active"  # the goal stays; driving resumes when inputs are back
     assert nav.tick(0.2, make_state(0.0, 0.0, 0.0), 0.0, open_map, 0.0, False).mode == "tracking"
+
+
+def test_a_map_may_be_older_than_a_pose_before_the_robot_stops(nav, open_map):
+    """The map shows ground ahead, still valid a moment later; a pose that old is wrong already."""
+    s = nav.settings
+    assert s.stale_after_s < 0.8 < s.map_stale_after_s
+    state = make_state(0.0, 0.0, 0.0)
+    assert nav.request(GoalRequest(action="set", x=4.0, y=0.0), state).accepted
+    assert nav.tick(0.0, state, 0.0, open_map, 0.8, False).mode == "tracking"
+    assert nav.tick(0.1, state, 0.8, open_map, 0.0, False).mode == "stopped"
 
 
 def test_no_progress_fails_but_stopped_time_does_not_count(nav, open_map):
