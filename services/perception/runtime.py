@@ -63,7 +63,6 @@ INT8_PROBE_SLACK = 0.01
 
 class OnnxForward:
     """One TravNet forward pass in an ONNX Runtime session: (rgb [1,3,H,W], depth [1,1,H,W]) -> [C, H, W]."""
-    runtime = "onnxruntime"
 
     def __init__(self, session: ort.InferenceSession, runtime: str = "onnxruntime"):
         self.session, self.runtime = session, runtime
