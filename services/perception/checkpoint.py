@@ -145,14 +145,7 @@ def load_bytes(data: bytes, device: str | torch.device = "cpu", source: Optional
 
 
 def _load_bytes(data: bytes, device: str | torch.device) -> tuple[TravNet, dict]:
-    if not data:
-        raise CheckpointError("empty checkpoint")
-    try:
-        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, garbage, pickle with forbidden globals, ...
-        raise CheckpointError(f"not a readable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from exc
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise CheckpointError(f"not a {FORMAT} checkpoint (no 'format': {FORMAT!r} entry)")
+    blob = _blob(data)
     if blob.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint format version {blob.get('format_version')!r}, this build reads {FORMAT_VERSION}")
     card = _check_card(blob.get("card"))
@@ -176,12 +169,15 @@ def _load_bytes(data: bytes, device: str | torch.device) -> tuple[TravNet, dict]
 
 
 def _blob(data: bytes) -> dict:
+    """The checkpoint's dict, unvalidated beyond its format name."""
+    if not data:
+        raise CheckpointError("empty checkpoint")
     try:
         blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"not a readable checkpoint ({type(exc).__name__})") from exc
+    except Exception as exc:  # truncated zip, garbage, pickle with forbidden globals, ...
+        raise CheckpointError(f"not a readable checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from exc
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise CheckpointError(f"not a {FORMAT} checkpoint")
+        raise CheckpointError(f"not a {FORMAT} checkpoint (no 'format': {FORMAT!r} entry)")
     return blob
 
 
