@@ -6,15 +6,21 @@ A profile file holds the common settings at top level and one section per servic
     zenoh: {listen: ["tcp/127.0.0.1:7447"], connect: []}
     controller: {samples: 2048}
 
-A service declares its tunables once, in a `ServiceSettings` subclass. Environment variables
-`WAYFAST_<SERVICE>_<FIELD>` (nested with `__`) override the profile, and `field=value`
-command-line overrides (dotted for nested fields, values parsed as YAML) override both.
+A service declares its tunables once, in a `ServiceSettings` subclass. `load_settings` (what a
+service's `main` uses) reads the profile; environment variables `WAYFAST_<SERVICE>_<FIELD>` (nested
+with `__`) override it, and `field=value` command-line overrides (dotted for nested fields, values
+parsed as YAML) override both.
+
+Settings built in code (`ControllerSettings(samples=4096)`) are exactly what was written plus the
+defaults: neither the environment nor a profile is read. Code that wants the environment asks for it,
+`ControllerSettings.from_environment("controller", samples=4096)` (values given > environment > defaults).
 """
 from __future__ import annotations
 
 import os
+from contextvars import ContextVar
 from pathlib import Path
-from typing import Any, Literal, Optional, TypeVar
+from typing import Any, Literal, Optional, Self, TypeVar
 
 import yaml
 from pydantic import BaseModel, Field
@@ -64,19 +70,39 @@ class ServiceSettings(BaseSettings):
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings):
-        # init (command line) > environment > profile file; the profile arrives as `_profile`.
-        return init_settings, env_settings, _ProfileSource(settings_cls)
+        loading = _LOADING.get()
+        if loading is None:
+            # Built in code: only what the caller passed (then the defaults); never the environment.
+            if getattr(env_settings, "env_prefix", None) != settings_cls.model_config.get("env_prefix"):
+                raise TypeError(f"{settings_cls.__name__}(_env_prefix=...) reads nothing from the environment: "
+                                f"use {settings_cls.__name__}.from_environment(service, ...) or load_settings")
+            return (init_settings,)
+        _LOADING.set(None)  # for this construction only, not for any settings built while validating it
+        # init (command line) > environment > profile file.
+        return init_settings, env_settings, _ProfileSource(settings_cls, loading)
+
+    @classmethod
+    def from_environment(cls, service: str, /, **values: Any) -> Self:
+        """`values` over the environment `WAYFAST_<SERVICE>_<FIELD>` (nested with `__`) over the defaults.
+        No profile is read; `load_settings` adds one."""
+        return _build(cls, service, {}, values)
 
 
-_PROFILE_DATA: dict[str, Any] = {}
+# The profile data of the construction under way in this context (thread/task), set only by `_build`:
+# None means the settings are being built in code and read nothing but their arguments.
+_LOADING: ContextVar[Optional[dict[str, Any]]] = ContextVar("wayfast_settings_loading", default=None)
 
 
 class _ProfileSource(PydanticBaseSettingsSource):
+    def __init__(self, settings_cls, data: dict[str, Any]):
+        super().__init__(settings_cls)
+        self.data = data
+
     def get_field_value(self, field, field_name):  # pragma: no cover - __call__ is used instead
-        return _PROFILE_DATA.get(field_name), field_name, False
+        return self.data.get(field_name), field_name, False
 
     def __call__(self) -> dict[str, Any]:
-        return dict(_PROFILE_DATA)  # unknown keys reach validation, so a typo in a profile fails loudly
+        return dict(self.data)  # unknown keys reach validation, so a typo in a profile fails loudly
 
 
 S = TypeVar("S", bound=ServiceSettings)
@@ -137,11 +163,15 @@ def profile_section(data: dict[str, Any], service: str, overrides: list[str] | N
     return _deep_merge(_deep_merge(common_keys, section), parse_overrides(overrides))
 
 
-def load_settings(cls: type[S], service: str, profile=None, overrides: list[str] | None = None) -> S:
-    """Build `cls` for `service` from the profile, the environment and `overrides`."""
-    global _PROFILE_DATA
-    _PROFILE_DATA = profile_section(read_profile(profile), service)
+def _build(cls: type[S], service: str, profile: dict[str, Any], values: dict[str, Any]) -> S:
+    """`cls` from `values` > environment `WAYFAST_<SERVICE>_<FIELD>` > `profile` (a section) > defaults."""
+    token = _LOADING.set(profile)
     try:
-        return cls(_env_prefix=f"WAYFAST_{service.upper()}_", **parse_overrides(overrides))
+        return cls(_env_prefix=f"{cls.model_config.get('env_prefix') or ''}{service.upper()}_", **values)
     finally:
-        _PROFILE_DATA = {}
+        _LOADING.reset(token)
+
+
+def load_settings(cls: type[S], service: str, profile=None, overrides: list[str] | None = None) -> S:
+    """Build `cls` for `service`: `overrides` (field=value) > the environment > the profile > defaults."""
+    return _build(cls, service, profile_section(read_profile(profile), service), parse_overrides(overrides))
