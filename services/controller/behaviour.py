@@ -1,7 +1,8 @@
 """Goal and mode management around the optimizer: when to track, turn, recover, stop, and what to report.
 
 Modes (CmdVel.mode): `tracking` (MPPI drives), `recovery` (rotating in place: toward a goal the
-camera cannot see, or looking around when no rollout is feasible), `stopped` (zero command: no
+camera cannot see, toward the route when MPPI has stalled, or looking around when no rollout is
+feasible), `stopped` (zero command: no
 goal, goal reached, estop, stale or lost inputs). Goal statuses: idle, active, reached, failed,
 canceled. Plain Python: the node feeds it inputs and the clock; tests drive it directly.
 """
@@ -74,6 +75,7 @@ class Navigator:
         self._changed = False
         self._stopped = True
         self._progress: Optional[_Progress] = None
+        self._stalled_since: Optional[float] = None
 
     # ------------------------------------------------------------------ goals
     def request(self, req: GoalRequest, state: Optional[State]) -> GoalReply:
@@ -92,7 +94,7 @@ class Navigator:
             tolerance = req.tolerance if req.tolerance is not None else self.settings.goal_tolerance
             self.goal = Goal(float(req.x), float(req.y), float(tolerance))
             self.distance = math.hypot(req.x - state.pose.x, req.y - state.pose.y)
-            self._turning, self._recovery, self._progress = 0.0, None, None
+            self._turning, self._recovery, self._progress, self._stalled_since = 0.0, None, None, None
             self.optimizer.reset(self._last_command())
             self._set_status("active", f"goal from {req.client or 'a client'}")
             return GoalReply(accepted=True, status=self.goal_status())
@@ -168,11 +170,13 @@ class Navigator:
         if mu_map is None or not -s.map_stale_after_s <= map_age <= s.map_stale_after_s:
             return self._stop("traversability map stale or missing")
         # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
-        aim = self.optimizer.aim((g.x, g.y), (p.x, p.y))
+        aim = self.optimizer.aim((g.x, g.y), (p.x, p.y), g.tolerance)
         route = self._route_distance((p.x, p.y))
         if self._progress is None:
             self._progress = _Progress(self.distance, route, now)
         self._progress.update(self.distance, route, now, s.progress_step)
+        if self._stalled_since is not None and self._progress.since > self._stalled_since:
+            self._stalled_since = None  # got going again
         if now - self._progress.since > s.recovery_timeout_s:
             self._recovery = None
             self._set_status("failed", f"no progress toward the goal for {s.recovery_timeout_s:.0f} s")
@@ -190,15 +194,20 @@ class Navigator:
             elif abs(bearing) < s.turn_in_place_done_angle:
                 self._turning = 0.0
             if self._turning:
-                self._set_status("active", "turning toward the goal")
-                return Decision(0.0, self._turning * s.recovery_omega, "recovery", reason="goal outside view")
+                stalled = self._stalled_since is not None
+                self._set_status("active", "stalled: turning toward the route" if stalled else "turning toward the goal")
+                return Decision(0.0, self._turning * s.recovery_omega, "recovery",
+                                reason="stalled" if stalled else "goal outside view")
 
-        (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu)
+        (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu, tolerance=g.tolerance, now=now)
+        if plan.stalled:
+            return self._on_stall(now, plan, bearing, v, omega, s)
         if self._feasible(plan, state):
             if self._recovery is not None:
                 self._recovery = None
                 self.optimizer.reset(self._last_command())
-                (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu)
+                (v, omega), plan = self.optimizer.step(state, mu_map, (g.x, g.y), state.nu, tolerance=g.tolerance,
+                                                       now=now)
             self._set_status("active", "tracking")
             return Decision(v, omega, "tracking", plan, "tracking")
 
@@ -209,6 +218,23 @@ class Navigator:
             self._recovery.direction = -self._recovery.direction
         self._set_status("active", "recovering: no feasible rollout")
         return Decision(0.0, self._recovery.direction * s.recovery_omega, "recovery", plan, "no feasible rollout")
+
+    def _on_stall(self, now: float, plan: PlanResult, bearing: float, v: float, omega: float,
+                  s: ControllerSettings) -> Decision:
+        """MPPI has stalled (plan.stalled says how): face the route if the robot does not, else start
+        the optimizer afresh; `failed` with the reason after stall_timeout_s of it."""
+        if self._stalled_since is None:
+            self._stalled_since = now
+        if now - self._stalled_since > s.stall_timeout_s:
+            self._set_status("failed", f"stalled for {s.stall_timeout_s:.0f} s: {plan.stalled}")
+            return self._stop("stalled")
+        if abs(bearing) > s.turn_in_place_done_angle:
+            self._turning = math.copysign(1.0, bearing)
+            self._set_status("active", f"stalled ({plan.stalled}): turning toward the route")
+            return Decision(0.0, self._turning * s.recovery_omega, "recovery", plan, "stalled")
+        self.optimizer.reset(self._last_command())
+        self._set_status("active", f"stalled: {plan.stalled}")
+        return Decision(v, omega, "tracking", plan, "stalled")
 
     def _seen_toward(self, aim, mu_map: MuMap, pose) -> bool:
         """Whether the map saw the ground 1 to 2 m from the robot toward `aim`."""

@@ -23,7 +23,7 @@ import torch
 from common.geometry import PinholeCamera, camera_mount, pose_to_matrix
 from common.robot_model import step_torch
 from services.controller.critics import Reference
-from services.controller.maps import FP_DEFICIT, FP_MU, FP_VALID, MIN_DEPTH, MU, VALID, ImageMuMap, footprint_ring
+from services.controller.maps import FP_DEFICIT, FP_MU, FP_VALID, MIN_DEPTH, MU, NU, VALID, ImageMuMap, footprint_ring
 from services.controller.optimizer import MppiOptimizer
 from services.controller.settings import ControllerSettings
 
@@ -92,7 +92,7 @@ class PytorchMppiProblem:
         x, y = state[:, 0], state[:, 1]
         depth = (g * x + h * y + i).clamp_min(MIN_DEPTH)
         grid = torch.stack(((a * x + b * y + c) / depth, (d * x + e * y + f) / depth), -1)
-        seen = self.map.lookup(grid)
+        seen = self.map.lookup(grid, NU)
         r2 = self.s.near_field_radius ** 2
         near = ((r2 - (x * x + y * y)) / max(0.1 * r2, 1e-6)).clamp(0.0, 1.0) * 1.0  # estimator mu = 1
         mu = seen[MU] + near * (1.0 - seen[VALID])

@@ -5,7 +5,8 @@ local minimum for it. Dijkstra over the BEV memory (8-connected, each move costi
 v_max * mu) gives the time to the goal from every cell: unseen cells at `unknown_mu`, obstacle-like
 ones (mu < clearance_mu) at `blocked_mu`, slow but not impassable, so that a map mistake cannot
 wall the robot in. A goal off the grid is reached through the grid's border: each border cell
-starts at its straight-line time to the goal over unknown ground. Cells along the last route can
+starts at its straight-line time to the goal over unknown ground. The goal region is every cell within
+the goal's tolerance: the plan should end inside it, not at its centre. Cells along the last route can
 be made cheaper (`keep`, `keep_pace`), so that a new route replaces it only when clearly faster: among
 trees or round a symmetric wall, two ways are often about as fast, and a route that flips between
 them as the view changes sends the robot one way, then the other.
@@ -16,11 +17,13 @@ metres down it (the carrot) is where the navigator turns the robot to look.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 import scipy.sparse
+import torch
+import torch.nn.functional as F
 from scipy.ndimage import binary_dilation, distance_transform_edt
 from scipy.sparse.csgraph import dijkstra
 
@@ -37,6 +40,7 @@ class CostToGo:
     predecessor: np.ndarray  # flat index of the next cell toward the goal; < 0 at the start cells
     origin: np.ndarray  # world (x, y) of cell (0, 0)
     resolution: float
+    _textures: dict = field(default_factory=dict, repr=False, compare=False)
 
     def cell(self, xy) -> tuple[int, int]:
         rows, cols = self.seconds.shape
@@ -60,6 +64,26 @@ class CostToGo:
             travelled += float(np.linalg.norm(points[-1] - points[-2]))
         return np.stack(points)
 
+    def seconds_at(self, origin_xy, device: torch.device):
+        """A lookup of the field for points [K] x, y relative to `origin_xy` (bilinear between cell
+        centres, the border's value beyond the grid), as torch tensors on `device`."""
+        texture = self._textures.get(device)
+        if texture is None:  # once per route: the optimizer looks it up every step
+            finite = self.seconds[np.isfinite(self.seconds)]
+            field = np.nan_to_num(self.seconds, posinf=float(finite.max()) if finite.size else 0.0)
+            texture = self._textures[device] = torch.as_tensor(field, dtype=torch.float32, device=device)[None, None]
+        rows, cols = self.seconds.shape
+        # local x -> grid u in [-1, 1] (align_corners: cell centres at the ends)
+        su, sv = 2.0 / (self.resolution * (cols - 1)), 2.0 / (self.resolution * (rows - 1))
+        ou = (origin_xy[0] - self.origin[0]) * su - 1.0
+        ov = (origin_xy[1] - self.origin[1]) * sv - 1.0
+
+        def lookup(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+            grid = torch.stack((x * su + ou, y * sv + ov), -1).view(1, -1, 1, 2)
+            return F.grid_sample(texture, grid, align_corners=True, padding_mode="border").view(-1)
+
+        return lookup
+
     def carrot(self, xy, goal, lookahead: float) -> np.ndarray:
         """The point `lookahead` metres down the route from xy (the goal if that is nearer along it)."""
         return along(self.polyline(xy, goal, lookahead), np.array([lookahead]))[0]
@@ -76,9 +100,9 @@ def along(polyline: np.ndarray, distances: np.ndarray) -> np.ndarray:
 
 def time_to_goal(mu: np.ndarray, valid: np.ndarray, origin, resolution: float, goal, v_max: float,
                  unknown_mu: float, clearance_mu: float, blocked_mu: float, inflation: float = 0.0,
-                 keep: Optional[np.ndarray] = None, keep_pace: float = 1.0) -> CostToGo:
+                 keep: Optional[np.ndarray] = None, keep_pace: float = 1.0, tolerance: float = 0.0) -> CostToGo:
     """`keep`: world points [N, 2] of the last route, whose cells (and their neighbours) cost
-    `keep_pace` times their own."""
+    `keep_pace` times their own; `tolerance`: the goal region's radius."""
     rows, cols = mu.shape
     n = rows * cols
     m = np.where(valid, mu, unknown_mu).astype(np.float64)
@@ -107,7 +131,11 @@ def time_to_goal(mu: np.ndarray, valid: np.ndarray, origin, resolution: float, g
     goal = np.asarray(goal, float)
     gcol, grow = np.round((goal - origin) / resolution).astype(int)
     if 0 <= grow < rows and 0 <= gcol < cols:
-        starts, start_s = np.array([grow * cols + gcol]), np.array([_EPS])
+        centres = origin + resolution * np.stack([index.ravel() % cols, index.ravel() // cols], -1)
+        region = np.linalg.norm(centres - goal, axis=1) <= tolerance
+        region[grow * cols + gcol] = True
+        starts = np.flatnonzero(region)
+        start_s = np.full(len(starts), _EPS)
     else:
         border = np.unique(np.concatenate([index[0], index[-1], index[:, 0], index[:, -1]]))
         xy = origin + resolution * np.stack([border % cols, border // cols], -1)

@@ -6,6 +6,9 @@ Every critic maps a batch of rollouts to a cost per sample [K], summed over the 
   Terminal       ||x_N - x_N^r||^2_Q_N
   Traversability W * sum F_mu |p_i - p_i-1|,  F_mu = 1 - mean mu over the footprint points of a state
   Clearance      penalty for any footprint point on obstacle-like ground (mu below a threshold)
+  CostToGo       q * (time to the goal region from the last state: the route's field at its position,
+                 plus turning to the route's heading at nu omega_max): what lies past the horizon
+                 (with a route only)
 (the footprint statistics come with the rollouts: services.controller.maps precomputes them per texel)
 Sums over time are written as reductions and matrix-vector products over [T, K] planes, with no
 per-step Python. On the CPU the optimizer computes the same sum fused with the rollout
@@ -16,6 +19,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable, Optional
+
 import torch
 
 from services.controller.motion import Rollouts
@@ -25,11 +30,13 @@ from services.controller.settings import ControllerSettings
 @dataclass
 class Reference:
     """The path to follow, relative to the rollouts' origin: xy [T + 1, 2] one point per step (the line
-    toward the goal, or the route), the heading to hold, and the distance to the goal."""
+    toward the goal, or the route), the heading to hold, the distance to the goal, and the time to
+    the goal region from points [K] x, y relative to the origin (the route's field; None without one)."""
 
     xy: torch.Tensor
     yaw: float
     goal_distance: float
+    seconds: Optional[Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = None
 
     @staticmethod
     def toward(goal_local, steps: int, dt: float, speed: float, device, dtype=torch.float32) -> "Reference":
@@ -97,13 +104,34 @@ class Traversability:
 
 
 class Clearance:
-    """Penalizes footprints touching obstacle-like ground (mu < clearance_mu, a property of the map's texture)."""
+    """Penalizes footprints touching obstacle-like ground (mu < clearance_mu, a property of the map's
+    texture), in every state: a sample that stands by an obstacle pays for each step there, so moving
+    away never costs more than standing. (Charging only what a state adds to the start's deficit was
+    tried: the robot then crept into a wall a step at a time, each step's start reading a little more.)"""
 
     def __init__(self, weight: float):
         self.weight = weight
 
     def __call__(self, c: CriticInput) -> torch.Tensor:
         return self.weight * c.rollouts.footprint_deficit[1:].sum(0)
+
+
+class CostToGo:
+    """Seconds from the last state to the goal region: the reference's field at its position, plus
+    the turn to the reference heading at nu omega_max, fading near the goal as the heading term
+    does. On the last state only, so the fused pass leaves it to torch (`of`, on the rollouts' ends)."""
+
+    def __init__(self, q: float, omega_max: float, yaw_fade_distance: float):
+        self.q, self.omega_max, self.fade = q, omega_max, yaw_fade_distance
+
+    def of(self, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor, ref: Reference, nu: float) -> torch.Tensor:
+        turn = torch.remainder(yaw - ref.yaw + math.pi, 2 * math.pi).sub_(math.pi).abs_()
+        fade = min(1.0, ref.goal_distance / self.fade)
+        return self.q * ref.seconds(x, y).add_(turn, alpha=fade / (max(nu, 0.05) * self.omega_max))
+
+    def __call__(self, c: CriticInput, nu: float) -> torch.Tensor:
+        r = c.rollouts
+        return self.of(r.x[-1], r.y[-1], r.yaw[-1], c.reference, nu)
 
 
 def build_critics(s: ControllerSettings) -> list:

@@ -7,9 +7,12 @@ through that transform in whole batches and a texture is sampled bilinearly with
 (zeros outside), so ground the map did not see (outside the field of view, beyond max_range, above
 the horizon, behind the camera, off the grid) reads valid = 0 and mu = 0.
 
-The texture's channels (CHANNELS) are the centre mu and, per texel, statistics over the robot's
-footprint placed on that texel's ground point: a circle of points around the centre, so the
-statistics do not depend on heading and are computed once per map instead of once per rollout state.
+The texture's channels (CHANNELS) are the centre mu, per texel statistics over the robot's
+footprint placed on that texel's ground point (a circle of points around the centre, so the
+statistics do not depend on heading and are computed once per map instead of once per rollout
+state), and nu where the map gives it. A rollout turns at nu_eff = NU + nu * (1 - NU_VALID): the
+map's nu where it has one, the estimator's scalar nu elsewhere, so a map without nu turns as the
+scalar alone.
 """
 from __future__ import annotations
 
@@ -23,9 +26,10 @@ from common.geometry import PinholeCamera, pixels_to_ground, pose_to_matrix, se3
 from common.messages import TraversabilityMap
 
 # Texture channels.
-MU, VALID, FP_MU, FP_VALID, FP_DEFICIT = range(5)
+MU, VALID, FP_MU, FP_VALID, FP_DEFICIT, NU, NU_VALID = range(7)
 CHANNELS = ("mu*valid", "valid", "footprint mean mu*valid", "footprint mean valid",
-            "footprint max relu(clearance_mu - mu) / clearance_mu over seen points")
+            "footprint max relu(clearance_mu - mu) / clearance_mu over seen points", "nu*nu_valid",
+            "nu_valid: valid where the map gave nu")
 # Projective depth below which a point counts as behind the camera.
 MIN_DEPTH = 1e-4
 
@@ -45,21 +49,35 @@ def footprint_ring(radius: float, points: int) -> np.ndarray:
 
 
 class MuMap:
-    """A traversability map: texture [1, C, H, W] plus the ground-plane -> texture transform."""
+    """A traversability map: texture [1, C, H, W] plus the ground-plane -> texture transform.
+
+    `nu` (optional, the shape of mu) is known where `nu_valid` says (everywhere when None) and the
+    map is valid; `has_nu` is whether it is known anywhere, which is what makes yaw depend on position."""
 
     kind = "base"
 
     def __init__(self, mu: np.ndarray, valid: np.ndarray, texel_ground: np.ndarray, world_to_grid: np.ndarray,
-                 stamp: float, footprint: np.ndarray, clearance_mu: float, device: str | torch.device = "cpu"):
+                 stamp: float, footprint: np.ndarray, clearance_mu: float, device: str | torch.device = "cpu",
+                 nu: np.ndarray | None = None, nu_valid: np.ndarray | None = None):
         if mu.ndim != 2 or mu.shape[0] < 2 or mu.shape[1] < 2:
             raise ValueError(f"mu map must be 2-D and at least 2x2, got shape {mu.shape}")
+        if nu is not None and np.shape(nu) != mu.shape:
+            raise ValueError(f"nu map must have mu's shape {mu.shape}, got {np.shape(nu)}")
         self.device = torch.device(device)
         self.world_to_grid = np.asarray(world_to_grid, np.float64)
         self.stamp = stamp
+        valid = np.asarray(valid, np.float32)
+        if nu is None:
+            turn = np.zeros((2, *mu.shape), np.float32)
+        else:
+            nu_valid = valid if nu_valid is None else valid * np.asarray(nu_valid, np.float32)
+            turn = np.stack([np.clip(np.asarray(nu, np.float32), 0.0, 1.0) * nu_valid, nu_valid])
+        self.has_nu = bool(turn[1].any())
         mu = torch.from_numpy(np.clip(np.asarray(mu, np.float32), 0.0, 1.0)).to(self.device)
-        valid = torch.from_numpy(np.asarray(valid, np.float32)).to(self.device)
+        valid = torch.from_numpy(valid).to(self.device)
         base = torch.stack([mu * valid, valid])[None]
-        self.texture = torch.cat([base, self._footprint_channels(base, texel_ground, footprint, clearance_mu)], 1)
+        turn = torch.from_numpy(turn[None]).to(self.device)
+        self.texture = torch.cat([base, self._footprint_channels(base, texel_ground, footprint, clearance_mu), turn], 1)
         # rollout_cost.c's layout, made here on the maps thread rather than in the control loop: channels
         # last, padded to 8 (one vector per texel), and a border of zero texels (grid_sample's padding).
         self.texels = None
@@ -108,9 +126,11 @@ class MuMap:
         shift = np.array([[1.0, 0.0, origin_xy[0]], [0.0, 1.0, origin_xy[1]], [0.0, 0.0, 1.0]])
         return self.world_to_grid @ shift
 
-    def lookup(self, grid: torch.Tensor) -> torch.Tensor:
-        """Normalized texture coordinates [N, 2] -> channels [C, N]."""
-        return F.grid_sample(self.texture, grid.view(1, -1, 1, 2), align_corners=True).view(self.texture.shape[1], -1)
+    def lookup(self, grid: torch.Tensor, channels: int = len(CHANNELS)) -> torch.Tensor:
+        """Normalized texture coordinates [N, 2] -> the first `channels` channels [channels, N]
+        (grid_sample's cost grows with the channels: a rollout that does not turn by the map asks for fewer)."""
+        texture = self.texture[:, :channels]
+        return F.grid_sample(texture, grid.view(1, -1, 1, 2), align_corners=True).view(texture.shape[1], -1)
 
     def sample(self, xy) -> torch.Tensor:
         """World points [..., 2] -> channels [C, ...] (see CHANNELS)."""
@@ -132,7 +152,7 @@ class ImageMuMap(MuMap):
 
     def __init__(self, mu: np.ndarray, camera: PinholeCamera, T_world_base: np.ndarray, T_base_camera: np.ndarray,
                  max_range: float, stamp: float = 0.0, footprint=np.zeros((0, 2)), clearance_mu: float = 0.0,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", nu: np.ndarray | None = None):
         h, w = mu.shape
         if (camera.width, camera.height) != (w, h):
             camera = camera.scaled(w, h)
@@ -147,7 +167,7 @@ class ImageMuMap(MuMap):
         reach = np.hypot(ground[..., 0] - T_world_base[0, 3], ground[..., 1] - T_world_base[1, 3])
         valid = hit & (reach <= max_range)
         ground_xy = np.where(valid[..., None], ground[..., :2], T_world_base[:2, 3])
-        super().__init__(mu, valid, ground_xy, world_to_grid, stamp, footprint, clearance_mu, device)
+        super().__init__(mu, valid, ground_xy, world_to_grid, stamp, footprint, clearance_mu, device, nu)
         self.camera = camera
         self.max_range = max_range
 
@@ -159,14 +179,39 @@ class GridMuMap(MuMap):
 
     def __init__(self, mu: np.ndarray, origin_x: float, origin_y: float, resolution: float, stamp: float = 0.0,
                  footprint=np.zeros((0, 2)), clearance_mu: float = 0.0, device: str | torch.device = "cpu",
-                 valid: np.ndarray | None = None):
+                 valid: np.ndarray | None = None, nu: np.ndarray | None = None, nu_valid: np.ndarray | None = None):
         h, w = mu.shape
         world_to_cell = np.array([[1.0 / resolution, 0.0, -origin_x / resolution],
                                   [0.0, 1.0 / resolution, -origin_y / resolution], [0.0, 0.0, 1.0]])
         cols, rows = np.meshgrid(np.arange(w), np.arange(h))
         centres = np.stack([origin_x + cols * resolution, origin_y + rows * resolution], -1)
         super().__init__(mu, np.ones(mu.shape, bool) if valid is None else valid, centres,
-                         _normalizer(w, h) @ world_to_cell, stamp, footprint, clearance_mu, device)
+                         _normalizer(w, h) @ world_to_cell, stamp, footprint, clearance_mu, device, nu, nu_valid)
+        self.origin_x, self.origin_y, self.resolution = origin_x, origin_y, resolution
+        # Copies, for `retextured`: MapMemory goes on writing the arrays it passes.
+        self._arrays = tuple(None if a is None else np.array(a) for a in (mu, valid, nu, nu_valid))
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """The world (x, y) of the grid's centre."""
+        h, w = self.shape
+        return self.origin_x + self.resolution * (w - 1) / 2, self.origin_y + self.resolution * (h - 1) / 2
+
+    def retextured(self, footprint, clearance_mu: float, device: str | torch.device = "cpu",
+                   keep_nu: bool = True) -> "GridMuMap":
+        """The same cells with another footprint, clearance threshold and device (and without nu unless keep_nu)."""
+        mu, valid, nu, nu_valid = self._arrays
+        return GridMuMap(mu, self.origin_x, self.origin_y, self.resolution, self.stamp, footprint, clearance_mu,
+                         device, valid, nu if keep_nu else None, nu_valid)
+
+    @classmethod
+    def from_array(cls, mu: np.ndarray, origin, resolution: float, nu: np.ndarray | None = None,
+                   valid: np.ndarray | None = None, stamp: float = 0.0, footprint=np.zeros((0, 2)),
+                   clearance_mu: float = 0.0, device: str | torch.device = "cpu") -> "GridMuMap":
+        """mu[row, col] (and nu, valid: the same shape) with row along +y and col along +x, cell (0, 0)
+        centred at the world point `origin` (x, y), `resolution` metres per cell."""
+        return cls(mu, float(origin[0]), float(origin[1]), resolution, stamp, footprint, clearance_mu, device,
+                   valid, nu)
 
 
 class MapMemory:
@@ -174,20 +219,26 @@ class MapMemory:
 
     An image-space map forgets ground as soon as it leaves the camera's view, so an obstacle the
     robot is passing (beside it, in the blind zone under the camera) would read as unseen. Each new
-    map is sampled at the grid's cell centres and overwrites the cells it saw; the grid recentres
-    on the robot by whole cells when it drifts a quarter of the grid away."""
+    map is sampled at the grid's cell centres and overwrites the cells it saw (nu too: known in a
+    cell when the map that saw it last gave nu there); the grid recentres on the robot by whole
+    cells when it drifts a quarter of the grid away."""
 
     def __init__(self, size_m: float, resolution: float, keep_s: float, footprint=np.zeros((0, 2)),
                  clearance_mu: float = 0.0, device: str | torch.device = "cpu"):
         self.n = int(round(size_m / resolution)) | 1
         self.resolution, self.keep_s = resolution, keep_s
         self.footprint, self.clearance_mu, self.device = footprint, clearance_mu, device
-        self.mu = np.zeros((self.n, self.n), np.float32)
-        self.seen_at = np.full((self.n, self.n), -np.inf)
+        self._clear()
         self.origin: np.ndarray | None = None  # world (x, y) of cell (0, 0)
         self._last_stamp = -np.inf
         cols, rows = np.meshgrid(np.arange(self.n), np.arange(self.n))
         self._cells = resolution * np.stack([cols, rows], -1).reshape(-1, 2)
+
+    def _clear(self) -> None:
+        self.mu = np.zeros((self.n, self.n), np.float32)
+        self.nu = np.zeros((self.n, self.n), np.float32)
+        self.nu_known = np.zeros((self.n, self.n), bool)
+        self.seen_at = np.full((self.n, self.n), -np.inf)
 
     def _recentre(self, robot_xy) -> None:
         half = (self.n // 2) * self.resolution
@@ -198,26 +249,32 @@ class MapMemory:
             self.origin = target
             return
         shift = np.round((target - self.origin) / self.resolution).astype(int)  # cells, (x, y)
-        mu, seen = np.zeros_like(self.mu), np.full_like(self.seen_at, -np.inf)
+        kept = self.mu, self.nu, self.nu_known, self.seen_at
+        self._clear()
         if np.any(np.abs(shift) >= self.n):  # a jump beyond the grid (a reset, a relocalization): start over
-            self.mu, self.seen_at, self.origin = mu, seen, target
+            self.origin = target
             return
         sx, sy = shift
         src_c, dst_c = slice(max(sx, 0), self.n + min(sx, 0)), slice(max(-sx, 0), self.n + min(-sx, 0))
         src_r, dst_r = slice(max(sy, 0), self.n + min(sy, 0)), slice(max(-sy, 0), self.n + min(-sy, 0))
-        mu[dst_r, dst_c], seen[dst_r, dst_c] = self.mu[src_r, src_c], self.seen_at[src_r, src_c]
-        self.mu, self.seen_at, self.origin = mu, seen, self.origin + shift * self.resolution
+        for new, old in zip((self.mu, self.nu, self.nu_known, self.seen_at), kept):
+            new[dst_r, dst_c] = old[src_r, src_c]
+        self.origin = self.origin + shift * self.resolution
 
     def fold(self, latest: MuMap, robot_xy, stamp: float) -> np.ndarray:
         """Fold `latest` in; returns which cells are remembered (seen within keep_s)."""
         if stamp < self._last_stamp - CLOCK_JUMP_S:  # a sim reset: what was seen is another episode's
-            self.mu, self.seen_at, self.origin = np.zeros_like(self.mu), np.full_like(self.seen_at, -np.inf), None
+            self._clear()
+            self.origin = None
         self._last_stamp = stamp
         self._recentre(robot_xy)
-        sampled = latest.sample(self._cells + self.origin).cpu().numpy()
-        known, valid = sampled[MU].reshape(self.n, self.n), sampled[VALID].reshape(self.n, self.n)
+        sampled = latest.sample(self._cells + self.origin).cpu().numpy().reshape(-1, self.n, self.n)
+        known, valid, nu, nu_valid = sampled[MU], sampled[VALID], sampled[NU], sampled[NU_VALID]
         fresh = valid > 0.5
+        told = fresh & (nu_valid > 0.5)  # seen by the latest map, which gave their nu
         self.mu[fresh] = known[fresh] / valid[fresh]
+        self.nu_known[fresh] = told[fresh]
+        self.nu[told] = nu[told] / nu_valid[told]
         self.seen_at[fresh] = stamp
         return (stamp - self.seen_at) <= self.keep_s
 
@@ -225,15 +282,17 @@ class MapMemory:
         """Fold `latest` in and return the remembered map as a BEV lookup."""
         remembered = self.fold(latest, robot_xy, stamp)
         return GridMuMap(self.mu, self.origin[0], self.origin[1], self.resolution, stamp, self.footprint,
-                         self.clearance_mu, self.device, valid=remembered)
+                         self.clearance_mu, self.device, valid=remembered, nu=self.nu, nu_valid=self.nu_known)
 
 
 def map_from_message(msg: TraversabilityMap, footprint=np.zeros((0, 2)), clearance_mu: float = 0.0,
                      device: str | torch.device = "cpu") -> MuMap:
-    """Build the lookup for a received map; ValueError when the message cannot describe a projection."""
+    """Build the lookup for a received map (with its nu, when it has one); ValueError when the message
+    cannot describe a projection or its nu is not mu's shape."""
     stamp = msg.source_stamp or msg.header.stamp
     if msg.kind == "bev":
-        return GridMuMap(msg.mu, msg.origin_x, msg.origin_y, msg.resolution, stamp, footprint, clearance_mu, device)
+        return GridMuMap(msg.mu, msg.origin_x, msg.origin_y, msg.resolution, stamp, footprint, clearance_mu, device,
+                         nu=msg.nu)
     if msg.camera is None or msg.T_base_camera is None:
         raise ValueError("an image-space traversability map needs `camera` and `T_base_camera`")
     cam = msg.camera
@@ -241,4 +300,4 @@ def map_from_message(msg: TraversabilityMap, footprint=np.zeros((0, 2)), clearan
     p = msg.pose
     T_world_base = pose_to_matrix(p.x, p.y, p.yaw, p.z, p.roll, p.pitch)
     return ImageMuMap(msg.mu, camera, T_world_base, msg.T_base_camera, msg.max_range, stamp, footprint,
-                      clearance_mu, device)
+                      clearance_mu, device, msg.nu)

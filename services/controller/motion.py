@@ -1,13 +1,18 @@
-"""Batched rollouts of the shared robot model (common.robot_model) with mu looked up in the map.
+"""Batched rollouts of the shared robot model (common.robot_model) with mu (and nu) looked up in the map.
 
-The model is step_torch's Euler step, x' = x + dt mu v cos(yaw), y' = y + dt mu v sin(yaw),
-yaw' = yaw + dt nu omega, rearranged for speed: yaw never depends on mu, so every heading, its
-cosine and sine and every displacement are computed for all (step, sample) pairs at once; only
-the mu lookup at each new position is sequential. That lookup runs in homogeneous texture
-coordinates, which are linear in position, so a step costs one projective divide, one
-`grid_sample` and one multiply-add over all K samples. tests/controller/test_maps_motion.py checks the
-result against step_torch. On the CPU the optimizer runs the sequential part fused with the critics
-instead (rollout_cost.c, checked against this in tests/controller/test_rollout_cost.py).
+The model is step_torch's Euler step with mu and nu taken at the state's position p:
+    x' = x + dt mu(p) v cos(yaw),  y' = y + dt mu(p) v sin(yaw),  yaw' = yaw + dt nu(p) omega
+where nu(p) = NU + nu (1 - NU_VALID) is the map's nu where it gives one and the scalar nu (the
+estimator's) elsewhere (maps.py). For a map without nu, nu(p) is the scalar and the step is
+rearranged for speed: yaw never depends on position, so every heading, its cosine and sine and
+every displacement are computed for all (step, sample) pairs at once; only the mu lookup at each
+new position is sequential. With nu in the map, the heading of each step waits for the lookup
+before it, so yaw, its cosine and sine and the displacements are computed step by step too.
+The lookup runs in homogeneous texture coordinates, which are linear in position, so a step costs
+one projective divide, one `grid_sample` and one multiply-add over all K samples.
+tests/controller/test_maps_motion.py checks the result against step_torch. On the CPU the
+optimizer runs the sequential part fused with the critics instead (rollout_cost.c, checked
+against this in tests/controller/test_rollout_cost.py).
 
 Layout: controls [2, T, K] (v and omega planes), states [T + 1, K] per coordinate, positions
 relative to `origin` (the robot's position) so float32 keeps millimetres.
@@ -20,7 +25,7 @@ from typing import Optional
 
 import torch
 
-from services.controller.maps import FP_DEFICIT, FP_MU, FP_VALID, MIN_DEPTH, MU, VALID, MuMap
+from services.controller.maps import CHANNELS, FP_DEFICIT, FP_MU, FP_VALID, MIN_DEPTH, MU, NU, NU_VALID, VALID, MuMap
 
 
 @dataclass
@@ -85,25 +90,37 @@ def near_field(near_radius: float, T: int, dt: float, v_bound: Optional[float]) 
 
 def rollout(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
             near_mu: float = 1.0, near_radius: float = 0.0, v_bound: Optional[float] = None) -> Rollouts:
-    """Integrate controls [2, T, K] from (origin, yaw0); mu from `mu_map` (1 everywhere when None).
+    """Integrate controls [2, T, K] from (origin, yaw0); mu from `mu_map` (1 everywhere when None), nu
+    from `mu_map` where it gives nu and `nu` elsewhere.
 
     Where the map saw nothing, ground within `near_radius` of the start takes `near_mu` (the
     estimator's current mu: the camera cannot see the ground under and just ahead of the robot);
     elsewhere unseen ground has mu = 0. `v_bound` (the largest |v|) lets the first steps, which
     cannot have left the near field, skip the distance test."""
-    yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
-    T, K = dx.shape
-    dev, dtype = dx.device, dx.dtype
+    v, omega = controls[0], controls[1]
+    T, K = v.shape
+    dev, dtype = v.device, v.dtype
+    turns = mu_map is not None and mu_map.has_nu  # yaw depends on position: headings wait for each lookup
+    if turns:
+        yaw = torch.empty(T + 1, K, device=dev, dtype=dtype)
+        yaw[0] = yaw0
+        cos, sin = torch.empty_like(yaw), torch.empty_like(yaw)
+        dx, dy = torch.empty_like(v), torch.empty_like(v)
+        turn = torch.empty(K, device=dev, dtype=dtype)  # dt nu at each sample's position
+    else:
+        yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
     if mu_map is None:
         mu = torch.ones(T + 1, K, device=dev, dtype=dtype)
         x, y = _positions(dx, dy, mu)
         return Rollouts(x, y, yaw, cos, sin, mu, mu, torch.zeros_like(mu))
 
     (a, b, c), (d, e, f), (g, h_, i) = mu_map.ground_to_grid(origin_xy).tolist()
+    linear = ((a, b), (d, e), (g, h_))
     # Homogeneous texture coordinates move by H[:, :2] @ (mu dx, mu dy) per step.
     dh = torch.empty(3, T, K, device=dev, dtype=dtype)
-    for row, (p, q) in enumerate(((a, b), (d, e), (g, h_))):
-        torch.mul(dx, p, out=dh[row]).add_(dy, alpha=q)
+    if not turns:
+        for row, (p, q) in enumerate(linear):
+            torch.mul(dx, p, out=dh[row]).add_(dy, alpha=q)
     hom = torch.tensor([c, f, i], device=dev, dtype=dtype).unsqueeze(1).repeat(1, K)  # [3, K]
     grid = torch.empty(K, 2, device=dev, dtype=dtype)
     depth = torch.empty(K, device=dev, dtype=dtype)
@@ -116,12 +133,16 @@ def rollout(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin
     r2, ramp, always_near = near_field(near_radius, T, dt, v_bound)
     if near_radius > 0:
         near[: always_near + 1] = near_mu
+    channels = len(CHANNELS) if turns else NU
     seen = []
     for t in range(T + 1):
+        if turns:
+            torch.cos(yaw[t], out=cos[t])
+            torch.sin(yaw[t], out=sin[t])
         torch.clamp_min(hom_w, MIN_DEPTH, out=depth)
         torch.div(hom_x, depth, out=grid_u)
         torch.div(hom_y, depth, out=grid_v)
-        out = mu_map.lookup(grid)
+        out = mu_map.lookup(grid, channels)
         seen.append(out)
         known, valid = out[MU], out[VALID]
         if near_radius <= 0:
@@ -135,6 +156,13 @@ def rollout(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin
             torch.addcmul(px * px, py, py, out=near_now).sub_(r2).mul_(-ramp).clamp_(0.0, 1.0).mul_(near_mu)
             torch.addcmul(known, near_now, valid, value=-1.0, out=mu_t[t]).add_(near_now)
         if t < T:
+            if turns:  # headings' operations, one step; then yaw turns at the map's nu here (the scalar where none)
+                torch.mul(v[t], cos[t], out=dx[t]).mul_(dt)
+                torch.mul(v[t], sin[t], out=dy[t]).mul_(dt)
+                for row, (p, q) in enumerate(linear):
+                    torch.mul(dx[t], p, out=dh[row, t]).add_(dy[t], alpha=q)
+                torch.add(out[NU], out[NU_VALID], alpha=-nu, out=turn).add_(nu).mul_(dt)
+                torch.addcmul(yaw[t], turn, omega[t], out=yaw[t + 1])
             hom.addcmul_(dh[:, t], mu_t[t])
             if near_radius > 0 and t > always_near:
                 px.addcmul_(dx[t], mu_t[t])

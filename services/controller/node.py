@@ -2,7 +2,8 @@
 
 A command planned on a map carries that map's camera-frame stamp (CmdVel.source_stamp), and the
 node's diagnostics report the frame-to-command latency (`latencies_ms.frame_to_cmd`, node clock at
-publish minus that stamp) and count the stops for a stale map (`stops/stale_map`).
+publish minus that stamp) and count the stops for a stale map (`stops/stale_map`) and the stalls MPPI
+reported (`stalls`, each time the navigator begins acting on one; the goal status says why).
 """
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ class ControllerApp:
         self.navigator = Navigator(s, self.optimizer)
         self._map: Optional[MapInUse] = None
         self._stopped_for_stale_map = False
+        self._stalled = False
         self._estop = False
         self._estop_lock = threading.Lock()
 
@@ -130,6 +132,10 @@ class ControllerApp:
         if stale_map and not self._stopped_for_stale_map:
             self.node.stats.count("stops/stale_map")
         self._stopped_for_stale_map = stale_map
+        stalled = d.reason == "stalled"
+        if stalled and not self._stalled:
+            self.node.stats.count("stalls")
+        self._stalled = stalled
         if d.plan is not None:
             self.plan.put(plan_message(d.plan))
             self.node.stats.event("solve", latency_ms=d.plan.solve_ms)

@@ -3,14 +3,21 @@
 Usable without Zenoh:
 
     opt = MppiOptimizer(ControllerSettings(samples=4096))
-    command, plan = opt.step((x, y, yaw), mu_map_or_None, (goal_x, goal_y), nu)
+    mu_map = opt.prepare_map(GridMuMap.from_array(mu, origin=(x0, y0), resolution=0.1))  # or a TraversabilityMap
+    command, plan = opt.step((x, y, yaw), mu_map, (goal_x, goal_y), nu)
 
 The whole update is `step`; samples are a batch dimension everywhere (no Python loop over them).
+Beside the random samples, a few deterministic ones (`escape_samples`): turning in place toward the
+route and driving down it, which random noise over a short horizon rarely holds. `step` also judges
+whether the robot has stalled (`PlanResult.stalled`): stood still, oscillated in place, or not moved
+while commanded to, for `stall_window_s` short of the goal.
 """
 from __future__ import annotations
 
 import math
 import time
+import weakref
+from collections import deque
 from dataclasses import dataclass
 from typing import Optional
 
@@ -19,8 +26,8 @@ import torch
 from scipy.signal import savgol_filter
 
 from services.controller.cost_to_go import CostToGo, along, time_to_goal
-from services.controller.critics import CriticInput, Reference, build_critics
-from services.controller.maps import MapMemory, MuMap, footprint_ring, map_from_message
+from services.controller.critics import CostToGo as CostToGoCritic, CriticInput, Reference, build_critics
+from services.controller.maps import GridMuMap, MapMemory, MuMap, footprint_ring, map_from_message
 from services.controller.motion import Rollouts, limit_controls, rollout
 from services.controller.rollout_cost import available as fused_available, fused_weights, rollout_cost
 from services.controller.settings import ControllerSettings
@@ -38,6 +45,7 @@ class PlanResult:
     feasible: bool  # best_mean_mu >= feasible_mu, or the rollout never leaves the near field
     solve_ms: float
     samples: int
+    stalled: str = ""  # why the robot has stalled short of the goal (MppiOptimizer._stall); "" while it has not
 
 
 def _interpolation_matrix(steps: int, every: int) -> np.ndarray:
@@ -69,6 +77,18 @@ def _pose_of(state) -> tuple[float, float, float, float]:
     return x, y, yaw, 1.0
 
 
+@dataclass
+class _Sample:
+    """One step of the stall judge's history."""
+
+    t: float
+    x: float
+    y: float
+    yaw: float
+    v: float
+    omega: float
+
+
 class MppiOptimizer:
     def __init__(self, settings: ControllerSettings, device: Optional[str] = None):
         s = self.settings = settings
@@ -84,21 +104,45 @@ class MppiOptimizer:
         self.v_bound = max(abs(s.v_min), s.v_max)
         self.footprint = footprint_ring(s.footprint_radius, s.footprint_ring_points)
         self.critics = build_critics(s)
+        self.cost_to_go = CostToGoCritic(s.q_cost_to_go, s.omega_max, s.q_yaw_fade_distance)
+        if s.threads is not None:
+            torch.set_num_threads(s.threads)
+        self.threads = s.threads or torch.get_num_threads()
         self.fused = s.fused_rollout_cost and fused_available(self.device)
         self.generator = torch.Generator(self.device).manual_seed(s.seed)
         self.memory: Optional[MapMemory] = None
         self.route_memory: Optional[MapMemory] = None
         self._route_cells: Optional[tuple] = None  # (mu, remembered, origin, resolution, stamp) after the last fold
+        self._route_fold_xy = np.zeros(2)  # where the robot was (or the grid's centre) at the last fold
         self.route: Optional[CostToGo] = None
-        self._route_for: Optional[tuple[float, float, float]] = None  # (goal x, goal y, map stamp)
+        self._route_for: Optional[tuple] = None  # (goal x, goal y, tolerance, map stamp)
+        self._prepared: "weakref.WeakSet[MuMap]" = weakref.WeakSet()
+        self._history: deque[_Sample] = deque()
+        self._steps = 0
+        self.stalled = ""
         self.reset()
 
-    def prepare_map(self, msg) -> MuMap:
-        """A received TraversabilityMap as this optimizer's lookup (its footprint, clearance and device).
+    def prepare_map(self, source) -> MuMap:
+        """A map as this optimizer's lookup (its footprint, clearance, nu setting and device).
 
-        Image-space maps are folded into the map memory (when memory_s > 0) and the memory is returned;
-        every map is also folded into the route's memory (when route is on)."""
+        `source`: a received common.messages.TraversabilityMap, or a GridMuMap (e.g. built from numpy
+        with `GridMuMap.from_array`). Image-space maps are folded into the map memory (when memory_s
+        > 0) and the memory is returned; every map is also folded into the route's memory (when route
+        is on). `step` prepares a GridMuMap it is given that did not come from here."""
         s = self.settings
+        if isinstance(source, GridMuMap):
+            grid = source.retextured(self.footprint, s.clearance_mu, self.device, keep_nu=s.map_nu)
+            self._fold_route(grid, grid.centre, grid.stamp)
+            self._prepared.add(grid)
+            return grid
+        prepared = self._prepare_message(source)
+        self._prepared.add(prepared)
+        return prepared
+
+    def _prepare_message(self, msg) -> MuMap:
+        s = self.settings
+        if not s.map_nu and msg.nu is not None:
+            msg = msg.model_copy(update={"nu": None})
         stamp = msg.source_stamp or msg.header.stamp
         if msg.kind == "image":
             at = (msg.pose.x, msg.pose.y)
@@ -128,10 +172,11 @@ class MppiOptimizer:
             self.route_memory = MapMemory(s.route_memory_size, s.route_memory_resolution, s.route_memory_s)
         m = self.route_memory
         remembered = m.fold(latest, at, stamp)
+        self._route_fold_xy = np.asarray(at, float)
         # One snapshot, swapped in whole: maps are folded on their own thread while the control thread plans.
         self._route_cells = (m.mu.copy(), remembered, m.origin.copy(), m.resolution, stamp)
 
-    def update_route(self, goal, xy) -> Optional[CostToGo]:
+    def update_route(self, goal, xy, tolerance: Optional[float] = None) -> Optional[CostToGo]:
         """The time-to-goal field over the route memory, recomputed for a new goal or every route_every_s;
         for the same goal, the last route from xy is kept unless another is clearly faster."""
         s = self.settings
@@ -139,64 +184,92 @@ class MppiOptimizer:
             self.route = None
             return None
         mu, remembered, origin, resolution, stamp = self._route_cells
-        key, goal = self._route_for, (float(goal[0]), float(goal[1]))
-        if self.route is None or key[:2] != goal or not 0 <= stamp - key[2] < s.route_every_s:
-            same_goal = self.route is not None and key[:2] == goal
-            keep = self.route.polyline(xy, goal, s.route_memory_size / 2) if same_goal else None
-            self.route = time_to_goal(mu, remembered, origin, resolution, goal, s.v_max, s.route_unknown_mu,
-                                      s.clearance_mu, s.route_blocked_mu, s.route_inflation, keep, s.route_keep_pace)
+        tolerance = s.goal_tolerance if tolerance is None else float(tolerance)
+        key, goal = self._route_for, (float(goal[0]), float(goal[1]), tolerance)
+        if self.route is None or key[:3] != goal or not 0 <= stamp - key[3] < s.route_every_s:
+            same_goal = self.route is not None and key[:3] == goal
+            keep = self.route.polyline(xy, goal[:2], s.route_memory_size / 2) if same_goal else None
+            self.route = time_to_goal(mu, remembered, origin, resolution, goal[:2], s.v_max, s.route_unknown_mu,
+                                      s.clearance_mu, s.route_blocked_mu, s.route_inflation, keep, s.route_keep_pace,
+                                      tolerance)
             self._route_for = (*goal, stamp)
         return self.route
 
-    def aim(self, goal, xy) -> tuple[float, float]:
+    def aim(self, goal, xy, tolerance: Optional[float] = None) -> tuple[float, float]:
         """Where the robot should look from xy: `route_lookahead` metres down the route, or the goal
         itself (without a route, and for the last metres)."""
-        route = self.update_route(goal, xy)
+        route = self.update_route(goal, xy, tolerance)
         if route is None or math.hypot(goal[0] - xy[0], goal[1] - xy[1]) <= self.settings.route_lookahead:
             return float(goal[0]), float(goal[1])
         return tuple(float(c) for c in route.carrot(xy, goal, self.settings.route_lookahead))
 
-    def _reference(self, goal, origin) -> Reference:
+    def _reference(self, goal, origin, tolerance: float) -> Reference:
         """The route from the robot at the reference speed, one point per step, heading for the carrot
-        (the straight line without a route, and for the last metres)."""
+        (the straight line without a route, and for the last metres), and the route's time to the goal
+        region (None without a route: a straight line through a wall would pull the robot into it)."""
         s, T = self.settings, self.T
         speed = s.reference_speed or s.v_max
         gx, gy = goal[0] - origin[0], goal[1] - origin[1]
-        route = self.update_route(goal, origin)
+        route = self.update_route(goal, origin, tolerance)
+        seconds = None if route is None else route.seconds_at(origin, self.device)
         if route is None or math.hypot(gx, gy) <= s.route_lookahead:
-            return Reference.toward((gx, gy), T, self.dt, speed, self.device)
+            ref = Reference.toward((gx, gy), T, self.dt, speed, self.device)
+            ref.seconds = seconds
+            return ref
         path = route.polyline(origin, goal, T * self.dt * speed + s.route_lookahead) - np.asarray(origin)
         points = along(path, np.arange(T + 1) * (speed * self.dt))
         carrot = along(path, np.array([s.route_lookahead]))[0]
         return Reference(torch.as_tensor(points, dtype=torch.float32, device=self.device),
-                         math.atan2(carrot[1], carrot[0]), math.hypot(gx, gy))
+                         math.atan2(carrot[1], carrot[0]), math.hypot(gx, gy), seconds)
 
     def reset(self, last_command=(0.0, 0.0)) -> None:
         """Forget the warm start (new goal, after a stop); the next samples start from `last_command`."""
         self.U = torch.zeros(2, self.T, device=self.device)
+        self._history.clear()
+        self.stalled = ""
         self.set_last_command(*last_command)
 
     def set_last_command(self, v: float, omega: float) -> None:
         """The command actually sent, when something other than the optimizer chose it (recovery, stop)."""
         self.u_last = torch.tensor([v, omega], device=self.device)
 
-    def step(self, state, mu_map: Optional[MuMap], goal, nu: float = 1.0, *, plan: bool = True):
-        """One MPPI iteration from `state` toward `goal` (x, y) -> ((v, omega), PlanResult or None)."""
+    def step(self, state, mu_map: Optional[MuMap], goal, nu: float = 1.0, *, plan: bool = True,
+             tolerance: Optional[float] = None, now: Optional[float] = None):
+        """One MPPI iteration from `state` toward `goal` (x, y) -> ((v, omega), PlanResult or None).
+
+        `state`: a common.messages.State or (x, y, yaw); `mu_map`: from `prepare_map` (a GridMuMap
+        from elsewhere is prepared here), or None (mu = 1 everywhere); `nu`: the yaw-rate scale where
+        the map gives none; `tolerance`: the goal's radius (goal_tolerance); `now`: seconds, for the
+        stall judge (the state's stamp, else dt per call)."""
         s, K, T = self.settings, self.K, self.T
         t0 = time.perf_counter()
         x0, y0, yaw0, mu_now = _pose_of(state)
         origin = (x0, y0)
         nu = float(min(max(nu, 0.0), 1.0))
+        tolerance = s.goal_tolerance if tolerance is None else float(tolerance)
+        if isinstance(mu_map, GridMuMap):
+            if mu_map not in self._prepared:
+                mu_map = self.prepare_map(mu_map)
+            if self._route_cells is not None and s.route and np.any(
+                    np.abs(np.asarray(origin) - self._route_fold_xy) > s.route_memory_size / 4):
+                # a grid larger than the route's memory (a whole field): fold it again round the robot,
+                # and route again on it
+                self._fold_route(mu_map, origin, mu_map.stamp)
+                if self._route_for is not None:
+                    self._route_for = (*self._route_for[:3], -math.inf)
+        reference = self._reference(goal, origin, tolerance)
 
         # Warm start: shift the previous optimum by one step, repeating its last control.
         U = torch.cat((self.U[:, 1:], self.U[:, -1:]), 1)
         # Smooth noise: Gaussian knots every few steps, linearly interpolated: [2, T, K].
         knots = torch.randn(2, self.knots_to_steps.shape[0], K, device=self.device, generator=self.generator)
         eps = (knots if s.noise_knot_every == 1 else torch.matmul(self.knots_to_steps.T, knots)).mul_(self.sigma)
-        V = limit_controls(eps.add_(U.unsqueeze(-1)), self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
+        samples = eps.add_(U.unsqueeze(-1))
+        if s.escape_samples and K > 2:
+            samples[:, :, :2] = self._escape_controls(yaw0, reference, nu)
+        V = limit_controls(samples, self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
         eps = V - U.unsqueeze(-1)  # the noise that survived the limits
 
-        reference = self._reference(goal, origin)
         cost = self._cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
         if s.control_cost_gamma > 0:
             precision_weighted = (U / self.sigma[:, :, 0] ** 2).view(1, 2 * T)
@@ -212,29 +285,84 @@ class MppiOptimizer:
         self.U = U
         command = self._limited(U[:, 0])
         self.u_last = torch.tensor(command, device=self.device)
+        self._steps += 1
+        if now is None:
+            now = state.header.stamp if hasattr(state, "header") else self._steps * self.dt
+        self.stalled = self._stall(now, x0, y0, yaw0, command, math.hypot(goal[0] - x0, goal[1] - y0) > tolerance)
 
         result = None
         if plan:
             result = self._plan(V, cost, best, U, origin, yaw0, mu_map, nu, mu_now, reference, t0)
         return command, result
 
+    def _escape_controls(self, yaw0: float, reference: Reference, nu: float) -> torch.Tensor:
+        """[2, T, 2]: turning in place toward the reference heading, and driving down the reference
+        (pure pursuit of its points at mu = 1, turning as fast as nu lets)."""
+        s, T, dt = self.settings, self.T, self.dt
+        turn = torch.zeros(2, T)
+        turn[1] = math.copysign(s.omega_max, math.remainder(reference.yaw - yaw0, math.tau))
+        pursue = torch.zeros(2, T)
+        x = y = 0.0
+        yaw, points = yaw0, reference.xy.cpu().tolist()
+        rate = max(nu, 0.05) * dt
+        for t in range(T):
+            tx, ty = points[min(t + 3, T)]
+            error = math.remainder(math.atan2(ty - y, tx - x) - yaw, math.tau) if math.hypot(tx - x, ty - y) > 1e-3 else 0.0
+            omega = min(max(error / (3 * rate), -s.omega_max), s.omega_max)
+            v = s.v_max * max(0.0, math.cos(error))
+            pursue[0, t], pursue[1, t] = v, omega
+            x, y, yaw = x + dt * v * math.cos(yaw), y + dt * v * math.sin(yaw), yaw + rate * omega
+        return torch.stack((turn, pursue), -1).to(self.device)
+
+    def _stall(self, now: float, x: float, y: float, yaw: float, command, short_of_goal: bool) -> str:
+        """Why the robot has stalled over the last stall_window_s, or "" (see the settings)."""
+        s, h = self.settings, self._history
+        if s.stall_window_s <= 0:
+            return ""
+        if h and not 0 <= now - h[-1].t <= s.stall_window_s:  # a gap (the navigator turned, stopped) or a reset clock
+            h.clear()
+        h.append(_Sample(now, x, y, yaw, *command))
+        while len(h) > 1 and now - h[1].t >= s.stall_window_s:
+            h.popleft()
+        first = h[0]
+        if not short_of_goal or now - first.t < s.stall_window_s:
+            return ""
+        if (math.hypot(x - first.x, y - first.y) >= s.stall_distance
+                or abs(math.remainder(yaw - first.yaw, math.tau)) >= s.stall_yaw):
+            return ""
+        steps = list(h)
+        path = sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(steps, steps[1:]))
+        turned = sum(abs(math.remainder(b.yaw - a.yaw, math.tau)) for a, b in zip(steps, steps[1:]))
+        speed = sum(abs(p.v) for p in steps) / len(steps)
+        if speed >= 0.1 and path < s.stall_distance:
+            return f"commanded {speed:.2f} m/s for {s.stall_window_s:.0f} s without moving: stuck in the ground?"
+        if path > 2 * s.stall_distance or turned > 2 * s.stall_yaw:
+            return f"oscillating in place ({path:.2f} m driven, {turned:.2f} rad turned, no net motion)"
+        return f"standing still {s.stall_window_s:.0f} s short of the goal: no sample costs less than standing"
+
     def _cost(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> torch.Tensor:
-        """The cost of V's rollouts over every critic [K]: fused on the CPU, else the torch reference."""
+        """The cost of V's rollouts over every critic [K]: fused on the CPU, else the torch reference;
+        the cost to go from the last states in torch either way."""
         s = self.settings
         if self.fused:
-            return rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound,
-                                reference, fused_weights(s, reference), torch.get_num_threads(), keep=False)[1]
+            _, cost, ends = rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius,
+                                         self.v_bound, reference, fused_weights(s, reference), self.threads, keep=False)
+            if s.q_cost_to_go > 0 and reference.seconds is not None:
+                cost += self.cost_to_go.of(ends[0], ends[1], ends[2], reference, nu)
+            return cost
         inputs = CriticInput(self._rollout(V, yaw0, mu_map, origin, nu, mu_now, reference), V, reference)
         cost = self.critics[0](inputs)
         for critic in self.critics[1:]:
             cost += critic(inputs)
+        if s.q_cost_to_go > 0 and reference.seconds is not None:
+            cost += self.cost_to_go(inputs, nu)
         return cost
 
     def _rollout(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> Rollouts:
         s = self.settings
         if self.fused:
             return rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound,
-                                reference, fused_weights(s, reference))[0]
+                                reference, fused_weights(s, reference), self.threads)[0]
         return rollout(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius, self.v_bound)
 
     def _limited(self, u: torch.Tensor) -> tuple[float, float]:
@@ -280,4 +408,5 @@ class MppiOptimizer:
             feasible=best_mean_mu >= s.feasible_mu or not leaves,
             solve_ms=1e3 * (time.perf_counter() - t0),
             samples=self.K,
+            stalled=self.stalled,
         )

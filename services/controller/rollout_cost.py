@@ -2,17 +2,19 @@
 
 The eager path, motion.rollout then the critics, runs a few dozen small torch operations per step
 (a projective divide, a grid_sample, the near-field fill, the updates): at K = 4096 that is most of
-an iteration, in per-operation overhead and memory traffic. What does not depend on mu (headings,
-their cosine and sine, the displacements at mu = 1) stays in torch, vectorized over every step; the
-sequential rest runs here, one sample at a time with its state in registers. torch.compile was
-tried first: unrolled over T = 30 steps, inductor took ~10 min to compile and ran slower than eager.
+an iteration, in per-operation overhead and memory traffic. What does not depend on position
+(headings, their cosine and sine, the displacements at mu = 1, for a map without nu) stays in
+torch, vectorized over every step; the sequential rest runs here, one sample at a time with its
+state in registers (the headings too when the map's nu makes them depend on position). torch.compile
+was tried first: unrolled over T = 30 steps, inductor took ~10 min to compile and ran slower than eager.
 
 The library is compiled once per source (a hash in its name) into the user's cache and loaded with
 ctypes, which releases the GIL: samples are split across `threads` Python threads. Without a
 compiler, or on CUDA, the optimizer keeps the eager path (`available()`).
 
 Only the costs of all K samples are needed to update the plan; `keep=False` skips writing the
-rollouts' [T + 1, K] planes, and the optimizer rolls out again the few samples it publishes.
+rollouts' [T + 1, K] planes, and the optimizer rolls out again the few samples it publishes. The
+final states are returned either way (3 K floats: the cost to go is judged on them, in torch).
 """
 from __future__ import annotations
 
@@ -45,8 +47,9 @@ NATIVE = ("-march=native",)
 
 class _Problem(ctypes.Structure):
     _fields_ = [("T", ctypes.c_int), ("K", ctypes.c_int), ("H", ctypes.c_int), ("W", ctypes.c_int),
-                ("always_near", ctypes.c_int), ("near_mu", ctypes.c_float), ("near_r2", ctypes.c_float),
-                ("ramp", ctypes.c_float)]
+                ("always_near", ctypes.c_int), ("has_nu", ctypes.c_int), ("near_mu", ctypes.c_float),
+                ("near_r2", ctypes.c_float), ("ramp", ctypes.c_float), ("nu", ctypes.c_float),
+                ("dt", ctypes.c_float), ("yaw0", ctypes.c_float)]
 
 
 def _cache_dir() -> Path:
@@ -110,11 +113,19 @@ def _ptr(t: Optional[torch.Tensor]):
 
 def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
                  near_mu: float, near_radius: float, v_bound: Optional[float], reference: Reference,
-                 weights: torch.Tensor, threads: int = 1, keep: bool = True) -> tuple[Optional[Rollouts], torch.Tensor]:
-    """motion.rollout(...) (None unless keep) and the sum of the critics' costs [K] for controls [2, T, K] on the CPU."""
+                 weights: torch.Tensor, threads: int = 1,
+                 keep: bool = True) -> tuple[Optional[Rollouts], torch.Tensor, torch.Tensor]:
+    """For controls [2, T, K] on the CPU: (motion.rollout(...) or None unless keep, the sum of the
+    critics' costs [K] (build_critics'), the final states [3, K]: x_T, y_T relative to the origin, yaw_T)."""
     controls = controls.contiguous()
-    yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
-    T, K = dx.shape
+    T, K = controls.shape[1:]
+    turns = mu_map is not None and mu_map.has_nu  # the headings depend on the lookups: rollout_cost.c turns
+    if turns:
+        given = [None] * 4
+        yaw, cos, sin = torch.empty(3, T + 1, K) if keep else [None] * 3
+    else:
+        yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
+        given = [dx, dy, cos, sin]
     r2, ramp, always_near = near_field(near_radius, T, dt, v_bound)
     if mu_map is None:
         texels, h, (rows, cols) = None, torch.eye(3), (0, 0)
@@ -122,12 +133,15 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
         texels, rows, cols = mu_map.texels, *mu_map.shape
         h = torch.tensor(mu_map.ground_to_grid(origin_xy), dtype=torch.float32)
     near = near_radius > 0  # without a near field, rollout_cost.c's fill is 0 (near_mu = 0)
-    problem = _Problem(T, K, rows, cols, always_near, near_mu if near else 0.0, r2 if near else 0.0, ramp)
-    planes = torch.empty(5, T + 1, K) if keep else [None] * 5
-    cost = torch.empty(K)
+    problem = _Problem(T, K, rows, cols, always_near, turns, near_mu if near else 0.0, r2 if near else 0.0, ramp,
+                       nu, dt, yaw0)
+    x, y, mu, footprint_mu, deficit = torch.empty(5, T + 1, K) if keep else [None] * 5
+    turned = [yaw, cos, sin] if turns else [None] * 3
+    cost, ends = torch.empty(K), torch.empty(3, K)
     ref = reference.xy.contiguous()
     fixed = [ctypes.byref(problem)]
-    arrays = [_ptr(a) for a in (dx, dy, cos, sin, controls[0], controls[1], texels, h, ref, weights, *planes, cost)]
+    arrays = [_ptr(a) for a in (*given, controls[0], controls[1], texels, h, ref, weights, x, y, *turned, mu,
+                                footprint_mu, deficit, cost, ends)]
     lib = _library()
 
     def run(k0: int, k1: int) -> None:
@@ -139,7 +153,8 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
     else:
         for f in [_pool(threads).submit(run, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
             f.result()
+    if not turns:  # the last heading is torch's
+        ends[2] = yaw[-1]
     if not keep:
-        return None, cost
-    x, y, mu, footprint_mu, deficit = planes
-    return Rollouts(x, y, yaw, cos, sin, mu, footprint_mu, deficit), cost
+        return None, cost, ends
+    return Rollouts(x, y, yaw, cos, sin, mu, footprint_mu, deficit), cost, ends

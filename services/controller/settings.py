@@ -33,6 +33,12 @@ class ControllerSettings(ServiceSettings):
     # CPU: rollouts and the critics' cost in one pass of services/controller/rollout_cost.c (built with the
     # system's C compiler at first use); False, or without a compiler: the torch reference (motion + critics).
     fused_rollout_cost: bool = True
+    # Threads of the fused pass and of torch's intra-op pool (set process-wide when the optimizer is
+    # built); None: torch's count as it stands (the service's CPU budget, common.cpu).
+    threads: Optional[int] = Field(None, ge=1)
+    # A few deterministic samples beside the random ones: turning in place toward the route, and
+    # driving down it. Random samples over a 3 s horizon rarely hold a full turn at low nu.
+    escape_samples: bool = True
 
     # ---------------------------------------------------------------- critics
     reference_speed: Optional[float] = Field(None, gt=0)  # m/s of the reference along the line to the goal; None: v_max
@@ -44,6 +50,11 @@ class ControllerSettings(ServiceSettings):
     r_omega: float = Field(0.05, ge=0)  # R on omega^2 per step
     w_traversability: float = Field(60.0, ge=0)  # W on F_mu = 1 - mean footprint mu, per metre driven
     w_clearance: float = Field(30.0, ge=0)  # per step on relu(clearance_mu - min footprint mu) / clearance_mu
+    # Time to the goal region from each rollout's last state (the route's field, plus turning to the
+    # route's heading at nu omega_max), per second. At q >= w_traversability v_max / 4, driving toward
+    # the goal over ground of any mu costs less than standing before it: the traversability cost of
+    # a metre, W (1 - mu), is below the time it saves, q / (v_max mu), for every mu in (0, 1].
+    q_cost_to_go: float = Field(20.0, ge=0)
     clearance_mu: float = Field(0.2, ge=0, le=1)  # footprint points below this mu count as obstacle-like (snow, mud: 0.25-0.3)
     footprint_radius: float = Field(0.35, ge=0)  # m, circle of points around each state sampled for F_mu
     footprint_ring_points: int = Field(8, ge=0)  # points on that circle (plus the centre)
@@ -65,6 +76,7 @@ class ControllerSettings(ServiceSettings):
     route_memory_s: float = Field(120.0, gt=0)  # s the route remembers what the maps saw
     route_memory_size: float = Field(40.0, gt=0)  # m, side of the route's grid around the robot
     route_memory_resolution: float = Field(0.25, gt=0)  # m per cell
+    map_nu: bool = True  # rollouts turn at a map's nu where it gives one (yaw' = nu(x, y) omega), the state's elsewhere
 
     # ---------------------------------------------------------------- behaviour
     goal_tolerance: float = Field(0.3, gt=0)  # m, default when a request gives none
@@ -79,6 +91,13 @@ class ControllerSettings(ServiceSettings):
     recovery_omega: float = Field(0.8, gt=0)  # rad/s rotating in place
     recovery_timeout_s: float = Field(30.0, gt=0)  # no progress_step closer to the goal for this long -> failed
     progress_step: float = Field(0.25, gt=0)  # m
+    # Stalled: over the last stall_window_s the robot moved less than stall_distance and turned less
+    # than stall_yaw, short of the goal (0 = never judged). The plan says so, with why; the navigator
+    # turns toward the route, then gives up after stall_timeout_s of stalling.
+    stall_window_s: float = Field(3.0, ge=0)
+    stall_distance: float = Field(0.15, gt=0)  # m
+    stall_yaw: float = Field(0.3, gt=0)  # rad
+    stall_timeout_s: float = Field(12.0, gt=0)
     stale_after_s: float = Field(0.5, gt=0)  # state older than this (node clock) -> stop
     # Map older than this (since it arrived) -> stop. Longer than the state's: the map shows ground
     # 1-6 m ahead, which a robot at 1 m/s reaches a second or more later, while a stale pose is wrong

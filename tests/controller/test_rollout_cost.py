@@ -19,12 +19,22 @@ SETTINGS = ControllerSettings(device="cpu")
 IMAGE_MAP = bench_map(SETTINGS, "cpu")
 
 
-def grid_map():
+def grid_map(nu=None):
+    """Random mu and valid per cell, steep edges everywhere; nu: None, a constant, or "random" (per cell,
+    known in most cells)."""
     rng = np.random.default_rng(2)
     mu = rng.random((61, 61)).astype(np.float32)
     mu[20:26, 30:40] = 0.05  # an obstacle, for the clearance critic
+    valid = rng.random((61, 61)) > 0.2
+    if nu == "random":
+        turns = {"nu": rng.random((61, 61)).astype(np.float32), "nu_valid": rng.random((61, 61)) > 0.3}
+    else:
+        turns = {"nu": None if nu is None else np.full((61, 61), nu, np.float32)}
     return GridMuMap(mu, -3.0, -3.0, 0.1, footprint=footprint_ring(SETTINGS.footprint_radius, 8),
-                     clearance_mu=SETTINGS.clearance_mu, valid=rng.random((61, 61)) > 0.2)
+                     clearance_mu=SETTINGS.clearance_mu, valid=valid, **turns)
+
+
+NU_MAP = grid_map("random")
 
 
 def controls(K=512, T=SETTINGS.horizon):
@@ -32,52 +42,91 @@ def controls(K=512, T=SETTINGS.horizon):
     return torch.stack([torch.rand(T, K, generator=g) * 1.2 - 0.2, (torch.rand(T, K, generator=g) - 0.5) * 3.0])
 
 
-@pytest.mark.parametrize("mu_map", [IMAGE_MAP, grid_map(), None], ids=["image", "grid", "none"])
+@pytest.mark.parametrize("mu_map", [IMAGE_MAP, grid_map(), None, NU_MAP], ids=["image", "grid", "none", "grid-nu"])
 @pytest.mark.parametrize("near_radius", [1.2, 0.0])
 def test_fused_pass_equals_rollout_and_critics(mu_map, near_radius):
     V, origin, yaw0, nu, near_mu = controls(), (0.2, -0.1), 0.4, 0.9, 0.7
     reference = Reference.toward((GOAL[0] - origin[0], GOAL[1] - origin[1]), SETTINGS.horizon, SETTINGS.dt, 1.0, "cpu")
     expected = rollout(V, yaw0, mu_map, origin, nu, SETTINGS.dt, near_mu, near_radius, 1.0)
     expected_cost = sum(critic(CriticInput(expected, V, reference)) for critic in build_critics(SETTINGS))
-    got, cost = rollout_cost(V, yaw0, mu_map, origin, nu, SETTINGS.dt, near_mu, near_radius, 1.0, reference,
-                             fused_weights(SETTINGS, reference))
-    for name in ("x", "y", "yaw", "cos", "sin"):
-        torch.testing.assert_close(getattr(got, name), getattr(expected, name), atol=1e-5, rtol=0)
+    got, cost, ends = rollout_cost(V, yaw0, mu_map, origin, nu, SETTINGS.dt, near_mu, near_radius, 1.0, reference,
+                                   fused_weights(SETTINGS, reference))
     # Looked-up planes: a float32 rounding of the position moves a lookup across a steep texel edge (valid 0 -> 1).
+    # With the map's nu, yaw integrates such lookups (dt omega times a nu off by up to that much), and the
+    # heading error then carries into the positions over the horizon: the states get the lookups' tolerance
+    # (seen: 1e-5 at most on these steep random cells, against 2e-6 without nu).
+    states = 1e-4 if mu_map is not None and mu_map.has_nu else 1e-5
+    for name in ("x", "y", "yaw", "cos", "sin"):
+        torch.testing.assert_close(getattr(got, name), getattr(expected, name), atol=states, rtol=0)
     for name in ("mu", "footprint_mu", "footprint_deficit"):
         torch.testing.assert_close(getattr(got, name), getattr(expected, name), atol=1e-4, rtol=0)
-    torch.testing.assert_close(cost, expected_cost, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(cost, expected_cost, rtol=10 * states, atol=1e-5)
+    assert torch.equal(ends, torch.stack((got.x[-1], got.y[-1], got.yaw[-1])))
 
 
-def test_threads_split_the_samples_without_changing_the_result():
-    V, mu_map = controls(1000), IMAGE_MAP
+def test_the_fused_pass_turns_at_the_maps_nu():
+    """Turning in place at omega = 1 for 1 s: 0.3 rad where the map's nu is 0.3, the scalar's where it gives none."""
+    mu = np.ones((40, 40), np.float32)
+    known = np.zeros(mu.shape, bool)
+    known[:, :20] = True  # x < 0
+    m = GridMuMap(mu, -2.0, -2.0, 0.1, nu=np.full(mu.shape, 0.3, np.float32), nu_valid=known)
+    V = torch.stack([torch.zeros(10, 1), torch.ones(10, 1)])
+    reference = Reference.toward((1.0, 0.0), 10, 0.1, 1.0, "cpu")
+    for x, turned in ((-1.0, 0.3), (1.0, 0.8)):
+        r, _, ends = rollout_cost(V, 0.5, m, (x, 0.0), 0.8, 0.1, 1.0, 0.0, 1.0, reference,
+                                  fused_weights(SETTINGS, reference))
+        assert float(r.yaw[-1, 0]) - 0.5 == pytest.approx(turned, abs=1e-5)
+        assert torch.equal(ends[:, 0], torch.tensor([0.0, 0.0, float(r.yaw[-1, 0])]))
+
+
+def test_a_map_whose_nu_is_the_scalar_scores_as_one_without_nu():
+    """The fused pass's own headings (map nu) against torch's precomputed ones (no map nu)."""
+    plain, turning = grid_map(), grid_map(0.9)
+    assert turning.has_nu and not plain.has_nu
+    V, reference = controls(), Reference.toward(GOAL, SETTINGS.horizon, SETTINGS.dt, 1.0, "cpu")
+    weights = fused_weights(SETTINGS, reference)
+    a, cost_a, ends_a = rollout_cost(V, 0.4, plain, (0.2, -0.1), 0.9, SETTINGS.dt, 0.7, 1.2, 1.0, reference, weights)
+    b, cost_b, ends_b = rollout_cost(V, 0.4, turning, (0.2, -0.1), 0.9, SETTINGS.dt, 0.7, 1.2, 1.0, reference, weights)
+    for name in ("x", "y", "yaw", "cos", "sin", "mu", "footprint_mu", "footprint_deficit"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), atol=1e-5, rtol=0)
+    torch.testing.assert_close(cost_b, cost_a, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ends_b, ends_a, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("mu_map", [IMAGE_MAP, NU_MAP], ids=["image", "grid-nu"])
+def test_threads_split_the_samples_without_changing_the_result(mu_map):
+    V = controls(1000)
     reference = Reference.toward(GOAL, SETTINGS.horizon, SETTINGS.dt, 1.0, "cpu")
     weights = fused_weights(SETTINGS, reference)
     args = (V, START[2], mu_map, START[:2], 1.0, SETTINGS.dt, 1.0, 1.2, 1.0, reference, weights)
-    one, cost_one = rollout_cost(*args, threads=1)
-    three, cost_three = rollout_cost(*args, threads=3)
+    one, cost_one, ends_one = rollout_cost(*args, threads=1)
+    three, cost_three, ends_three = rollout_cost(*args, threads=3)
     assert torch.equal(cost_one, cost_three) and torch.equal(one.mu, three.mu) and torch.equal(one.x, three.x)
+    assert torch.equal(one.yaw, three.yaw) and torch.equal(ends_one, ends_three)
 
 
-def test_optimizer_plans_the_same_on_either_path():
+@pytest.mark.parametrize("mu_map", [IMAGE_MAP, NU_MAP], ids=["image", "grid-nu"])
+def test_optimizer_plans_the_same_on_either_path(mu_map):
     fused = MppiOptimizer(SETTINGS.model_copy(update={"samples": 1024}), "cpu")
     reference = MppiOptimizer(SETTINGS.model_copy(update={"samples": 1024, "fused_rollout_cost": False}), "cpu")
     assert fused.fused and not reference.fused
     # One iteration from the same noise (later ones start from slightly different warm starts).
-    (v, omega), plan = fused.step(START, IMAGE_MAP, GOAL, 0.9)
-    (v_ref, omega_ref), plan_ref = reference.step(START, IMAGE_MAP, GOAL, 0.9)
-    np.testing.assert_allclose(plan.rollout_costs, plan_ref.rollout_costs, rtol=1e-5)
-    np.testing.assert_allclose(plan.rollouts, plan_ref.rollouts, atol=1e-5)
+    (v, omega), plan = fused.step(START, mu_map, GOAL, 0.9)
+    (v_ref, omega_ref), plan_ref = reference.step(START, mu_map, GOAL, 0.9)
+    tolerance = 1e-4 if mu_map.has_nu else 1e-5  # as test_fused_pass_equals_rollout_and_critics's states
+    np.testing.assert_allclose(plan.rollout_costs, plan_ref.rollout_costs, rtol=tolerance)
+    np.testing.assert_allclose(plan.rollouts, plan_ref.rollouts, atol=tolerance)
     assert math.isclose(v, v_ref, abs_tol=1e-4) and math.isclose(omega, omega_ref, abs_tol=1e-4)
 
 
-@pytest.mark.parametrize("mu_map", [IMAGE_MAP, None], ids=["image", "none"])
+@pytest.mark.parametrize("mu_map", [IMAGE_MAP, None, NU_MAP], ids=["image", "none", "grid-nu"])
 def test_the_cost_only_pass_scores_as_the_full_one(mu_map):
-    """keep=False (what the optimizer runs over all K samples) writes no trajectories and the same costs."""
+    """keep=False (what the optimizer runs over all K samples) writes no trajectories, the same costs and ends."""
     V = controls(300)  # not a multiple of the C tile, so the last tile is partial
     reference = Reference.toward(GOAL, SETTINGS.horizon, SETTINGS.dt, 1.0, "cpu")
     args = (V, START[2], mu_map, START[:2], 0.8, SETTINGS.dt, 0.6, 1.2, 1.0, reference, fused_weights(SETTINGS, reference))
-    full, cost = rollout_cost(*args, threads=2)
-    none, cost_only = rollout_cost(*args, threads=2, keep=False)
+    full, cost, ends = rollout_cost(*args, threads=2)
+    none, cost_only, ends_only = rollout_cost(*args, threads=2, keep=False)
     assert full is not None and none is None
-    assert torch.equal(cost, cost_only)
+    assert torch.equal(cost, cost_only) and torch.equal(ends, ends_only)
+    assert torch.equal(ends, torch.stack((full.x[-1], full.y[-1], full.yaw[-1])))

@@ -104,4 +104,6 @@ def test_navigator_goes_round_a_wall_it_sees_only_through_the_camera(route):
         assert nav.status == "reached", (nav.detail, path[-1])
         assert clearance.min() > 0.8 * s.footprint_radius, path[clearance.argmin()]
     else:
-        assert nav.status == "failed" and path[:, 0].max() < 3.8, (nav.detail, path[-1])
+        # stopped at the wall, not through it: its mu = 0 holds the robot's centre at the face, 3.80 or
+        # 3.81 m by the CPU's rounding (AVX-512 or not)
+        assert nav.status == "failed" and path[:, 0].max() < 4.0, (nav.detail, path[-1])
