@@ -17,6 +17,7 @@ def register(commands, benches) -> None:
     traps.add_argument("--samples", type=int, default=2048, help="MPPI samples K")
     traps.add_argument("--threads", type=int, default=1, help="the optimizer's CPU threads")
     traps.add_argument("--png", metavar="PATH", help="also plot every world and both controllers' paths")
+    traps.add_argument("--ablate", action="store_true", help="also run the controller less one escape at a time")
     traps.set_defaults(func=_bench_traps)
 
     run = commands.add_parser("controller", help="run the controller service (same as python -m services.controller)")
@@ -35,7 +36,7 @@ def _bench(args) -> int:
 def _bench_traps(args) -> int:
     from services.controller.traps import run
 
-    run(args.json, args.worlds, args.samples, args.threads, args.png)
+    run(args.json, args.worlds, args.samples, args.threads, args.png, args.ablate)
     return 0
 
 

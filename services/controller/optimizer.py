@@ -7,9 +7,7 @@ Usable without Zenoh:
     command, plan = opt.step((x, y, yaw), mu_map, (goal_x, goal_y), nu)
 
 The whole update is `step`; samples are a batch dimension everywhere (no Python loop over them).
-Beside the random samples, a few deterministic ones (`escape_samples`): turning in place toward the
-route and driving down it, which random noise over a short horizon rarely holds. `step` also judges
-whether the robot has stalled (`PlanResult.stalled`): stood still, oscillated in place, or not moved
+`step` also judges whether the robot has stalled (`PlanResult.stalled`): stood still, oscillated in place, or not moved
 while commanded to, for `stall_window_s` short of the goal.
 """
 from __future__ import annotations
@@ -264,10 +262,7 @@ class MppiOptimizer:
         # Smooth noise: Gaussian knots every few steps, linearly interpolated: [2, T, K].
         knots = torch.randn(2, self.knots_to_steps.shape[0], K, device=self.device, generator=self.generator)
         eps = (knots if s.noise_knot_every == 1 else torch.matmul(self.knots_to_steps.T, knots)).mul_(self.sigma)
-        samples = eps.add_(U.unsqueeze(-1))
-        if s.escape_samples and K > 2:
-            samples[:, :, :2] = self._escape_controls(yaw0, reference, nu)
-        V = limit_controls(samples, self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
+        V = limit_controls(eps.add_(U.unsqueeze(-1)), self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
         eps = V - U.unsqueeze(-1)  # the noise that survived the limits
 
         cost = self._cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
@@ -294,25 +289,6 @@ class MppiOptimizer:
         if plan:
             result = self._plan(V, cost, best, U, origin, yaw0, mu_map, nu, mu_now, reference, t0)
         return command, result
-
-    def _escape_controls(self, yaw0: float, reference: Reference, nu: float) -> torch.Tensor:
-        """[2, T, 2]: turning in place toward the reference heading, and driving down the reference
-        (pure pursuit of its points at mu = 1, turning as fast as nu lets)."""
-        s, T, dt = self.settings, self.T, self.dt
-        turn = torch.zeros(2, T)
-        turn[1] = math.copysign(s.omega_max, math.remainder(reference.yaw - yaw0, math.tau))
-        pursue = torch.zeros(2, T)
-        x = y = 0.0
-        yaw, points = yaw0, reference.xy.cpu().tolist()
-        rate = max(nu, 0.05) * dt
-        for t in range(T):
-            tx, ty = points[min(t + 3, T)]
-            error = math.remainder(math.atan2(ty - y, tx - x) - yaw, math.tau) if math.hypot(tx - x, ty - y) > 1e-3 else 0.0
-            omega = min(max(error / (3 * rate), -s.omega_max), s.omega_max)
-            v = s.v_max * max(0.0, math.cos(error))
-            pursue[0, t], pursue[1, t] = v, omega
-            x, y, yaw = x + dt * v * math.cos(yaw), y + dt * v * math.sin(yaw), yaw + rate * omega
-        return torch.stack((turn, pursue), -1).to(self.device)
 
     def _stall(self, now: float, x: float, y: float, yaw: float, command, short_of_goal: bool) -> str:
         """Why the robot has stalled over the last stall_window_s, or "" (see the settings)."""

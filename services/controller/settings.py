@@ -36,9 +36,6 @@ class ControllerSettings(ServiceSettings):
     # Threads of the fused pass and of torch's intra-op pool (set process-wide when the optimizer is
     # built); None: torch's count as it stands (the service's CPU budget, common.cpu).
     threads: Optional[int] = Field(None, ge=1)
-    # A few deterministic samples beside the random ones: turning in place toward the route, and
-    # driving down it. Random samples over a 3 s horizon rarely hold a full turn at low nu.
-    escape_samples: bool = True
 
     # ---------------------------------------------------------------- critics
     reference_speed: Optional[float] = Field(None, gt=0)  # m/s of the reference along the line to the goal; None: v_max

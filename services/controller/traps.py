@@ -1,6 +1,7 @@
 """`wayfast bench traps`: the optimizer and navigator (no Zenoh) in closed loop on synthetic grid worlds
 built round the local minima where MPPI stands still, against the same worlds with the controller as
-it was before it knew them (`BASELINE`), measured in the same run.
+it was before it knew them (`BASELINE`), measured in the same run; `--ablate` adds today's
+controller less one of its escapes at a time.
 
 Situations (each seeded, `WORLDS_PER_SITUATION` of each):
   ridge            a strip of low-traction ground (mu, nu ~0.3) across the whole way to the goal
@@ -41,9 +42,10 @@ STALL_YAW = 0.3  # rad
 OBSTACLE_MU = 0.0
 SUBSTEPS = 5
 
-# The controller before it knew these traps: no cost to go, no stall judge or escape samples, nu one
-# number per call.
-BASELINE = dict(q_cost_to_go=0.0, stall_window_s=0.0, escape_samples=False, map_nu=False)
+# The controller before it knew these traps: no cost to go, no stall judge, nu one number per call.
+BASELINE = dict(q_cost_to_go=0.0, stall_window_s=0.0, map_nu=False)
+# `--ablate`: today's controller less one of them at a time.
+ABLATIONS = {f"without {name}": {name: BASELINE[name]} for name in BASELINE}
 
 
 @dataclass
@@ -268,10 +270,11 @@ def plot(worlds: list[World], results: dict[str, list[Mission]], path: str) -> N
 
 
 def run(json_path: Optional[str] = None, worlds_per_situation: int = WORLDS_PER_SITUATION, samples: int = 2048,
-        threads: int = 1, png_path: Optional[str] = None) -> dict:
+        threads: int = 1, png_path: Optional[str] = None, ablate: bool = False) -> dict:
     worlds = suite(worlds_per_situation)
-    configs = {"wayfast": ControllerSettings(samples=samples, device="cpu", threads=threads),
-               "baseline": ControllerSettings(samples=samples, device="cpu", threads=threads, **BASELINE)}
+    variants = {"wayfast": {}, "baseline": BASELINE, **(ABLATIONS if ablate else {})}
+    configs = {name: ControllerSettings(samples=samples, device="cpu", threads=threads, **changes)
+               for name, changes in variants.items()}
     results: dict[str, list[Mission]] = {}
     for name, settings in configs.items():
         results[name] = []
@@ -287,12 +290,16 @@ def run(json_path: Optional[str] = None, worlds_per_situation: int = WORLDS_PER_
            "stalls_reported": ours["stalls_reported"], "stalls_silent": ours["stalls_silent"],
            "ms_per_step_p50": ours["ms_per_step_p50"], "samples": samples, "threads": threads,
            "by_situation": ours["by_situation"], "baseline": base,
+           "ablations": {name: _summary(results[name]) for name in variants if name.startswith("without")},
            "missions": {name: [{k: v for k, v in m.__dict__.items() if k not in ("ms_per_step", "path")} for m in ms]
                         for name, ms in results.items()}}
     print(f"\n{'situation':16s} {'wayfast':>8s} {'baseline':>9s}")
     for name in SITUATIONS:
         print(f"{name:16s} {ours['by_situation'][name]:8.2f} {base['by_situation'][name]:9.2f}")
     print(f"{'all':16s} {ours['success_rate']:8.2f} {base['success_rate']:9.2f}")
+    for name, summary in out["ablations"].items():
+        print(f"{name}: success {summary['success_rate']:.2f}, stalls {summary['stalls_reported']} reported "
+              f"{summary['stalls_silent']} silent; " + ", ".join(f"{k} {v:.2f}" for k, v in summary["by_situation"].items()))
     print(f"stalls: {ours['stalls_reported']} reported, {ours['stalls_silent']} silent "
           f"(baseline {base['stalls_reported']} / {base['stalls_silent']}); "
           f"{ours['ms_per_step_p50']:.1f} ms per step p50 (baseline {base['ms_per_step_p50']:.1f})")
@@ -300,5 +307,5 @@ def run(json_path: Optional[str] = None, worlds_per_situation: int = WORLDS_PER_
         with open(json_path, "w") as f:
             json.dump(out, f, indent=2)
     if png_path:
-        plot(worlds, results, png_path)
+        plot(worlds, {name: results[name] for name in ("wayfast", "baseline")}, png_path)
     return out

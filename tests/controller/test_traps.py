@@ -39,11 +39,17 @@ def test_each_trap_is_driven_through_to_the_goal(situation):
     assert m.stalls_silent == 0
 
 
-def test_the_plan_ends_inside_the_goal_radius_on_slow_ground():
-    w = world("slow_goal")
-    m = traps.run_mission(w, settings())
-    assert m.reached and m.final_distance <= w.tolerance
-    assert m.seconds < 30.0  # parked short, the old controller ran into the 30 s watchdog
+@pytest.mark.parametrize("baseline", [False, True])
+def test_the_plan_ends_inside_the_goal_radius_on_slow_ground(baseline):
+    """A goal 0.8 m ahead on mu 0.3 ground, within the horizon's reach (0.9 m): the plan ends inside
+    the goal's 0.3 m; the old controller's plan parked over half a metre short."""
+    s = settings(**traps.BASELINE) if baseline else settings()
+    optimizer = MppiOptimizer(s, "cpu")
+    grid = GridMuMap.from_array(np.full((81, 81), 0.3, np.float32), (-10.0, -10.0), 0.25)
+    for _ in range(15):
+        _, plan = optimizer.step((0.0, 0.0, 0.0), grid, (0.8, 0.0), 1.0, tolerance=0.3)
+    short = math.hypot(plan.trajectory[-1, 0] - 0.8, plan.trajectory[-1, 1])
+    assert (short > 0.5) if baseline else (short < 0.3), short
 
 
 def test_a_robot_that_cannot_move_is_reported_stalled_and_fails_long_before_the_watchdog():
