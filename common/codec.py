@@ -107,10 +107,12 @@ def _array_hook(payload, base: int):
             raise DecodeError(f"array dtype {dtype_str!r} not allowed")
         count = math.prod(shape)
         start = base + offset
-        if any(s < 0 for s in shape) or offset < 0 or start + count * dtype.itemsize > len(payload):
-            raise DecodeError(f"array of shape {shape} at offset {offset} overruns the payload")
-        if count == 0:
+        if any(s < 0 for s in shape) or offset < 0:
+            raise DecodeError(f"array of shape {shape} at offset {offset} is malformed")
+        if count == 0:  # no bytes: a message whose arrays are all empty has no array section at all
             return np.empty(shape, dtype)
+        if start + count * dtype.itemsize > len(payload):
+            raise DecodeError(f"array of shape {shape} at offset {offset} overruns the payload")
         return np.frombuffer(payload, dtype=dtype, count=count, offset=start).reshape(shape)
 
     return hook

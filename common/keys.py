@@ -19,6 +19,7 @@ GOAL = "goal"
 GOAL_STATUS = "goal/status"
 PERCEPTION_MODEL = "perception/model"
 ESTOP = "estop"
+ESTOP_STATE = "estop/state"  # the controller's latched e-stop, 2 Hz and on change
 CLOCK = "clock"
 TRUTH_POSE = "truth/pose"
 TRUTH_TRACTION = "truth/traction"
@@ -26,6 +27,7 @@ TRUTH_TERRAIN = "truth/terrain"
 TRUTH_MAP = "truth/map"
 SIM_EPISODE = "sim/episode"
 OPERATOR_IMAGE = "operator/image"
+OPERATOR_MAP = "operator/map"
 
 
 def health(service: str) -> str:
@@ -65,6 +67,7 @@ class Keys:
     goal_status = property(lambda self: self(GOAL_STATUS))
     perception_model = property(lambda self: self(PERCEPTION_MODEL))
     estop = property(lambda self: self(ESTOP))
+    estop_state = property(lambda self: self(ESTOP_STATE))
     clock = property(lambda self: self(CLOCK))
     all = property(lambda self: self("**"))
 

@@ -208,6 +208,25 @@ class OperatorImage(Message):
     model_id: str = ""
 
 
+@message("wayfast.OperatorMap")
+class OperatorMap(Message):
+    """What the controller remembers of the ground and the route it means to take, for the operator
+    across the field link (`operator/map`, about 1 Hz): its route memory as an 8-bit grey PNG, each
+    pixel round(mu * MU_LEVELS) or UNSEEN, row 0 at origin_y (rows along +y, cols along +x, cell
+    (0, 0) centred at (origin_x, origin_y)), and the route from the robot to the goal (world x, y)."""
+
+    MU_LEVELS: ClassVar[int] = 250
+    UNSEEN: ClassVar[int] = 255
+
+    png: bytes
+    rows: int = Field(gt=0)
+    cols: int = Field(gt=0)
+    origin_x: float
+    origin_y: float
+    resolution: float = Field(gt=0)
+    route: nd("float32", shape=(None, 2)) = Field(default_factory=lambda: np.zeros((0, 2), np.float32))
+
+
 # ---------------------------------------------------------------- controller
 @message("wayfast.CmdVel")
 class CmdVel(Message):

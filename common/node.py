@@ -14,8 +14,9 @@ the node keeps running.
 
 Each diagnostics message also carries the process's CPU use (`detail.cpu_percent`, percent of one
 core) and the target of each rate the service declared with `rate_target` (`detail.rate_targets_hz`,
-in wall Hz: a sim clock running at half real time halves them), so `wayfast status` can tell a
-service that keeps up from one that does not.
+in wall Hz: a sim clock running at half real time halves them) and the budget of each latency it
+declared with `latency_target` (`detail.latency_targets_ms`), so `wayfast status` and the operator's
+page can tell a service that keeps up from one that does not.
 """
 from __future__ import annotations
 
@@ -158,6 +159,7 @@ class Node:
         self._declared: list = []
         self._last_reject_log: dict[str, float] = {}
         self._rate_targets: dict[str, float] = {}
+        self._latency_targets: dict[str, float] = {}
         self._process = psutil.Process()
         self._process.cpu_percent(None)  # the first reading only starts the interval
         self._owns_session = session is None
@@ -319,6 +321,10 @@ class Node:
         """Declare what `rate` (a name in rates_hz, e.g. `pub/cmd_vel`) should reach, in node-clock Hz."""
         self._rate_targets[rate] = hz
 
+    def latency_target(self, latency: str, ms: float) -> None:
+        """Declare the budget of `latency` (a name in latencies_ms, e.g. `solve`), in milliseconds."""
+        self._latency_targets[latency] = ms
+
     def _clock_pace(self) -> float:
         """Node-clock seconds per wall second since the last call (1 on wall time; 0 while a sim is paused)."""
         wall0, node0 = self._pace_since
@@ -331,6 +337,8 @@ class Node:
         detail = {**self.detail, "cpu_percent": round(self._process.cpu_percent(None), 1)}
         if self._rate_targets:
             detail["rate_targets_hz"] = {k: round(hz * pace, 2) for k, hz in self._rate_targets.items()}
+        if self._latency_targets:
+            detail["latency_targets_ms"] = dict(self._latency_targets)
         self._diag.put(Diagnostics(service=self.service, status=self.status, rates_hz=rates,
                                    latencies_ms=lat, counters=counters, detail=detail))
 

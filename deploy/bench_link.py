@@ -5,7 +5,9 @@ A FieldRig runs the robot profile (sim, estimator, perception, controller) and t
 TLS, credentials and access control. The robot drives to a goal set with the operator CLI while
 a probe on the laptop counts what arrives. Figures:
 - goal_rtt_ms_p50: goal `get` round trips as the laptop's CLI makes them (through both routers);
-- state_hz_at_laptop, image_hz_at_laptop: state and operator view samples per second at the laptop;
+- state_hz_at_laptop, image_hz_at_laptop, map_hz_at_laptop: state, operator view (camera) and operator
+  map (the ground and route of the page's top-down view) samples per second at the laptop, and the
+  bytes of each view and map;
 - link_bytes_per_s: bytes per second both ways on the robot's link (interface counters);
 - capped: the same with the link limited by tc tbf (`--cap`, 2 Mbit/s by default): the operator
   view, sent droppable and at low priority, gives way while state keeps flowing.
@@ -22,7 +24,7 @@ from pathlib import Path
 
 from deploy.field_rig import FieldRig, Probe
 
-STATE, IMAGE, STATUS = "state", "operator/image", "goal/status"
+STATE, IMAGE, STATUS, MAP = "state", "operator/image", "goal/status", "operator/map"
 
 
 def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
@@ -37,9 +39,10 @@ def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
         raise RuntimeError(f"the laptop probe sent nothing for {seconds:.0f} s (exit code {probe.proc.poll()})\n"
                            f"{rig.log_tails()}")
     rate = lambda key: (last["counts"][key] - first["counts"][key]) / dt
-    image_bytes = (last["bytes"][IMAGE] - first["bytes"][IMAGE]) / max(1, last["counts"][IMAGE] - first["counts"][IMAGE])
+    size = lambda key: (last["bytes"][key] - first["bytes"][key]) / max(1, last["counts"][key] - first["counts"][key])
     return {"state_hz_at_laptop": rate(STATE), "image_hz_at_laptop": rate(IMAGE), "goal_status_hz": rate(STATUS),
-            "link_bytes_per_s": (rx1 - rx0 + tx1 - tx0) / seconds, "image_bytes": image_bytes}
+            "map_hz_at_laptop": rate(MAP), "link_bytes_per_s": (rx1 - rx0 + tx1 - tx0) / seconds,
+            "image_bytes": size(IMAGE), "map_bytes": size(MAP)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         "goal_round_trips": len(rtt_ms),
         "state_hz_at_laptop": open_link["state_hz_at_laptop"],
         "image_hz_at_laptop": open_link["image_hz_at_laptop"],
+        "map_hz_at_laptop": open_link["map_hz_at_laptop"],
         "link_bytes_per_s": open_link["link_bytes_per_s"],
         "capped": {"rate": args.cap, **capped},
         "open": open_link,
@@ -93,9 +97,11 @@ def print_table(r: dict) -> None:
     print(f"\n{'':24} {'open link':>12} {'capped ' + c['rate']:>14}")
     for name, key, fmt in (("state at laptop (Hz)", "state_hz_at_laptop", ".1f"),
                            ("operator view (Hz)", "image_hz_at_laptop", ".2f"),
+                           ("operator map (Hz)", "map_hz_at_laptop", ".2f"),
                            ("goal status (Hz)", "goal_status_hz", ".1f"),
                            ("link (kB/s, both ways)", "link_bytes_per_s", ".1f"),
-                           ("view image (kB)", "image_bytes", ".1f")):
+                           ("view image (kB)", "image_bytes", ".1f"),
+                           ("map (kB)", "map_bytes", ".1f")):
         scale = 1e-3 if "kB" in name else 1.0
         print(f"{name:24} {o[key] * scale:12{fmt}} {c[key] * scale:14{fmt}}")
     rtt = r["goal_rtt_ms_p50"]

@@ -105,7 +105,10 @@ def _service_line(name: str, s: dict, red) -> str:
     cpu = s["detail"].get("cpu_percent")
     targets = ", ".join(red(f"{t['rate']} {t['hz']:.1f}/{t['target_hz']:.0f} Hz" + (" LOW" if t["low"] else ""),
                             t["low"]) for t in s["targets"])
-    latencies = ", ".join(f"{k} {v:.0f} ms" for k, v in sorted(s["latencies_ms"].items()) if not k.startswith("sub/"))
+    budgets = s["detail"].get("latency_targets_ms") or {}
+    latencies = ", ".join(red(f"{k} {v:.0f}" + (f"/{budgets[k]:.0f}" if k in budgets else "") + " ms"
+                              + (" OVER" if v > budgets.get(k, float("inf")) else ""), v > budgets.get(k, float("inf")))
+                          for k, v in sorted(s["latencies_ms"].items()) if not k.startswith("sub/"))
     rates = ", ".join(f"{k} {v:.1f} Hz" for k, v in sorted(s["rates_hz"].items()))
     counters = ", ".join(f"{k}={v}" for k, v in sorted(s["counters"].items()) if v and not k.startswith("published/"))
     return (f"{name:<12} {'up' if s['up'] else 'DOWN':<6} {s['status'] or '-':<12} "

@@ -1,7 +1,8 @@
 """`make demo`: the whole stack in simulation drives the robot to a goal, with the learned model.
 
 Starts the sim profile's services (each its own process), prints the operator UI's address,
-runs one mission on a `mixed` world, and writes the outcome and a trajectory plot to out/demo/.
+runs one mission on a `mixed` world, and writes the outcome, a trajectory plot and screenshots of the
+operator page (desktop, tablet, phone) to out/demo/.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from common.keys import Keys
 from common.session import open_session
 from deploy.launcher import Launcher, interrupt_on_signals
 from deploy.mission import plot_missions, run_mission, wait_for_perception, wait_for_services
+from deploy.ui_shots import operator_screenshots
 
 
 def main(argv=None) -> int:
@@ -63,6 +65,9 @@ def main(argv=None) -> int:
         print(f"time {result.time_s:.1f} s, path {result.path_length_m:.1f} m for {result.straight_m:.1f} m "
               f"straight, final distance {result.final_distance_m:.2f} m, collisions {result.collisions}")
         print(f"trajectory plot: {out / 'trajectory.png'}; figures: {out / 'result.json'}")
+        shots = operator_screenshots(f"http://127.0.0.1:8080/?token={token}", out)
+        if shots:
+            print("operator page:", ", ".join(str(p) for p in shots))
         return 0 if result.success else 2
     finally:
         session.close()

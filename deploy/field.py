@@ -7,7 +7,8 @@
   run as Zenoh clients, so all their traffic passes the router and its access control;
 - access control on the router: only the `operator` user may put or query `goal`, `estop` and
   `perception/model`; the robot's own services (user `robot`) may not; the operator may watch but
-  never publish what the robot produces (`cmd_vel`, sensors, state, maps); unknown users nothing;
+  never publish what the robot produces (`cmd_vel`, sensors, state, maps, the latched `estop/state`,
+  the `operator/*` views); unknown users nothing;
 - laptop: a router of its own, the laptop's one link to the robot: it connects over TLS as
   `operator` (checking the robot's certificate) and keeps retrying while the robot is away; the
   gateway and the operator CLI are its clients (with the operator's credentials: a router that
@@ -29,7 +30,8 @@ LINK_SNDBUF = 32 * 1024
 COMMAND_KEYS = ["wayfast/*/goal", "wayfast/*/estop", "wayfast/*/perception/model"]
 # What only the robot itself produces: the operator may watch it, never inject it.
 ROBOT_KEYS = ["wayfast/*/cmd_vel", "wayfast/*/sensors/**", "wayfast/*/state", "wayfast/*/traversability",
-              "wayfast/*/clock", "wayfast/*/truth/**", "wayfast/*/plan"]
+              "wayfast/*/clock", "wayfast/*/truth/**", "wayfast/*/plan", "wayfast/*/estop/state",
+              "wayfast/*/operator/**"]
 
 
 def access_control(operator: str = "operator", robot: str = "robot") -> dict:
@@ -76,7 +78,8 @@ def write_profiles(secrets: str | Path, robot_address: str, out: str | Path | No
               "zenoh": {"mode": "client", "connect": [f"tcp/127.0.0.1:{local_port}"], **operator},
               "services": ["router", "gateway"], "router": {"zenoh": link},
               "gateway": {"subscribe_rgbd": False,
-                          "record_keys": ["state", "plan", "goal/**", "estop", "operator/image", "diagnostics/**"]}}
+                          "record_keys": ["state", "plan", "goal/**", "estop", "estop/state", "operator/**",
+                                          "diagnostics/**"]}}
     robot_path, laptop_path = out / "robot-field.yaml", out / "laptop-field.yaml"
     robot_path.write_text("# made by `wayfast certs --profiles`\n" + yaml.safe_dump(robot, sort_keys=False))
     laptop_path.write_text("# made by `wayfast certs --profiles`\n" + yaml.safe_dump(laptop, sort_keys=False))

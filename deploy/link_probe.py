@@ -23,11 +23,12 @@ from typing import Optional
 from common import keys as K
 from common.codec import DecodeError, decode
 from common.config import ZenohSettings
-from common.messages import Diagnostics, GoalRequest, GoalStatus, OperatorImage, State
+from common.messages import Diagnostics, Estop, GoalRequest, GoalStatus, OperatorImage, OperatorMap, State
 from common.node import QueryError
 from common.session import open_session
 
-WATCHED = {K.STATE: State, K.OPERATOR_IMAGE: OperatorImage, K.GOAL_STATUS: GoalStatus}
+WATCHED = {K.STATE: State, K.OPERATOR_IMAGE: OperatorImage, K.GOAL_STATUS: GoalStatus, K.OPERATOR_MAP: OperatorMap,
+           K.ESTOP_STATE: Estop}
 
 
 class Timeline:

@@ -18,4 +18,4 @@ gateway:
   host: 127.0.0.1        # 0.0.0.0 to serve other machines
   port: 8080
   subscribe_rgbd: false  # across the field link: the robot's small operator/image, not full frames and maps
-  record_keys: [state, plan, "goal/**", estop, operator/image, "diagnostics/**", "health/**"]
+  record_keys: [state, plan, "goal/**", estop, estop/state, "operator/**", "diagnostics/**", "health/**"]

@@ -1,4 +1,5 @@
-"""Wires the optimizer and navigator to Zenoh: state, traversability and estop in; cmd_vel, plan and goal status out.
+"""Wires the optimizer and navigator to Zenoh: state, traversability and estop in; cmd_vel, plan, goal status, the
+latched e-stop (`estop/state`) and the operator's top-down view (`operator/map`) out.
 
 A command planned on a map carries that map's camera-frame stamp (CmdVel.source_stamp), and the
 node's diagnostics report the frame-to-command latency (`latencies_ms.frame_to_cmd`, node clock at
@@ -10,11 +11,13 @@ from __future__ import annotations
 import threading
 from typing import NamedTuple, Optional
 
+import cv2
 import numpy as np
 import zenoh
 
 from common import keys
-from common.messages import CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, Plan, State, TraversabilityMap
+from common.messages import (CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, OperatorMap, Plan, State,
+                             TraversabilityMap)
 from common.node import Node
 from services.controller.behaviour import Navigator
 from services.controller.maps import MuMap
@@ -40,6 +43,20 @@ def plan_message(p: PlanResult) -> Plan:
                 cost_min=p.cost_min, cost_mean=p.cost_mean, solve_ms=p.solve_ms, samples=p.samples)
 
 
+def operator_map(mu: np.ndarray, remembered: np.ndarray, origin, resolution: float,
+                 route: Optional[np.ndarray] = None) -> OperatorMap:
+    """The remembered ground as OperatorMap's 8-bit PNG (unseen cells UNSEEN), with the route."""
+    levels = np.round(np.clip(mu, 0.0, 1.0) * OperatorMap.MU_LEVELS).astype(np.uint8)
+    levels[~remembered] = OperatorMap.UNSEEN
+    ok, png = cv2.imencode(".png", levels)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    rows, cols = mu.shape
+    return OperatorMap(png=png.tobytes(), rows=rows, cols=cols, origin_x=float(origin[0]), origin_y=float(origin[1]),
+                       resolution=resolution,
+                       route=np.zeros((0, 2), np.float32) if route is None else np.asarray(route, np.float32))
+
+
 class ControllerApp:
     def __init__(self, node: Node):
         s: ControllerSettings = node.settings
@@ -49,7 +66,7 @@ class ControllerApp:
         self._map: Optional[MapInUse] = None
         self._stopped_for_stale_map = False
         self._stalled = False
-        self._estop = False
+        self._estop = Estop(engaged=False, source="controller", reason="not engaged since the controller started")
         self._estop_lock = threading.Lock()
 
         self.cmd = node.publisher(keys.CMD_VEL, CmdVel, express=True)
@@ -58,6 +75,10 @@ class ControllerApp:
         self.plan = node.publisher(keys.PLAN, Plan, drop_when_congested=True, priority=zenoh.Priority.DATA_LOW)
         self.goal_status = node.publisher(keys.GOAL_STATUS, GoalStatus, drop_when_congested=True,
                                           priority=zenoh.Priority.DATA_HIGH)
+        # The latch this controller holds, so every operator's page knows it from its first second.
+        self.estop_state = node.publisher(keys.ESTOP_STATE, Estop, priority=zenoh.Priority.DATA_HIGH)
+        self.operator_map = node.publisher(keys.OPERATOR_MAP, OperatorMap, drop_when_congested=True,
+                                           priority=zenoh.Priority.DATA_LOW)
         self.state = node.latest(keys.STATE, State)
         self.map_inbox = node.latest(keys.TRAVERSABILITY, TraversabilityMap)
         node.subscribe(keys.ESTOP, Estop, self._on_estop)
@@ -66,7 +87,12 @@ class ControllerApp:
         node.thread(self._prepare_maps, name="maps")
         node.every(1.0 / s.control_rate_hz, self._control, name="control")
         node.rate_target(f"pub/{keys.CMD_VEL}", s.control_rate_hz)
+        node.latency_target("solve", 1e3 / s.control_rate_hz)
+        node.latency_target("frame_to_cmd", s.frame_to_cmd_budget_ms)
         node.every(1.0 / s.status_rate_hz, self._publish_status, name="goal_status")
+        node.every(1.0 / s.status_rate_hz, self._publish_estop, name="estop_state")
+        if s.operator_map_hz > 0:
+            node.every(1.0 / s.operator_map_hz, self._publish_operator_map, name="operator_map")
         node.log.info("MPPI on %s: K=%d T=%d dt=%.2f", self.optimizer.device, self.optimizer.K, s.horizon, s.dt)
 
     # ------------------------------------------------------------------ inputs
@@ -85,13 +111,30 @@ class ControllerApp:
 
     def _on_estop(self, msg: Estop) -> None:
         with self._estop_lock:
-            changed = self._estop != msg.engaged
-            self._estop = msg.engaged
+            changed = self._estop.engaged != msg.engaged
+            if changed:
+                self._estop = Estop(engaged=msg.engaged, source=msg.source, reason=msg.reason)
+        if msg.engaged:
+            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
         if changed:
             self.node.log.warning("estop %s by %s: %s", "ENGAGED" if msg.engaged else "released",
                                   msg.source or "?", msg.reason)
-        if msg.engaged:
-            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+            self._publish_estop()
+
+    def _publish_estop(self) -> None:
+        with self._estop_lock:
+            latched = self._estop
+        self.estop_state.put(Estop(engaged=latched.engaged, source=latched.source, reason=latched.reason))
+
+    def _publish_operator_map(self) -> None:
+        ground = self.optimizer.remembered_ground()
+        if ground is None:
+            return
+        route, goal, state = self.optimizer.route, self.navigator.goal, self.state.get()
+        line = None
+        if route is not None and goal is not None and state is not None and self.navigator.status == "active":
+            line = route.polyline((state.pose.x, state.pose.y), (goal.x, goal.y), 4 * self.settings.route_memory_size)
+        self.operator_map.put(operator_map(*ground, line))
 
     def _on_operator(self, alive: bool) -> None:
         if alive:
@@ -116,7 +159,7 @@ class ControllerApp:
     def _control(self) -> None:
         now = self.node.clock.now()
         with self._estop_lock:
-            estop = self._estop
+            estop = self._estop.engaged
         in_use = self._map
         try:
             d = self.navigator.tick(now, self.state.get(), self.state.age(), in_use and in_use.lookup,

@@ -174,6 +174,12 @@ class MppiOptimizer:
         # One snapshot, swapped in whole: maps are folded on their own thread while the control thread plans.
         self._route_cells = (m.mu.copy(), remembered, m.origin.copy(), m.resolution, stamp)
 
+    def remembered_ground(self) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
+        """The route memory as last folded: mu [rows, cols], which cells are remembered, the world (x, y)
+        of cell (0, 0) and the resolution (None before the first map, or without a route)."""
+        cells = self._route_cells
+        return None if cells is None else cells[:4]
+
     def update_route(self, goal, xy, tolerance: Optional[float] = None) -> Optional[CostToGo]:
         """The time-to-goal field over the route memory, recomputed for a new goal or every route_every_s;
         for the same goal, the last route from xy is kept unless another is clearly faster."""

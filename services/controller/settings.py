@@ -110,6 +110,12 @@ class ControllerSettings(ServiceSettings):
     # ---------------------------------------------------------------- node
     control_rate_hz: float = Field(10.0, ge=10, le=20)
     status_rate_hz: float = Field(2.0, gt=0)
+    # The operator's top-down view (`operator/map`): the route's memory and the route, a few kB each
+    # (an 8-bit PNG) across the field link; 0 = not published.
+    operator_map_hz: float = Field(1.0, ge=0)
+    # The budget the operator's page holds frame_to_cmd against (camera frame to the command planned
+    # on its map); solve_ms is held against the control period.
+    frame_to_cmd_budget_ms: float = Field(250.0, gt=0)
     cpu_threads: int = Field(2, ge=1)
 
     def resolved_samples(self, device: str) -> int:

@@ -5,6 +5,11 @@ counter; an asyncio loop on its own thread turns new versions into websocket pus
 `push_rate_hz` (camera frames JPEG-encoded once per frame, off the loop). Each browser gets the
 newest of every topic when it is ready for more, so a slow browser skips frames instead of
 queueing them, and nothing on the web side can stall the Zenoh side.
+
+History every page gets on connecting (services.gateway.history): the trail, kept from each state,
+and the ground the controller saw, each `operator/map` pasted on world tiles. Both travel in slots
+of their own ("trail:<chunk>", "tile:<col>:<row>"), so a page is sent only the chunk or tiles that
+changed. A sim clock that jumps back (a new episode) starts both over.
 """
 from __future__ import annotations
 
@@ -25,16 +30,19 @@ import zenoh
 from aiohttp import WSMsgType, web
 
 from common import keys as K
+from common.colours import mu_rgb, mu_stops
 from common.messages import (Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, ModelReply, ModelRequest,
-                             OperatorImage, Plan, RgbdFrame, State, TraversabilityMap)
+                             OperatorImage, OperatorMap, Plan, RgbdFrame, State, TraversabilityMap)
 from common.node import Node, QueryError
 from services.gateway.auth import CLIENT, Auth, resolve_token
+from services.gateway.history import GroundMosaic, Trail
 from services.gateway.recorder import Recorder
 from services.gateway.settings import GatewaySettings
 
 STATIC = Path(__file__).resolve().parent / "static"
 IMAGES = ("camera", "traversability", "operator_image")
 PUSH_JITTER = 0.25  # fraction of the push period a topic may come early and still be sent at once
+CLOCK_JUMP_S = 1.0  # a state stamp this far behind the last one: a new sim episode, another history
 log = logging.getLogger("wayfast.gateway")
 
 
@@ -45,14 +53,9 @@ def frame(header: dict, data: bytes) -> bytes:
 
 
 def mu_overlay_png(mu: np.ndarray) -> bytes:
-    """mu in [0, 1] as a translucent red (0, stuck) to green (1, free) PNG."""
-    m = np.clip(np.nan_to_num(mu, nan=0.0), 0.0, 1.0)
-    bgra = np.empty(m.shape + (4,), np.uint8)
-    bgra[..., 0] = 0
-    bgra[..., 1] = (255 * m).astype(np.uint8)
-    bgra[..., 2] = (255 * (1 - m)).astype(np.uint8)
-    bgra[..., 3] = 170
-    ok, png = cv2.imencode(".png", bgra)
+    """mu in [0, 1] in the operator's colours (common.colours), opaque: the page blends it at the
+    opacity the operator picks."""
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(mu_rgb(mu)[..., ::-1]))
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return png.tobytes()
@@ -115,9 +118,15 @@ class Gateway:
         self.auth = Auth(self.token, settings.session_ttl_s)
 
         self.topics = {name: Topic() for name in ("state", "plan", "goal_status", "traversability", "camera",
-                                                  "operator_image", "estop")}
+                                                  "operator_image", "estop", "trail", "ground")}
         t = self.topics
-        self.state = node.latest(K.STATE, State, t["state"].bump)
+        self.trail = Trail(settings.trail_spacing, settings.trail_chunk, settings.trail_max_points)
+        self.mosaic = GroundMosaic(settings.ground_tile, settings.ground_max_tiles)
+        self._route: list = []
+        self._last_state_stamp = -np.inf
+        self._history_reset = False  # set on Zenoh's side, acted on by the loop (which owns the mosaic)
+        self._old_ground = 0  # operator/map versions up to this one are of the world before the reset
+        self.state = node.latest(K.STATE, State, self._on_state)
         self.plan = node.latest(K.PLAN, Plan, t["plan"].bump)
         self.goal_status = node.latest(K.GOAL_STATUS, GoalStatus, t["goal_status"].bump)
         self.traversability = (node.latest(K.TRAVERSABILITY, TraversabilityMap, t["traversability"].bump)
@@ -125,7 +134,9 @@ class Gateway:
         # The camera: the robot's compressed operator view when it sends one, else full frames (LAN only).
         self.operator_image = node.latest(K.OPERATOR_IMAGE, OperatorImage, t["operator_image"].bump)
         self.camera = node.latest(K.RGBD, RgbdFrame, t["camera"].bump) if settings.subscribe_rgbd else None
-        self.estop_seen = node.latest(K.ESTOP, Estop, t["estop"].bump)
+        self.operator_map = node.latest(K.OPERATOR_MAP, OperatorMap, t["ground"].bump)
+        # The e-stop as the controller latched it (what the robot does), not the last press anyone sent.
+        self.estop_state = node.latest(K.ESTOP_STATE, Estop, t["estop"].bump)
         self._estop_pub = node.publisher(K.ESTOP, Estop, priority=zenoh.Priority.REAL_TIME, express=True)
 
         self._health_lock = threading.Lock()
@@ -160,6 +171,17 @@ class Gateway:
             self.start_recording("startup")
 
     # ------------------------------------------------------------------ zenoh side (never blocks)
+    def _on_state(self, msg: State) -> None:
+        if msg.header.stamp < self._last_state_stamp - CLOCK_JUMP_S:
+            self.trail.clear()
+            self._old_ground = self.topics["ground"].version + 1  # and the bump that tells the loop
+            self._history_reset = True
+            self.topics["ground"].bump()
+        self._last_state_stamp = msg.header.stamp
+        if self.trail.add(msg.pose.x, msg.pose.y, msg.mu):
+            self.topics["trail"].bump()
+        self.topics["state"].bump()
+
     def _on_diagnostics(self, msg: Diagnostics) -> None:
         with self._health_lock:
             self.diagnostics[msg.service] = (msg, time.time())
@@ -188,6 +210,7 @@ class Gateway:
                             # what the page shows as numbers: CPU use, the declared rate targets, latencies
                             "cpu_percent": detail.get("cpu_percent"),
                             "rate_targets_hz": detail.get("rate_targets_hz") or {},
+                            "latency_targets_ms": detail.get("latency_targets_ms") or {},
                             "latencies_ms": {k: round(v, 1) for k, v in diag.latencies_ms.items()} if diag else {},
                             "detail": {k: str(v) for k, v in detail.items()}})
             return out
@@ -323,13 +346,20 @@ class Gateway:
     async def _index(self, request: web.Request) -> web.StreamResponse:
         return web.FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
+    def _estop_json(self) -> Optional[dict]:
+        """The latched e-stop as the controller last reported it, and how long ago (None: never heard)."""
+        estop, topic = self.estop_state.get(), self.topics["estop"]
+        if estop is None:
+            return None
+        return {"type": "estop", "engaged": estop.engaged, "source": estop.source, "reason": estop.reason,
+                "age_s": round(time.time() - topic.received, 1)}
+
     def _status(self) -> dict:
         state, goal = self.state.get(), self.goal_status.get()
-        estop = self.estop_seen.get()
         return {"robot": self.settings.robot, "online": self.online(),
                 "state": state_json(state) if state else None,
                 "goal_status": goal_status_json(goal) if goal else None,
-                "estop": {"engaged": estop.engaged, "source": estop.source, "reason": estop.reason} if estop else None,
+                "estop": self._estop_json(),
                 "health": self.health(), "recording": self.recording(), "commands": list(self.commands)[-10:]}
 
     async def _api_status(self, request: web.Request) -> web.Response:
@@ -452,6 +482,7 @@ class Gateway:
                 self._version += 1
                 for name, payload in updates.items():
                     self._latest[name] = (self._version, payload)
+                self._prune()
                 async with self._changed:
                     self._changed.notify_all()
             try:
@@ -472,15 +503,22 @@ class Gateway:
             return {name: json.dumps(plan_json(m, s.max_rollouts_shown))}
         if name == "goal_status" and (m := self.goal_status.get()) is not None:
             return {name: json.dumps(goal_status_json(m))}
-        if name == "estop" and (m := self.estop_seen.get()) is not None:
-            return {name: json.dumps({"type": "estop", "engaged": m.engaged, "source": m.source, "reason": m.reason})}
+        if name == "estop" and (m := self._estop_json()) is not None:
+            return {name: json.dumps(m)}
+        if name == "trail":
+            first = self.trail.first
+            return {f"trail:{k}": json.dumps({"type": "trail", "chunk": k, "first": first, "points": points})
+                    for k, points in self.trail.take_changed().items()}
+        if name == "ground":
+            return await self._blocking(self._encode_ground, self.operator_map.get())
         if name == "operator_image" and (m := self.operator_image.get()) is not None:
             # Already JPEG on the robot: forwarded as is.
             out = {"camera": frame({"type": "camera", "stamp": m.source_stamp or m.header.stamp, "width": m.width,
                                     "height": m.height, "source": "operator/image"}, m.jpeg)}
             if m.overlay_jpeg:
                 out["overlay_image"] = frame({"type": "traversability", "kind": "image", "stamp": m.header.stamp,
-                                              "model_id": m.model_id, "source": "operator/image"}, m.overlay_jpeg)
+                                              "source_stamp": m.source_stamp, "model_id": m.model_id,
+                                              "source": "operator/image"}, m.overlay_jpeg)
             return out
         if name == "camera" and self.camera is not None and (m := self.camera.get()) is not None \
                 and not self._operator_image_fresh():
@@ -491,17 +529,49 @@ class Gateway:
         if name == "traversability" and self.traversability is not None and (m := self.traversability.get()) is not None:
             png = await self._blocking(mu_overlay_png, m.mu)
             rows, cols = m.mu.shape
-            header = {"type": "traversability", "kind": m.kind, "stamp": m.header.stamp, "model_id": m.model_id,
+            header = {"type": "traversability", "kind": m.kind, "stamp": m.header.stamp,
+                      "source_stamp": m.source_stamp, "model_id": m.model_id,
                       "rows": rows, "cols": cols, "mean_mu": float(np.mean(m.mu)), "inference_ms": m.inference_ms}
             if m.kind == "bev":
                 header.update(origin_x=m.origin_x, origin_y=m.origin_y, resolution=m.resolution)
             return {"bev" if m.kind == "bev" else "overlay_image": frame(header, png)}
         return {}
 
+    def _encode_ground(self, m: Optional[OperatorMap]) -> dict[str, str | bytes]:
+        """Paste the newest operator/map into the mosaic: the tiles it changed, and the index of all
+        tiles with the route (pages drop tiles no longer in it). Runs off the loop, one at a time."""
+        if self._history_reset:
+            self._history_reset = False
+            self.mosaic.clear()
+            self._route = []
+        out: dict[str, str | bytes] = {}
+        if m is not None and self.topics["ground"].version > self._old_ground:
+            levels = cv2.imdecode(np.frombuffer(m.png, np.uint8), cv2.IMREAD_UNCHANGED)
+            if levels is None or levels.dtype != np.uint8 or levels.shape != (m.rows, m.cols):
+                self.node.reject(K.OPERATOR_MAP, f"png is not an 8-bit {m.rows}x{m.cols} image")
+            else:
+                for key in self.mosaic.add(levels, m.origin_x, m.origin_y, m.resolution):
+                    x, y = self.mosaic.corner(key)
+                    header = {"type": "tile", "id": f"{key[0]}:{key[1]}", "x": x, "y": y,
+                              "resolution": self.mosaic.resolution, "size": self.mosaic.tile}
+                    out[f"tile:{key[0]}:{key[1]}"] = frame(header, self.mosaic.rgba_png(key))
+            self._route = np.round(m.route.astype(np.float64), 2).tolist()
+        out["ground"] = json.dumps({"type": "ground", "tiles": [f"{i}:{j}" for i, j in self.mosaic.tiles],
+                                    "route": self._route})
+        return out
+
+    def _prune(self) -> None:
+        """Forget the slots of tiles the mosaic dropped and of trail chunks the trail dropped."""
+        tiles, first = {f"tile:{i}:{j}" for i, j in self.mosaic.tiles}, self.trail.first
+        for slot in [k for k in self._latest if k.startswith(("tile:", "trail:"))]:
+            if (slot.startswith("tile:") and slot not in tiles) or (slot.startswith("trail:") and int(slot[6:]) < first):
+                del self._latest[slot]
+
     def _meta(self) -> dict:
-        t = self.topics["state"]
+        t, e = self.topics["state"], self.topics["estop"]
         return {"type": "meta", "robot": self.settings.robot, "online": self.online(),
                 "state_age_s": round(time.time() - t.received, 1) if t.version else None,
+                "estop_age_s": round(time.time() - e.received, 1) if e.version else None,
                 "health": self.health(), "recording": self.recording(), "commands": list(self.commands)[-10:]}
 
     async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
@@ -512,7 +582,7 @@ class Gateway:
         log.info("websocket from %s", client)
         await ws.send_str(json.dumps({"type": "hello", "robot": self.settings.robot,
                                       "offline_after_s": self.settings.offline_after_s,
-                                      "push_rate_hz": self.settings.push_rate_hz}))
+                                      "push_rate_hz": self.settings.push_rate_hz, "mu_colours": mu_stops(11)}))
         sender = asyncio.get_running_loop().create_task(self._send_updates(ws))
         try:
             async for msg in ws:

@@ -25,6 +25,13 @@ class GatewaySettings(ServiceSettings):
     jpeg_quality: int = Field(75, ge=10, le=100)
     camera_max_width: int = Field(640, ge=64)  # larger frames are downscaled before JPEG
     max_rollouts_shown: int = Field(32, ge=0)
+    # What every page is sent on connecting (a reload, a second operator): the trail driven and the
+    # ground the controller saw (its `operator/map`), pasted on world tiles.
+    trail_spacing: float = Field(0.1, gt=0)  # m between kept trail points
+    trail_chunk: int = Field(200, ge=2)  # points per trail message; only the newest chunk is re-sent
+    trail_max_points: int = Field(20000, ge=2)  # the oldest go beyond this (2 km at 0.1 m)
+    ground_tile: int = Field(64, ge=8)  # cells per side of a ground tile (16 m at the route memory's 0.25 m)
+    ground_max_tiles: int = Field(400, ge=1)  # the least recently updated go beyond this
     query_timeout_s: float = Field(3.0, gt=0)  # goal queries to the robot
     model_timeout_s: float = Field(30.0, gt=0)  # model list/swap (loading a checkpoint takes a while)
     max_upload_mb: float = Field(200.0, gt=0)  # checkpoint uploads

@@ -23,6 +23,7 @@ import zenoh
 
 from common import cpu
 from common import keys as K
+from common.colours import mu_rgb
 from common.geometry import PinholeCamera
 from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
                              TraversabilityMap)
@@ -234,13 +235,13 @@ class PerceptionApp:
 
 def operator_image(rgb: np.ndarray, mu: np.ndarray, width: int, quality: int, stamp: float,
                    model_id: str) -> OperatorImage:
-    """Camera and traversability overlay (red = mu 0, green = mu 1) as small JPEGs."""
+    """The camera and mu in the operator's colours (common.colours; the page blends them at the
+    opacity its operator picks) as small JPEGs."""
     h, w = rgb.shape[:2]
     size = (width, max(1, round(h * width / w)))
     small = cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
     mu_small = cv2.resize(np.ascontiguousarray(mu, np.float32), size, interpolation=cv2.INTER_AREA)
-    tint = np.stack([255 * (1 - mu_small), 255 * mu_small, np.zeros_like(mu_small)], axis=-1)
-    overlay = (0.55 * small + 0.45 * tint).astype(np.uint8)
+    overlay = mu_rgb(mu_small)
     params = [cv2.IMWRITE_JPEG_QUALITY, quality]
     ok1, jpeg = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), params)
     ok2, ov = cv2.imencode(".jpg", cv2.cvtColor(overlay, cv2.COLOR_RGB2BGR), params)

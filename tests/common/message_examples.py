@@ -51,6 +51,9 @@ STRATEGIES = {
     m.OperatorImage: st.builds(m.OperatorImage, header=headers, jpeg=st.binary(max_size=64),
                                overlay_jpeg=st.none() | st.binary(max_size=64), width=st.integers(1, 4000),
                                height=st.integers(1, 4000), source_stamp=st.floats(0, 1e9), model_id=text),
+    m.OperatorMap: st.integers(0, 4).flatmap(lambda n: st.builds(
+        m.OperatorMap, header=headers, png=st.binary(max_size=64), rows=st.integers(1, 400), cols=st.integers(1, 400),
+        origin_x=finite, origin_y=finite, resolution=st.floats(0.01, 5), route=arrays("float32", (n, 2)))),
     m.CmdVel: st.builds(m.CmdVel, header=headers, v=finite, omega=finite,
                         mode=st.sampled_from(["tracking", "recovery", "stopped"]),
                         source_stamp=st.none() | st.floats(0, 1e9)),

@@ -171,3 +171,12 @@ def test_unencodable_content_raises_encode_error():
 
     with pytest.raises(EncodeError):
         encode(m.ModelReply(ok=True, models=[m.ModelInfo(name="x", kind="builtin", card={"n": 2**70})]))
+
+
+def test_a_message_whose_only_array_is_empty_round_trips():
+    # Empty arrays take no bytes, so such a payload ends with its document (no array section, no padding).
+    msg = m.OperatorMap(png=b"\x89PNG", rows=1, cols=3, origin_x=0.0, origin_y=0.0, resolution=0.25,
+                        route=np.zeros((0, 2), np.float32))
+    payload = encode(msg)
+    back = decode(payload, m.OperatorMap)
+    assert back.route.shape == (0, 2) and back.route.dtype == np.float32 and back.png == b"\x89PNG"

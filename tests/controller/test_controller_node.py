@@ -1,4 +1,4 @@
-"""The controller node over real Zenoh on loopback: goals, stale inputs, estop latching."""
+"""The controller node over real Zenoh on loopback: goals, stale inputs, estop latching, the operator's views."""
 import threading
 import time
 
@@ -8,7 +8,7 @@ import pytest
 from common import keys
 from common.config import ServiceSettings, ZenohSettings
 from common.messages import CmdVel, Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, Plan, Pose3, State
-from common.messages import TraversabilityMap
+from common.messages import OperatorMap, TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from controller_sim import bev_message, image_message
@@ -28,11 +28,15 @@ class Peer:
         self.plans: list[Plan] = []
         self.statuses: list[GoalStatus] = []
         self.diagnostics: list[Diagnostics] = []
+        self.estop_states: list[tuple[float, Estop]] = []
+        self.operator_maps: list[OperatorMap] = []
         self.map_sources: list[float] = []  # source_stamp of every map sent
         self.node.subscribe(keys.CMD_VEL, CmdVel, lambda m: self.cmds.append((time.time(), m)))
         self.node.subscribe(keys.PLAN, Plan, self.plans.append)
         self.node.subscribe(keys.GOAL_STATUS, GoalStatus, self.statuses.append)
         self.node.subscribe(keys.diagnostics("controller"), Diagnostics, self.diagnostics.append)
+        self.node.subscribe(keys.ESTOP_STATE, Estop, lambda m: self.estop_states.append((time.time(), m)))
+        self.node.subscribe(keys.OPERATOR_MAP, OperatorMap, self.operator_maps.append)
         self.maps_on = threading.Event()
         self.maps_on.set()
         self.feeding = threading.Event()
@@ -153,6 +157,55 @@ def test_estop_latches_until_released(stack):
     assert all(c.v == 0.0 and c.omega == 0.0 for t, c in peer.cmds[-5:])
     peer.estop.put(Estop(engaged=False, source="test"))
     assert peer.wait_for(lambda: moving(peer))
+
+
+def test_the_latched_estop_is_published_from_the_start_and_at_once_on_change(stack):
+    app, peer = stack
+    # Before anyone pressed anything, the latch is known: released.
+    assert peer.wait_for(lambda: peer.estop_states, timeout=2.0)
+    assert not peer.estop_states[-1][1].engaged and peer.estop_states[-1][1].source == "controller"
+    pressed = time.time()
+    peer.estop.put(Estop(engaged=True, source="test", reason="button"))
+    assert peer.wait_for(lambda: peer.estop_states[-1][1].engaged, timeout=1.0)
+    first = next(t for t, m in peer.estop_states if m.engaged)
+    assert first - pressed < 1.0 / app.settings.status_rate_hz  # on the change, not at the next period
+    assert peer.estop_states[-1][1].reason == "button" and peer.estop_states[-1][1].source == "test"
+    n = len(peer.estop_states)
+    assert peer.wait_for(lambda: len(peer.estop_states) >= n + 2, timeout=2.0)  # and again, periodically
+    assert all(m.engaged for _, m in peer.estop_states[n:])
+    peer.estop.put(Estop(engaged=False, source="test"))
+    assert peer.wait_for(lambda: not peer.estop_states[-1][1].engaged, timeout=1.0)
+
+
+def test_operator_map_holds_the_remembered_ground_and_the_route(stack):
+    import cv2
+
+    app, peer = stack
+    # A wall of mu 0 across x = 2..2.5 m, y in [-1.5, 1.5] on free ground: the route goes round it.
+    wall = lambda x, y: np.where((x > 2.0) & (x < 2.5) & (np.abs(y) < 1.5), 0.0, 1.0).astype(np.float32)
+    peer.traversability = image_message(wall, Pose3())
+    assert peer.goal(action="set", x=5.0, y=0.0).accepted
+    assert peer.wait_for(lambda: any(len(m.route) > 2 for m in peer.operator_maps), timeout=5.0)
+    m = next(m for m in reversed(peer.operator_maps) if len(m.route) > 2)
+    levels = cv2.imdecode(np.frombuffer(m.png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert levels.shape == (m.rows, m.cols) and levels.dtype == np.uint8
+
+    def level_at(x, y):
+        col, row = round((x - m.origin_x) / m.resolution), round((y - m.origin_y) / m.resolution)
+        return int(levels[row, col])
+
+    assert level_at(2.25, 0.0) == 0  # the wall, seen: mu 0
+    assert level_at(1.0, 0.0) == OperatorMap.MU_LEVELS  # free ground ahead, seen: mu 1
+    assert level_at(-8.0, 0.0) == OperatorMap.UNSEEN  # behind the camera: unseen, not mu 0
+    assert np.allclose(m.route[0], [0.0, 0.0], atol=m.resolution)
+    assert np.linalg.norm(m.route[-1] - [5.0, 0.0]) < 0.3
+    assert np.abs(m.route[:, 1]).max() > 1.4  # round the wall, not through it
+    # Without a goal there is no route, and the ground stays.
+    assert peer.goal(action="cancel").accepted
+    n = len(peer.operator_maps)
+    assert peer.wait_for(lambda: len(peer.operator_maps) > n and len(peer.operator_maps[-1].route) == 0, timeout=3.0)
+    d = peer.diagnostics[-1].detail
+    assert d["latency_targets_ms"] == {"solve": 50.0, "frame_to_cmd": 250.0}
 
 
 @pytest.mark.parametrize("stack", [{"on_operator_lost": "continue"}, {"on_operator_lost": "stop"}], indirect=True,

@@ -37,7 +37,8 @@ class FakeRobot:
     """A small stand-in for the controller and perception sides: real Zenoh queryables and publishers.
 
     It serves `goal` (set/cancel/get, goals farther than 1 km rejected), publishes `goal/status`
-    on change, keeps the e-stops it hears, and serves `perception/model` (list/swap, checkpoints kept).
+    on change, keeps the e-stops it hears and latches them as the controller does (`estop/state` at
+    2 Hz and on change), and serves `perception/model` (list/swap, checkpoints kept).
     """
 
     def __init__(self, zenoh: dict):
@@ -53,7 +54,17 @@ class FakeRobot:
         self.status_pub = self.node.publisher(K.GOAL_STATUS, GoalStatus)
         self.node.queryable(K.GOAL, GoalRequest, self._goal)
         self.node.queryable(K.PERCEPTION_MODEL, ModelRequest, self._model)
-        self.node.subscribe(K.ESTOP, Estop, self.estops.append)
+        self.latched = Estop(engaged=False, source="controller")
+        self.estop_state_pub = self.node.publisher(K.ESTOP_STATE, Estop)
+        self.node.subscribe(K.ESTOP, Estop, self._estop)
+        self.node.every(0.5, lambda: self.estop_state_pub.put(self.latched.model_copy()), name="estop_state", wall=True)
+
+    def _estop(self, msg: Estop) -> None:
+        self.estops.append(msg)
+        changed = msg.engaged != self.latched.engaged
+        self.latched = Estop(engaged=msg.engaged, source=msg.source, reason=msg.reason)
+        if changed:
+            self.estop_state_pub.put(self.latched.model_copy())
 
     def _goal(self, req: GoalRequest) -> GoalReply:
         with self.lock:

@@ -38,6 +38,23 @@ def base(gw):
     return f"http://127.0.0.1:{gw.port}"
 
 
+async def next_message(ws, timeout=0.2):
+    """The next websocket message as (type, JSON) for text and (type, (header, bytes)) for a binary
+    frame; None when none came within `timeout`."""
+    try:
+        msg = await ws.receive(timeout=timeout)
+    except asyncio.TimeoutError:
+        return None
+    if msg.type == aiohttp.WSMsgType.TEXT:
+        m = json.loads(msg.data)
+        return m["type"], m
+    if msg.type == aiohttp.WSMsgType.BINARY:
+        n = int.from_bytes(msg.data[:4], "big")
+        header = json.loads(msg.data[4:4 + n])
+        return header["type"], (header, msg.data[4 + n:])
+    return None
+
+
 def test_token_sources(tmp_path, monkeypatch):
     monkeypatch.delenv(ENV_TOKEN, raising=False)
     path = tmp_path / "state" / "token"
@@ -224,17 +241,8 @@ def test_websocket_pushes_state_camera_and_overlay(gateway, robot):
                                            depth=np.full((240, 424), 2000, np.uint16), camera=cam, T_base_camera=np.eye(4)))
                     trav_pub.put(TraversabilityMap(kind="image", mu=np.full((60, 106), 0.3, np.float32), camera=cam, model_id="m1"))
                     i += 1
-                    try:
-                        msg = await ws.receive(timeout=0.2)
-                    except asyncio.TimeoutError:
-                        continue
-                    if msg.type == aiohttp.WSMsgType.TEXT:
-                        m = json.loads(msg.data)
-                        got[m["type"]] = m
-                    elif msg.type == aiohttp.WSMsgType.BINARY:
-                        n = int.from_bytes(msg.data[:4], "big")
-                        header = json.loads(msg.data[4:4 + n])
-                        got[header["type"]] = (header, msg.data[4 + n:])
+                    if (m := await next_message(ws)) is not None:
+                        got[m[0]] = m[1]
         return got
 
     got = run(go())
@@ -305,14 +313,8 @@ def test_the_robots_operator_image_is_forwarded_as_is(robot, connect, tmp_path):
                     while time.monotonic() < deadline and len(got) < 2:
                         pub.put(OperatorImage(jpeg=jpg.tobytes(), overlay_jpeg=overlay.tobytes(), width=212, height=120,
                                               model_id="travnet"))
-                        try:
-                            msg = await ws.receive(timeout=0.2)
-                        except asyncio.TimeoutError:
-                            continue
-                        if msg.type == aiohttp.WSMsgType.BINARY:
-                            n = int.from_bytes(msg.data[:4], "big")
-                            header = json.loads(msg.data[4:4 + n])
-                            got[header["type"]] = (header, msg.data[4 + n:])
+                        if (m := await next_message(ws)) is not None and isinstance(m[1], tuple):
+                            got[m[0]] = m[1]
             return got
 
         got = run(go())
@@ -320,3 +322,60 @@ def test_the_robots_operator_image_is_forwarded_as_is(robot, connect, tmp_path):
     assert data == jpg.tobytes() and header["source"] == "operator/image" and header["width"] == 212
     header, data = got["traversability"]
     assert data == overlay.tobytes() and header["kind"] == "image" and header["model_id"] == "travnet"
+
+
+def test_ground_history_survives_bad_maps_and_starts_over_on_a_new_episode(gateway, robot):
+    import cv2
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import OperatorMap
+
+    pub = robot.node.publisher(K.OPERATOR_MAP, OperatorMap)
+    levels = np.full((16, 16), 200, np.uint8)
+    ok, png = cv2.imencode(".png", levels)
+
+    def ground(data=png.tobytes()):
+        return OperatorMap(png=data, rows=16, cols=16, origin_x=0.0, origin_y=0.0, resolution=0.25,
+                           route=np.array([[0.0, 0.0], [1.0, 1.0]], np.float32))
+
+    async def receive(ws, want, seconds=5.0):
+        """Text messages of the types in `want` (the last of each) and the tile ids sent: until all of
+        `want` came and then 0.5 s more (slots come in any order), or for `seconds`."""
+        got, tiles = {}, set()
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            if want <= set(got):
+                deadline = min(deadline, time.monotonic() + 0.5)
+            m = await next_message(ws)
+            if m is None:
+                continue
+            if m[0] == "tile":
+                tiles.add(m[1][0]["id"])
+            elif isinstance(m[1], dict):
+                got[m[0]] = m[1]
+        return got, tiles
+
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            for i in range(30):
+                robot.state_pub.put(make_state(x=0.2 * i), stamp=100.0 + 0.1 * i)
+            pub.put(ground(b"not a png"), stamp=103.0)  # counted and dropped; the gateway keeps serving
+            await asyncio.sleep(0.3)
+            pub.put(ground(), stamp=103.0)
+            assert await asyncio.to_thread(wait_until, lambda: len(gateway.mosaic.tiles) == 1, 5.0)
+            async with http.ws_connect(base(gateway) + "/ws") as ws:  # a page opened now gets all of it
+                got, tiles = await receive(ws, {"ground", "trail"})
+            assert tiles == {"0:0"} and got["ground"]["tiles"] == ["0:0"]
+            assert got["ground"]["route"] == [[0.0, 0.0], [1.0, 1.0]]
+            assert got["trail"]["points"][-1][0] == pytest.approx(5.8)
+            # A new sim episode: the clock starts again; the old world's trail and ground go.
+            async with http.ws_connect(base(gateway) + "/ws") as ws:
+                await receive(ws, {"ground"})
+                robot.state_pub.put(make_state(x=-3.0), stamp=1.0)
+                got, tiles = await receive(ws, {"ground", "trail"})
+                assert got["ground"]["tiles"] == [] and got["ground"]["route"] == []
+                assert got["trail"]["points"] == [[-3.0, 0.0, 0.8]] and got["trail"]["first"] == got["trail"]["chunk"]
+
+    run(go())
+    assert wait_until(lambda: gateway.node.stats.snapshot()[2].get(f"rejected/{K.OPERATOR_MAP}", 0) >= 1)

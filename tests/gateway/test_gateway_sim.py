@@ -4,6 +4,7 @@ Started as `python -m services.<name> --profile sim zenoh.connect=[...]` around 
 free port, like `wayfast up` does.
 """
 import importlib.util
+import math
 import os
 import signal
 import subprocess
@@ -109,7 +110,7 @@ def wait_alive(gw, services, timeout):
 
 
 def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
-    from test_gateway_ui import CHROMIUM, CHROMIUM_ARGS
+    from deploy.ui_shots import CHROMIUM, CHROMIUM_ARGS
     from playwright.sync_api import sync_playwright
 
     with running_gateway(connect_zenoh(stack.port), tmp_path, clock="sim", offline_after_s=3.0) as gw:
@@ -122,6 +123,8 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                 assert page.goto(f"http://127.0.0.1:{gw.port}/").status == 401
                 assert page.goto(f"http://127.0.0.1:{gw.port}/?token={TOKEN}").status == 200
                 page.wait_for_selector("#robot-online:text('robot online')", timeout=30_000)
+                # the controller's latch, known before anyone pressed anything
+                page.wait_for_selector("#estop-state:text('e-stop released')", timeout=5_000)
                 start = page.evaluate("({...window.wayfast.marker})")
                 # A goal 3 m ahead of the robot, clicked on the top-down view.
                 px, py = page.evaluate(
@@ -132,7 +135,27 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                 page.wait_for_selector("#goal-status[data-status=active]", timeout=30_000)
                 moved = (f"Math.hypot(window.wayfast.state.x - {start['x']}, window.wayfast.state.y - {start['y']}) > 0.5")
                 page.wait_for_function(moved, timeout=90_000)
+                page.wait_for_selector("#goal-status[data-status=reached]", timeout=120_000)
                 page.screenshot(path=str(tmp_path / "sim_operator.png"))
+
+                # The ground the controller saw lies under the path it drove: drawn, not background.
+                trail = page.evaluate("window.wayfast.trailPoints()")
+                assert len(trail) > 10, trail
+                for box in ("#show-trail", "#show-rollouts", "#show-route"):
+                    page.uncheck(box)
+                page.evaluate("window.wayfast.fitAll()")
+                page.wait_for_timeout(200)
+                drawn = page.evaluate("""(pts) => { const c = document.getElementById('map').getContext('2d');
+                    return pts.map(([x, y]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
+                      const d = c.getImageData(Math.round(px), Math.round(py), 1, 1).data;
+                      return Math.abs(d[0] - 0x1b) + Math.abs(d[1] - 0x1f) + Math.abs(d[2] - 0x24) > 12; }); }""",
+                                      [p for p in trail if math.hypot(p[0] - trail[0][0], p[1] - trail[0][1]) > 1.0])
+                assert drawn and sum(drawn) >= 0.8 * len(drawn), drawn
+                # A reload shows the same trail (the robot stands at its goal).
+                page.reload()
+                page.wait_for_function(f"window.wayfast.trailPoints().length >= {len(trail)}", timeout=10_000)
+                again = page.evaluate("window.wayfast.trailPoints()")
+                assert again[:len(trail)] == trail
             finally:
                 browser.close()
         stack.check_alive()

@@ -4,11 +4,8 @@ import time
 
 import pytest
 
+from deploy.ui_shots import CHROMIUM, CHROMIUM_ARGS
 from gateway_helpers import TOKEN, FakeRobot, make_state, running_gateway, wait_until
-
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 
 @pytest.fixture
@@ -82,95 +79,225 @@ class Driver:
         self._thread.join()
 
 
-def test_operator_page(browser, listen, connect, tmp_path):
+def watched_page(browser):
+    """A desktop-sized page and the list its script errors go to."""
+    page = browser.new_page(viewport={"width": 1300, "height": 900})
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    return page, errors
+
+
+@pytest.fixture
+def driving(listen):
+    """A FakeRobot and a Driver publishing its state (while `driver.moving` is set)."""
     robot = FakeRobot(listen)
     driver = Driver(robot)
     try:
-        with running_gateway(connect, tmp_path, offline_after_s=1.0) as gw:
-            base = f"http://127.0.0.1:{gw.port}"
-            page = browser.new_page(viewport={"width": 1300, "height": 900})
-            errors = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-
-            assert page.goto(base + "/").status == 401  # no token, no page
-            assert page.goto(base + f"/?token={TOKEN}").status == 200
-            assert "token" not in page.url  # traded for a cookie
-            page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=10_000)
-
-            # State updates move the robot marker; mu and nu are shown.
-            driver.moving.set()
-            page.wait_for_function("window.wayfast.marker !== null", timeout=10_000)
-            first = page.evaluate("({...window.wayfast.marker})")
-            page.wait_for_function(f"window.wayfast.marker.px > {first['px'] + 15}", timeout=10_000)
-            assert page.text_content("#mu") == "0.61" and page.text_content("#nu") == "0.77"
-            page.wait_for_selector("#robot-online:text('robot online')")
-            page.wait_for_function("document.querySelector('#health tr[data-service=robot]')?.dataset.alive === 'true'")
-
-            # The robot stops publishing: offline; it comes back: online again.
-            driver.moving.clear()
-            page.wait_for_selector("#robot-online:text('robot offline')", timeout=5_000)
-            assert page.is_visible("#map-offline")
-            driver.moving.set()
-            page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
-            driver.moving.clear()
-
-            # Click a goal on the top-down view: the robot gets it, goal/status turns active.
-            box = page.locator("#map").bounding_box()
-            click = {"x": box["width"] * 0.75, "y": box["height"] * 0.25}
-            expected = page.evaluate(
-                """([cx, cy]) => { const m = document.getElementById('map'), r = m.getBoundingClientRect();
-                     return window.wayfast.canvasToWorld(cx * m.width / r.width, cy * m.height / r.height); }""",
-                [click["x"], click["y"]])
-            page.locator("#map").click(position=click)
-            assert wait_until(lambda: any(q.action == "set" for q in robot.requests), timeout=10)
-            sent = [q for q in robot.requests if q.action == "set"][-1]
-            # Within a pixel or two: the page's layout box sits at fractional CSS pixels.
-            pixel = 1.0 / page.evaluate("window.wayfast.view.scale")
-            assert sent.x == pytest.approx(expected[0], abs=2 * pixel) and sent.y == pytest.approx(expected[1], abs=2 * pixel)
-            assert "browser" in sent.client
-            page.wait_for_selector("#goal-status[data-status=active]", timeout=10_000)
-
-            # E-stop and release from the page reach the robot.
-            page.click("#estop")
-            assert wait_until(lambda: [e.engaged for e in robot.estops] == [True])
-            page.wait_for_selector("#estop-state[data-engaged=true]", timeout=5_000)
-            page.click("#release")
-            assert wait_until(lambda: [e.engaged for e in robot.estops] == [True, False])
-
-            # Cancel from the page.
-            page.click("#cancel")
-            page.wait_for_selector("#goal-status[data-status=canceled]", timeout=10_000)
-            page.wait_for_selector("#commands li:has-text('goal/cancel')", timeout=5_000)
-
-            # Plan with rollouts, camera image and both kinds of traversability map reach the page.
-            publish_views(robot)
-            page.wait_for_function("['plan', 'camera', 'traversability'].every(k => window.wayfast.counts[k] > 0)"
-                                   " && window.wayfast.bev !== null && window.wayfast.overlayBitmap !== null", timeout=10_000)
-            # The camera canvas shows the (mid-grey) image under the red-ish overlay of mu = 0.2.
-            r, g, b, _ = page.evaluate("Array.from(document.getElementById('camera').getContext('2d')"
-                                       ".getImageData(200, 120, 1, 1).data)")
-            assert r > g and r > 100
-
-            # A service's rate short of its target is flagged; the controller's frame-to-command latency shows.
-            publish_slow_controller(robot)
-            page.wait_for_selector("#health tr[data-service=controller] .low:text('cmd_vel 6/10 Hz')", timeout=10_000)
-            page.wait_for_selector("#latency-info:text('180 ms p50')", timeout=5_000)
-
-            # The model list came from perception/model.
-            page.wait_for_function("document.getElementById('models').options.length === 2")
-            page.screenshot(path=str(tmp_path / "operator.png"))
-            port = gw.port
-
-        # The gateway goes away and comes back on the same port: the page reconnects by itself,
-        # and its cookie still holds (signed with the same token).
-        page.wait_for_selector("#link:text('reconnecting')", timeout=5_000)
-        with running_gateway(connect, tmp_path, port=port, offline_after_s=1.0):
-            page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=15_000)
-            count = page.evaluate("window.wayfast.counts.state || 0")
-            driver.moving.set()
-            page.wait_for_function(f"(window.wayfast.counts.state || 0) > {count + 3}", timeout=10_000)
-            page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
-        assert errors == []
+        yield robot, driver
     finally:
         driver.close()
         robot.close()
+
+
+def test_operator_page(browser, driving, connect, tmp_path):
+    robot, driver = driving
+    with running_gateway(connect, tmp_path, offline_after_s=1.0) as gw:
+        base = f"http://127.0.0.1:{gw.port}"
+        page, errors = watched_page(browser)
+
+        assert page.goto(base + "/").status == 401  # no token, no page
+        assert page.goto(base + f"/?token={TOKEN}").status == 200
+        assert "token" not in page.url  # traded for a cookie
+        page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=10_000)
+
+        # State updates move the robot marker; mu and nu are shown.
+        driver.moving.set()
+        page.wait_for_function("window.wayfast.marker !== null", timeout=10_000)
+        first = page.evaluate("({...window.wayfast.marker})")
+        page.wait_for_function(f"window.wayfast.marker.px > {first['px'] + 15}", timeout=10_000)
+        assert page.text_content("#mu") == "0.61" and page.text_content("#nu") == "0.77"
+        page.wait_for_selector("#robot-online:text('robot online')")
+        page.wait_for_function("document.querySelector('#health tr[data-service=robot]')?.dataset.alive === 'true'")
+
+        # The robot stops publishing: offline; it comes back: online again.
+        driver.moving.clear()
+        page.wait_for_selector("#robot-online:text('robot offline')", timeout=5_000)
+        assert page.is_visible("#map-offline")
+        driver.moving.set()
+        page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
+        driver.moving.clear()
+
+        # Click a goal on the top-down view: the robot gets it, goal/status turns active.
+        box = page.locator("#map").bounding_box()
+        click = {"x": box["width"] * 0.75, "y": box["height"] * 0.25}
+        expected = page.evaluate(
+            """([cx, cy]) => { const m = document.getElementById('map'), r = m.getBoundingClientRect();
+                 return window.wayfast.canvasToWorld(cx * m.width / r.width, cy * m.height / r.height); }""",
+            [click["x"], click["y"]])
+        page.locator("#map").click(position=click)
+        assert wait_until(lambda: any(q.action == "set" for q in robot.requests), timeout=10)
+        sent = [q for q in robot.requests if q.action == "set"][-1]
+        # Within a pixel or two: the page's layout box sits at fractional CSS pixels.
+        pixel = 1.0 / page.evaluate("window.wayfast.view.scale")
+        assert sent.x == pytest.approx(expected[0], abs=2 * pixel) and sent.y == pytest.approx(expected[1], abs=2 * pixel)
+        assert "browser" in sent.client
+        page.wait_for_selector("#goal-status[data-status=active]", timeout=10_000)
+
+        # E-stop and release from the page reach the robot.
+        page.click("#estop")
+        assert wait_until(lambda: [e.engaged for e in robot.estops] == [True])
+        page.wait_for_selector("#estop-state[data-engaged=true]", timeout=5_000)
+        page.click("#release")
+        assert wait_until(lambda: [e.engaged for e in robot.estops] == [True, False])
+
+        # Cancel from the page.
+        page.click("#cancel")
+        page.wait_for_selector("#goal-status[data-status=canceled]", timeout=10_000)
+        page.wait_for_selector("#commands li:has-text('goal/cancel')", timeout=5_000)
+
+        # Plan with rollouts, camera image and both kinds of traversability map reach the page.
+        publish_views(robot)
+        page.wait_for_function("['plan', 'camera', 'traversability'].every(k => window.wayfast.counts[k] > 0)"
+                               " && window.wayfast.bev !== null && window.wayfast.overlayBitmap !== null", timeout=10_000)
+        # The camera canvas shows the (mid-grey) image under the red-ish overlay of mu = 0.2.
+        r, g, b, _ = page.evaluate("Array.from(document.getElementById('camera').getContext('2d')"
+                                   ".getImageData(200, 120, 1, 1).data)")
+        assert r > g and r > 100
+
+        # A service's rate short of its target is flagged; the controller's frame-to-command latency shows.
+        publish_slow_controller(robot)
+        page.wait_for_selector("#health tr[data-service=controller] .low:text('cmd_vel 6/10 Hz')", timeout=10_000)
+        page.wait_for_selector("#latency-info:text('180 ms p50')", timeout=5_000)
+
+        # The model list came from perception/model.
+        page.wait_for_function("document.getElementById('models').options.length === 2")
+        page.screenshot(path=str(tmp_path / "operator.png"))
+        port = gw.port
+
+    # The gateway goes away and comes back on the same port: the page reconnects by itself,
+    # and its cookie still holds (signed with the same token).
+    page.wait_for_selector("#link:text('reconnecting')", timeout=5_000)
+    with running_gateway(connect, tmp_path, port=port, offline_after_s=1.0):
+        page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=15_000)
+        count = page.evaluate("window.wayfast.counts.state || 0")
+        driver.moving.set()
+        page.wait_for_function(f"(window.wayfast.counts.state || 0) > {count + 3}", timeout=10_000)
+        page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
+    assert errors == []
+
+
+def publish_ground(robot: FakeRobot, route):
+    """The controller's operator/map: mu 0.2 on x in [-1, 4], y in [-0.5, 1.5] (0.25 m cells), unseen elsewhere."""
+    import cv2
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import OperatorMap
+
+    levels = np.full((40, 40), OperatorMap.UNSEEN, np.uint8)  # cell (0, 0) at (-2, -2)
+    levels[6:14, 4:24] = round(0.2 * OperatorMap.MU_LEVELS)
+    ok, png = cv2.imencode(".png", levels)
+    robot.node.publisher(K.OPERATOR_MAP, OperatorMap).put(OperatorMap(
+        png=png.tobytes(), rows=40, cols=40, origin_x=-2.0, origin_y=-2.0, resolution=0.25,
+        route=np.asarray(route, np.float32)))
+
+
+def canvas_rgb(page, x, y):
+    """The top-down canvas's colour at world (x, y)."""
+    return page.evaluate("""([x, y]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
+        return Array.from(document.getElementById('map').getContext('2d')
+                          .getImageData(Math.round(px), Math.round(py), 1, 1).data).slice(0, 3); }""", [x, y])
+
+
+def only_ground(page):
+    for box in ("#show-trail", "#show-rollouts", "#show-route"):
+        page.uncheck(box)
+    page.evaluate("window.wayfast.view.scale = 40; window.wayfast.view.follow = false;"
+                  "window.wayfast.view.cx = 1.5; window.wayfast.view.cy = 0.5")
+    page.wait_for_timeout(100)  # a frame drawn
+
+
+def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, connect, tmp_path):
+    robot, driver = driving
+    with running_gateway(connect, tmp_path, trail_chunk=8) as gw:
+        base = f"http://127.0.0.1:{gw.port}"
+        page, errors = watched_page(browser)
+        page.goto(base + f"/?token={TOKEN}")
+        # The latched e-stop is known before anyone presses anything.
+        page.wait_for_selector("#estop-state:text('e-stop released')", timeout=5_000)
+        assert page.get_attribute("#estop-state", "data-engaged") == "false"
+
+        driver.moving.set()
+        page.wait_for_function("window.wayfast.trailPoints().length > 30", timeout=10_000)
+        driver.moving.clear()
+        publish_ground(robot, route=[[2.0, 0.5], [3.0, 1.0], [4.0, 1.0]])
+        page.wait_for_function("window.wayfast.tiles.size > 0 && window.wayfast.route.length === 3", timeout=10_000)
+        trail = page.evaluate("window.wayfast.trailPoints()")
+        # mu along the trail is the state's estimate, and it is drawn in the scale's colour
+        assert {p[2] for p in trail} == {0.61} and all(p[1] == 0.5 for p in trail)
+        page.evaluate("window.wayfast.view.follow = false; window.wayfast.view.cx = 1.5; window.wayfast.view.cy = 0.5")
+        page.wait_for_timeout(100)
+        trail_colour = page.evaluate("window.wayfast.muColour(0.61)")
+        assert canvas_rgb(page, 1.0, 0.5) == [int(c) for c in trail_colour[4:-1].split(",")]
+
+        # Under the robot's path the canvas holds the ground map in the mu colour, not the background;
+        # unseen ground is the background, not mu 0.
+        only_ground(page)
+        ground = page.evaluate("window.wayfast.muColour(0.2)")
+        want = [int(c) for c in ground[4:-1].split(",")]
+        for x in (0.0, 1.0, 2.0):
+            assert max(abs(a - b) for a, b in zip(canvas_rgb(page, x + 0.1, 0.6), want)) <= 3, x
+        background = canvas_rgb(page, 1.3, -1.3)  # off the grid lines
+        assert background == [0x1b, 0x1f, 0x24]
+
+        # A reload, and a second operator, see the same trail and ground.
+        page.reload()
+        page.wait_for_function(f"window.wayfast.trailPoints().length === {len(trail)} && window.wayfast.tiles.size > 0",
+                               timeout=10_000)
+        assert page.evaluate("window.wayfast.trailPoints()") == trail
+        other = browser.new_page(viewport={"width": 1000, "height": 800})
+        other.goto(base + f"/?token={TOKEN}")
+        other.wait_for_function(f"window.wayfast.trailPoints().length === {len(trail)} && window.wayfast.tiles.size > 0",
+                                timeout=10_000)
+        assert other.evaluate("window.wayfast.route") == [[2.0, 0.5], [3.0, 1.0], [4.0, 1.0]]
+        only_ground(other)
+        assert max(abs(a - b) for a, b in zip(canvas_rgb(other, 1.1, 0.6), want)) <= 3
+        other.close()
+    assert errors == []
+
+
+@pytest.mark.parametrize("size", [(1280, 800), (800, 1280), (390, 844)], ids=["tablet", "tablet-upright", "phone"])
+def test_layouts_keep_the_estop_on_screen_and_a_tap_sets_a_goal(browser, driving, connect, tmp_path, size):
+    robot, driver = driving
+    with running_gateway(connect, tmp_path) as gw:
+        context = browser.new_context(viewport={"width": size[0], "height": size[1]}, has_touch=True,
+                                      is_mobile=size[0] < 500, device_scale_factor=2)
+        page = context.new_page()
+        page.goto(f"http://127.0.0.1:{gw.port}/?token={TOKEN}")
+        driver.moving.set()
+        page.wait_for_selector("#robot-online:text('robot online')", timeout=10_000)
+        page.wait_for_selector("#estop-state:text('e-stop released')", timeout=5_000)
+
+        def estop_on_screen():
+            box = page.locator("#estop").bounding_box()
+            assert box is not None and box["height"] >= 44 and box["width"] >= 80, box
+            assert 0 <= box["y"] and box["y"] + box["height"] <= size[1], box
+            assert 0 <= box["x"] and box["x"] + box["width"] <= size[0], box
+
+        estop_on_screen()
+        assert page.evaluate("document.documentElement.scrollWidth") <= size[0]  # nothing off the side
+        page.evaluate("window.scrollTo(0, document.body.scrollHeight)")
+        page.wait_for_timeout(100)
+        estop_on_screen()
+        page.evaluate("window.scrollTo(0, 0)")
+        # a finger's tap on the map sends a goal there
+        driver.moving.clear()
+        box = page.locator("#map").bounding_box()
+        tap = (box["x"] + box["width"] * 0.7, box["y"] + box["height"] * 0.3)
+        page.touchscreen.tap(*tap)
+        assert wait_until(lambda: any(q.action == "set" for q in robot.requests), timeout=10)
+        page.wait_for_selector("#goal-status[data-status=active]", timeout=10_000)
+        page.tap("#estop")
+        assert wait_until(lambda: [e.engaged for e in robot.estops] == [True])
+        page.wait_for_selector("#estop-state[data-engaged=true]", timeout=5_000)
+        context.close()

@@ -50,3 +50,6 @@ def test_only_the_operator_gets_in(rig):
     # Only the robot's own cmd_vel reaches it: the operator watches but cannot drive, strangers nothing.
     assert observed["commands_from"].get("probe-internal", 0) > 10, observed
     assert not [f for f in observed["commands_from"] if f.startswith("probe-") and f != "probe-internal"], observed
+    # Nor can anyone from outside forge the latched e-stop every operator's page shows.
+    assert sum(n for f, n in observed["estop_states_from"].items() if not f.startswith("probe-")) > 10, observed
+    assert not [f for f in observed["estop_states_from"] if f.startswith("probe-") and f != "probe-internal"], observed

@@ -8,9 +8,17 @@ const cam = $("camera"), camCtx = cam.getContext("2d");
 const ui = {
   offlineAfterMs: 1500,
   lastStateAt: 0,
+  lastMessageAt: 0,
   linkUp: false,
   state: null,
-  trail: [],
+  trailChunks: new Map(),  // chunk number -> [[x, y, mu], ...], kept by the gateway (a reload gets them all)
+  tiles: new Map(),        // "col:row" -> {bitmap, x, y, resolution, size}: the ground the controller saw
+  route: [],
+  muColours: ["#0d0887", "#f0f921"],  // replaced by the gateway's scale (common/colours.py) on hello
+  estop: null,         // the controller's latched e-stop, and its age from meta
+  estopAgeS: null,
+  stateAgeS: null,
+  budgets: {},         // the controller's latency budgets (ms)
   plan: null,
   goal: null,          // {x, y, status} from goal/status
   pendingGoal: null,   // clicked, not yet confirmed
@@ -18,7 +26,7 @@ const ui = {
   cameraBitmap: null,
   overlayBitmap: null,
   overlayHeader: null,
-  view: { cx: 0, cy: 0, scale: 40, placed: false },  // world point at the canvas centre, px per metre
+  view: { cx: 0, cy: 0, scale: 40, placed: false, follow: true },  // world point at the canvas centre, px per metre
   marker: null,        // the robot marker in canvas pixels (tests read it)
   counts: {},
 };
@@ -39,6 +47,7 @@ ui.worldToCanvas = worldToCanvas;
 function keepRobotInView(x, y) {
   const v = ui.view;
   if (!v.placed) { v.cx = x; v.cy = y; v.placed = true; return; }
+  if (!v.follow) return;  // the operator dragged the view away; "recentre" follows the robot again
   const [px, py] = worldToCanvas(x, y);
   const mx = map.width * 0.2, my = map.height * 0.2;
   if (px < mx || px > map.width - mx || py < my || py > map.height - my) { v.cx = x; v.cy = y; }
@@ -80,9 +89,54 @@ function drawGoal(g, style, dashed) {
   mapCtx.setLineDash([]);
 }
 
+// mu -> the operator's colour scale (the gateway's stops, linearly between them)
+function hexRgb(h) { return [1, 3, 5].map((i) => parseInt(h.slice(i, i + 2), 16)); }
+function muColour(mu) {
+  const stops = ui.muColours, t = Math.min(1, Math.max(0, Number(mu) || 0)) * (stops.length - 1);
+  const i = Math.min(stops.length - 2, Math.floor(t)), f = t - i;
+  const a = hexRgb(stops[i]), b = hexRgb(stops[i + 1]);
+  return `rgb(${a.map((c, k) => Math.round(c + f * (b[k] - c))).join(",")})`;
+}
+ui.muColour = muColour;
+
+function trailPoints() { return [...ui.trailChunks.keys()].sort((a, b) => a - b).flatMap((k) => ui.trailChunks.get(k)); }
+ui.trailPoints = trailPoints;
+
+// Chunk by chunk (a chunk after a relocalization does not join the one before): a dark edge under
+// the mu colour, so the trail reads over ground of the same colour.
+function drawTrail() {
+  mapCtx.lineCap = "round"; mapCtx.lineJoin = "round";
+  for (const k of [...ui.trailChunks.keys()].sort((a, b) => a - b)) {
+    const pts = ui.trailChunks.get(k);
+    polyline(pts, "#0d0f12", 7);
+    mapCtx.lineWidth = 4;
+    for (let i = 1; i < pts.length; i++) {
+      const [ax, ay] = worldToCanvas(pts[i - 1][0], pts[i - 1][1]), [bx, by] = worldToCanvas(pts[i][0], pts[i][1]);
+      mapCtx.strokeStyle = muColour(pts[i][2]);
+      mapCtx.beginPath(); mapCtx.moveTo(ax, ay); mapCtx.lineTo(bx, by); mapCtx.stroke();
+    }
+  }
+  mapCtx.lineCap = "butt"; mapCtx.lineJoin = "miter";
+}
+
+function drawGround() {
+  mapCtx.save();
+  mapCtx.imageSmoothingEnabled = false;
+  for (const t of ui.tiles.values()) {
+    // cell (0, 0) centred at (x, y); PNG row 0 is the tile's southern row, so the image is flipped in y
+    const [px, py] = worldToCanvas(t.x - t.resolution / 2, t.y - t.resolution / 2);
+    const side = t.size * t.resolution * ui.view.scale;
+    mapCtx.save(); mapCtx.translate(px, py); mapCtx.scale(side / t.size, -side / t.size);
+    mapCtx.drawImage(t.bitmap, 0, 0, t.size, t.size);
+    mapCtx.restore();
+  }
+  mapCtx.restore();
+}
+
 function drawMap() {
   mapCtx.fillStyle = "#1b1f24"; mapCtx.fillRect(0, 0, map.width, map.height);
-  if (ui.bev && $("show-bev").checked) {
+  if ($("show-ground").checked) drawGround();
+  if (ui.bev && $("show-ground").checked) {
     const h = ui.bev.header, res = h.resolution;
     const [px, py] = worldToCanvas(h.origin_x - res / 2, h.origin_y - res / 2);
     mapCtx.save(); mapCtx.translate(px, py); mapCtx.scale(res * ui.view.scale, -res * ui.view.scale);
@@ -91,7 +145,8 @@ function drawMap() {
     mapCtx.restore();
   }
   drawGrid();
-  polyline(ui.trail, "#8fa3b8", 2);
+  if ($("show-route").checked && ui.route.length > 1) polyline(ui.route, "rgba(235, 240, 245, 0.85)", 2, [7, 5]);
+  if ($("show-trail").checked) drawTrail();
   if (ui.plan) {
     if ($("show-rollouts").checked) {
       const costs = ui.plan.costs || [];
@@ -120,26 +175,88 @@ function drawMap() {
   }
 }
 
-map.addEventListener("click", async (ev) => {
+// Pointers: a tap (or click) sends a goal, one finger (or the mouse) drags the view, two pinch-zoom it.
+function canvasPoint(ev) {
   const r = map.getBoundingClientRect();
-  const px = (ev.clientX - r.left) * map.width / r.width, py = (ev.clientY - r.top) * map.height / r.height;
-  const [x, y] = canvasToWorld(px, py);
+  return [(ev.clientX - r.left) * map.width / r.width, (ev.clientY - r.top) * map.height / r.height];
+}
+const pointers = new Map();  // pointerId -> {start: [px, py], at: [px, py]}
+let gesture = { moved: false, pinch: null };
+const TAP_SLOP_PX = 10;
+
+map.addEventListener("pointerdown", (ev) => {
+  map.setPointerCapture(ev.pointerId);
+  const p = canvasPoint(ev);
+  pointers.set(ev.pointerId, { start: p, at: p });
+  if (pointers.size === 1) gesture = { moved: false, pinch: null };
+  if (pointers.size === 2) {
+    const [a, b] = [...pointers.values()];
+    gesture.pinch = { distance: Math.hypot(a.at[0] - b.at[0], a.at[1] - b.at[1]), scale: ui.view.scale };
+    gesture.moved = true;
+  }
+});
+map.addEventListener("pointermove", (ev) => {
+  const [x, y] = canvasToWorld(...canvasPoint(ev));
+  $("cursor").textContent = `x ${x.toFixed(2)}  y ${y.toFixed(2)} m`;
+  const p = pointers.get(ev.pointerId);
+  if (!p) return;
+  const now = canvasPoint(ev), [dx, dy] = [now[0] - p.at[0], now[1] - p.at[1]];
+  p.at = now;
+  if (Math.hypot(now[0] - p.start[0], now[1] - p.start[1]) > TAP_SLOP_PX) gesture.moved = true;
+  if (gesture.pinch && pointers.size === 2) {
+    const [a, b] = [...pointers.values()];
+    const d = Math.hypot(a.at[0] - b.at[0], a.at[1] - b.at[1]);
+    ui.view.scale = Math.min(400, Math.max(2, gesture.pinch.scale * d / Math.max(1, gesture.pinch.distance)));
+  } else if (gesture.moved && pointers.size === 1) {
+    ui.view.cx -= dx / ui.view.scale; ui.view.cy += dy / ui.view.scale; ui.view.follow = false;
+  }
+});
+function pointerEnd(ev) {
+  const p = pointers.get(ev.pointerId);
+  pointers.delete(ev.pointerId);
+  if (p && ev.type === "pointerup" && pointers.size === 0 && !gesture.moved) sendGoal(...canvasToWorld(...p.start));
+}
+map.addEventListener("pointerup", pointerEnd);
+map.addEventListener("pointercancel", pointerEnd);
+
+async function sendGoal(x, y) {
   ui.pendingGoal = { x, y };
   const reply = await api("POST", "/api/goal", { x, y });
   if (!reply.ok) ui.pendingGoal = null;
   say(reply.ok ? `goal (${x.toFixed(2)}, ${y.toFixed(2)}) accepted` : `goal rejected: ${reply.reason || reply.error}`);
   if (reply.status) showGoal(reply.status);
-});
-map.addEventListener("mousemove", (ev) => {
-  const r = map.getBoundingClientRect();
-  const [x, y] = canvasToWorld((ev.clientX - r.left) * map.width / r.width, (ev.clientY - r.top) * map.height / r.height);
-  $("cursor").textContent = `x ${x.toFixed(2)}  y ${y.toFixed(2)} m`;
-});
+}
 map.addEventListener("wheel", (ev) => {
   ev.preventDefault();
   ui.view.scale = Math.min(400, Math.max(2, ui.view.scale * (ev.deltaY < 0 ? 1.2 : 1 / 1.2)));
 }, { passive: false });
-$("recenter").onclick = () => { if (ui.state) { ui.view.cx = ui.state.x; ui.view.cy = ui.state.y; } };
+$("recenter").onclick = () => { ui.view.follow = true; if (ui.state) { ui.view.cx = ui.state.x; ui.view.cy = ui.state.y; } };
+
+// Everything the operator may want in view at once: the trail, the route, the goal and the robot.
+function fitAll() {
+  const pts = [...trailPoints(), ...ui.route];
+  if (ui.goal && ui.goal.x !== null && ui.goal.x !== undefined) pts.push([ui.goal.x, ui.goal.y]);
+  if (ui.state) pts.push([ui.state.x, ui.state.y]);
+  if (!pts.length) return;
+  const xs = pts.map((p) => p[0]), ys = pts.map((p) => p[1]);
+  const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  const v = ui.view;
+  v.cx = (x0 + x1) / 2; v.cy = (y0 + y1) / 2; v.follow = false;
+  v.scale = Math.min(400, Math.max(2, 0.85 * Math.min(map.width / Math.max(x1 - x0, 2), map.height / Math.max(y1 - y0, 2))));
+}
+ui.fitAll = fitAll;
+$("fit").onclick = fitAll;
+
+// The canvas draws at the size it is shown, in device pixels: sharp on a tablet, a phone or a desktop.
+function fitCanvas() {
+  const dpr = window.devicePixelRatio || 1, r = map.getBoundingClientRect();
+  const w = Math.max(100, Math.round(r.width * dpr)), h = Math.max(100, Math.round(r.height * dpr));
+  if (map.width !== w || map.height !== h) {
+    ui.view.scale *= w / map.width;  // the same metres across the view
+    map.width = w; map.height = h;
+  }
+}
+new ResizeObserver(fitCanvas).observe(map);
 
 // ------------------------------------------------------------------ camera
 function drawCamera() {
@@ -149,7 +266,7 @@ function drawCamera() {
   }
   camCtx.drawImage(ui.cameraBitmap, 0, 0);
   if (ui.overlayBitmap && $("show-overlay").checked) {
-    camCtx.globalAlpha = 0.55;
+    camCtx.globalAlpha = Number($("overlay-opacity").value);
     camCtx.drawImage(ui.overlayBitmap, 0, 0, cam.width, cam.height);
     camCtx.globalAlpha = 1;
   }
@@ -161,11 +278,6 @@ function robotOnline() { return ui.linkUp && Date.now() - ui.lastStateAt < ui.of
 
 function showState(s) {
   ui.state = s; ui.lastStateAt = Date.now();
-  const last = ui.trail[ui.trail.length - 1];
-  if (!last || Math.hypot(s.x - last[0], s.y - last[1]) > 0.05) {
-    ui.trail.push([s.x, s.y]);
-    if (ui.trail.length > 3000) ui.trail.shift();
-  }
   keepRobotInView(s.x, s.y);
   $("pose").textContent = `x ${fmt(s.x)}  y ${fmt(s.y)}  yaw ${fmt(s.yaw * 180 / Math.PI, 0)}°`;
   $("speed").textContent = `${fmt(s.v)} m/s, ${fmt(s.omega)} rad/s`;
@@ -185,6 +297,8 @@ function showGoal(g) {
 
 function showMeta(m) {
   $("robot-name").textContent = m.robot;
+  ui.stateAgeS = m.state_age_s; ui.estopAgeS = m.estop_age_s;
+  showEstop();
   const rec = m.recording;
   $("record-state").textContent = rec.recording ? `recording ${rec.messages} msgs, ${rec.seconds} s` : "not recording";
   $("record-state").className = "badge" + (rec.recording ? " bad" : "");
@@ -203,8 +317,12 @@ function showMeta(m) {
     return tr;
   }));
   const controller = m.health.find((h) => h.service === "controller");
+  ui.budgets = (controller && controller.latency_targets_ms) || {};
   const latency = controller && controller.latencies_ms.frame_to_cmd;
-  $("latency-info").textContent = latency === undefined || latency === null ? "–" : `${fmt(latency, 0)} ms p50 (camera frame to the command planned on it)`;
+  const budget = ui.budgets.frame_to_cmd;
+  $("latency-info").textContent = latency === undefined || latency === null ? "–"
+    : `${fmt(latency, 0)} ms p50${budget ? ` of ${fmt(budget, 0)} ms budget` : ""} (camera frame to the command planned on it)`;
+  $("latency-info").className = budget && latency > budget ? "low" : "";
   $("commands").replaceChildren(...m.commands.slice().reverse().map((c) => {
     const li = document.createElement("li");
     li.textContent = `${c.time.slice(11, 19)} ${c.command} by ${c.client}: ${c.result}`;
@@ -213,23 +331,53 @@ function showMeta(m) {
 }
 
 // A service's published rates; one with a declared target reads "rate/target Hz", flagged below 80 % of it.
+// Latencies with a declared budget read "p50/budget ms", flagged over it.
 function serviceRates(h) {
   const targets = h.rate_targets_hz || {};
   const rates = { ...Object.fromEntries(Object.keys(targets).map((k) => [k, 0])), ...h.rates_hz };  // a silent target shows as 0
-  return Object.entries(rates).filter(([k]) => k.startsWith("pub/")).map(([k, v], i) => {
+  const spans = Object.entries(rates).filter(([k]) => k.startsWith("pub/")).map(([k, v]) => {
     const span = document.createElement("span");
     const target = targets[k];
-    span.textContent = `${i ? ", " : ""}${k.slice(4)} ${v}${target === undefined ? "" : "/" + fmt(target, 0)} Hz`;
+    span.textContent = `${k.slice(4)} ${v}${target === undefined ? "" : "/" + fmt(target, target < 10 ? 1 : 0)} Hz`;
     if (target !== undefined && v < 0.8 * target) span.className = "low";
     return span;
   });
+  const budgets = h.latency_targets_ms || {};
+  for (const [k, budget] of Object.entries(budgets)) {
+    const v = (h.latencies_ms || {})[k];
+    if (v === undefined) continue;
+    const span = document.createElement("span");
+    span.textContent = `${k} ${fmt(v, 0)}/${fmt(budget, 0)} ms`;
+    span.dataset.latency = k;
+    if (v > budget) span.className = "low";
+    spans.push(span);
+  }
+  spans.forEach((span, i) => { if (i) span.textContent = ", " + span.textContent; });
+  return spans;
+}
+
+// The e-stop as the controller latched it; a report older than 3 s says how old it is.
+function showEstop() {
+  const e = ui.estop, badge = $("estop-state");
+  if (!e) {
+    badge.textContent = ui.linkUp ? "e-stop: no word from the controller" : "e-stop: waiting for the robot";
+    badge.className = "badge warn"; delete badge.dataset.engaged;
+    return;
+  }
+  const old = ui.estopAgeS !== null && ui.estopAgeS > 3 ? ` (as of ${fmt(ui.estopAgeS, 0)} s ago)` : "";
+  badge.textContent = (e.engaged ? `E-STOP engaged (${e.source})` : "e-stop released") + old;
+  badge.className = "badge " + (old ? "warn" : e.engaged ? "bad" : "ok");
+  badge.dataset.engaged = e.engaged;
 }
 
 function showLink() {
-  $("link").textContent = ui.linkUp ? "connected" : "gateway disconnected, reconnecting…";
-  $("link").className = "badge " + (ui.linkUp ? "ok" : "bad");
+  const quiet = (Date.now() - ui.lastMessageAt) / 1000;
+  $("link").textContent = !ui.linkUp ? "gateway disconnected, reconnecting…" : quiet > 2 ? `connected, quiet ${fmt(quiet, 0)} s` : "connected";
+  $("link").className = "badge " + (!ui.linkUp ? "bad" : quiet > 2 ? "warn" : "ok");
   const online = robotOnline();
-  $("robot-online").textContent = online ? "robot online" : "robot offline";
+  const since = ui.lastStateAt ? (Date.now() - ui.lastStateAt) / 1000 : ui.stateAgeS;
+  $("robot-online").textContent = online ? "robot online" : since === null || since === undefined ? "robot offline"
+    : `robot offline (last state ${fmt(since, 0)} s ago)`;
   $("robot-online").className = "badge " + (online ? "ok" : "bad");
   $("map-offline").classList.toggle("hidden", online);
 }
@@ -243,14 +391,27 @@ function decodeFrame(buf) {
   return [header, new Blob([new Uint8Array(buf, 4 + n)])];
 }
 
+// Which model made the overlay, how long after its camera frame, and how old that frame is now (robot clock).
+function showTravInfo(h) {
+  const parts = [h.model_id || "model ?"];
+  if (h.mean_mu !== undefined) parts.push(`mean mu ${fmt(h.mean_mu)}`);
+  if (h.source_stamp) {
+    parts.push(`map ${fmt(1000 * (h.stamp - h.source_stamp), 0)} ms after its frame`);
+    if (ui.state) parts.push(`frame ${fmt(ui.state.stamp - h.source_stamp, 1)} s old`);
+  } else if (h.inference_ms) parts.push(`${fmt(h.inference_ms, 0)} ms`);
+  $("trav-info").textContent = parts.join(", ");
+}
+
 async function onBinary(buf) {
   const [h, blob] = decodeFrame(buf);
   const bitmap = await createImageBitmap(blob);
   ui.counts[h.type] = (ui.counts[h.type] || 0) + 1;
   if (h.type === "camera") {
     ui.cameraBitmap = bitmap;
+  } else if (h.type === "tile") {
+    ui.tiles.set(h.id, { bitmap, x: h.x, y: h.y, resolution: h.resolution, size: h.size });
   } else if (h.type === "traversability") {
-    $("trav-info").textContent = `${h.model_id || "model ?"}: mean mu ${fmt(h.mean_mu)}, ${fmt(h.inference_ms, 0)} ms`;
+    showTravInfo(h);
     if (h.kind === "bev") ui.bev = { bitmap, header: h };
     else { ui.overlayBitmap = bitmap; ui.overlayHeader = h; }
   }
@@ -260,30 +421,50 @@ function onText(text) {
   const m = JSON.parse(text);
   ui.counts[m.type] = (ui.counts[m.type] || 0) + 1;
   switch (m.type) {
-    case "hello": ui.offlineAfterMs = 1000 * m.offline_after_s; $("robot-name").textContent = m.robot; break;
-    case "state": showState(m); break;
-    case "plan": ui.plan = m; $("plan-info").textContent = `${m.samples} samples, ${fmt(m.solve_ms, 1)} ms, cost ${fmt(m.cost_min)}`; break;
-    case "goal_status": showGoal(m); break;
-    case "estop":
-      $("estop-state").textContent = m.engaged ? `E-STOP engaged (${m.source})` : "e-stop released";
-      $("estop-state").className = "badge " + (m.engaged ? "bad" : "ok");
-      $("estop-state").dataset.engaged = m.engaged;
+    case "hello":
+      ui.offlineAfterMs = 1000 * m.offline_after_s; $("robot-name").textContent = m.robot;
+      if (m.mu_colours) ui.muColours = m.mu_colours;
+      $("legend-scale").style.background = `linear-gradient(to right, ${ui.muColours.join(", ")})`;
+      ui.trailChunks.clear(); ui.tiles.clear();  // all of it comes again from the gateway
       break;
+    case "state": showState(m); break;
+    case "plan": showPlan(m); break;
+    case "goal_status": showGoal(m); break;
+    case "estop": ui.estop = m; ui.estopAgeS = 0; showEstop(); break;
+    case "trail":
+      for (const k of [...ui.trailChunks.keys()]) if (k < m.first) ui.trailChunks.delete(k);
+      ui.trailChunks.set(m.chunk, m.points);
+      break;
+    case "ground": {
+      const live = new Set(m.tiles);
+      for (const id of [...ui.tiles.keys()]) if (!live.has(id)) ui.tiles.delete(id);
+      ui.route = m.route;
+      break;
+    }
     case "meta": showMeta(m); break;
   }
+}
+
+// The plan's solve time against the control period (the controller's `solve` budget).
+function showPlan(m) {
+  ui.plan = m;
+  const budget = ui.budgets.solve;
+  $("plan-info").textContent = `${m.samples} samples, ${fmt(m.solve_ms, 1)} ms${budget ? ` of ${fmt(budget, 0)} ms` : ""}, cost ${fmt(m.cost_min)}`;
+  $("plan-info").className = budget && m.solve_ms > budget ? "low" : "";
 }
 
 let retryMs = 500;
 function connect() {
   const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { ui.linkUp = true; retryMs = 500; showLink(); };
+  ws.onopen = () => { ui.linkUp = true; ui.lastMessageAt = Date.now(); retryMs = 500; showLink(); showEstop(); };
   ws.onmessage = (ev) => {
+    ui.lastMessageAt = Date.now();
     if (typeof ev.data === "string") onText(ev.data);
     else onBinary(ev.data).catch((e) => console.warn("bad image frame", e));
   };
   ws.onclose = async () => {
-    ui.linkUp = false; showLink();
+    ui.linkUp = false; showLink(); showEstop();
     try {
       const r = await fetch("/api/status");
       if (r.status === 401) { say("session expired: open this page again with ?token=…"); }
