@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "services.controller.cli",
     "services.gateway.cli",
     "services.perception.training.cli",
+    "deploy.learn",
     "deploy.bags",  # after the training commands: it adds ROS bags to their `dataset build`
     "deploy.export",
 ]

@@ -325,7 +325,7 @@ def test_a_sim_drive_as_a_rosbag2_gives_its_recordings_dataset(tmp_path):
     state as it ran) against its rosbag2 export, labelled with the estimator re-run over the bag."""
     from common.testing import free_port
     from deploy.launcher import profile_on_port
-    from services.perception.training.collect import collect
+    from deploy.collect import collect
     from services.perception.training.settings import CollectSettings
 
     profile = profile_on_port("sim", free_port(), tmp_path / "sim.yaml", perception={"model": "geometric"})

@@ -15,7 +15,7 @@ from common.testing import connect_zenoh, free_port, listen_zenoh
 from services.perception.training import recording
 from collections import Counter
 
-from services.perception.training.collect import (EXPLORE_SHARE, HARD_GROUND, SOLID, EpisodeRecorder, header_stamp,
+from deploy.collect import (EXPLORE_SHARE, HARD_GROUND, SOLID, EpisodeRecorder, header_stamp,
                                                   plan_episode)
 
 from training_synthetic import Scene, frame, state
@@ -161,7 +161,7 @@ def test_push_swaps_a_running_perception_node(tmp_path):
     from services.perception import checkpoint as ckpt
     from services.perception.node import build
     from services.perception.settings import PerceptionSettings
-    from services.perception.training.learn import push_bytes
+    from deploy.learn import push_bytes
     from services.perception.travnet import TravNet
 
     port = free_port()
@@ -180,7 +180,7 @@ def test_push_swaps_a_running_perception_node(tmp_path):
 def test_learn_glues_build_train_eval_and_ship(tmp_path, monkeypatch):
     from services.perception import checkpoint as ckpt
     from services.perception.training import evaluate as ev
-    from services.perception.training import learn as ln
+    from deploy import learn as ln
 
     from training_synthetic import write_recording
 

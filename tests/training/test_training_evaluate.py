@@ -83,7 +83,9 @@ def test_eval_cli_writes_json_and_report(eval_data, tmp_path):
 
 def test_mean_mu_per_terrain_class_on_a_sim_world():
     pytest.importorskip("services.sim.world")
-    result, examples = evaluate_sim({"blind": builtin("blind")}, "mixed", seed=100, frames=2, progress=False)
+    from deploy.learn import sim_frames
+
+    result, examples = evaluate_sim({"blind": builtin("blind")}, sim_frames("mixed", 100, 2), progress=False)
     means = result["means"]["blind"]
     assert means and all(0.0 <= v <= 1.0 for v in means.values())
     assert "grass" in means or "dirt" in means

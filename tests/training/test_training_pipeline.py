@@ -5,8 +5,9 @@ import json
 import pytest
 
 from common.testing import free_port
+from deploy.collect import collect
+from deploy.learn import sim_frames
 from services.perception.training import dataset
-from services.perception.training.collect import collect
 from services.perception.training.evaluate import evaluate
 from services.perception.training.settings import CollectSettings, DatasetSettings, TrainSettings
 from services.perception.training.train import train
@@ -40,7 +41,7 @@ def test_collect_build_train_eval(tmp_path, profile):
     out = tmp_path / "model.pt"
     train(tmp_path / "data", out, TrainSettings(epochs=1, batch_size=4, width=106, height=60, val_fraction=0.0),
           device="cpu", max_steps=1, progress=False, threads=1)
-    result = evaluate(str(out), str(tmp_path / "data"), "mixed", seed=101, frames=2, split="all",
+    result = evaluate(str(out), str(tmp_path / "data"), sim_frames("mixed", 101, 2), split="all",
                       report_dir=str(tmp_path / "report"), progress=False)
     assert result["mean_mu_by_terrain"] and "geometric" in result["baselines"]
     json.dumps(result)

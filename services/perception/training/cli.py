@@ -1,9 +1,9 @@
-"""`wayfast collect | dataset build | train | eval | quantize | learn`: self-supervised learning of TravNet."""
+"""`wayfast dataset build | train | quantize`: self-supervised learning of TravNet from recordings
+(`wayfast collect | eval | learn`, which drive the sim, are deploy/learn.py's)."""
 from __future__ import annotations
 
 import argparse
 import glob
-import json
 import math
 import os
 import sys
@@ -11,24 +11,6 @@ from pathlib import Path
 
 
 def register(commands, benches) -> None:
-    from services.perception.training.settings import CollectSettings
-
-    d = CollectSettings()
-    collect = commands.add_parser("collect", help="drive the sim robot autonomously and record frames + state to MCAP")
-    collect.add_argument("--scenario", default=d.scenario)
-    collect.add_argument("--minutes", type=float, default=d.minutes, help="sim minutes of driving")
-    collect.add_argument("--seeds", default=",".join(map(str, d.seeds)), help="comma-separated world seeds to drive in")
-    collect.add_argument("--episode-s", type=float, default=d.episode_s, help="sim seconds per episode")
-    collect.add_argument("--explore", type=float, default=d.explore_fraction,
-                         help="fraction of episodes aimed across hard terrain or into obstacles")
-    collect.add_argument("--model", choices=("geometric", "blind"), default=d.model)
-    collect.add_argument("--driver", choices=("auto", "controller", "teleop"), default=d.driver,
-                         help="controller: MPPI to each goal; teleop: steer straight at it; auto: MPPI if up")
-    collect.add_argument("--realtime-factor", type=float, default=d.realtime_factor, help="sim seconds per wall second")
-    collect.add_argument("--log-dir", default="logs")
-    collect.add_argument("-o", "--out", default="runs")
-    collect.set_defaults(func=cmd_collect)
-
     ds = commands.add_parser("dataset", help="build a labeled dataset from recordings")
     actions = ds.add_subparsers(dest="dataset_action", required=True, metavar="ACTION")
     build = actions.add_parser("build", help="recordings (MCAP) -> frames, labels, masks, manifest, preview")
@@ -49,21 +31,6 @@ def register(commands, benches) -> None:
     train.add_argument("--resume", action="store_true", help="continue from OUT.state (optimizer, epoch)")
     train.set_defaults(func=cmd_train)
 
-    ev = commands.add_parser("eval", help="evaluate a model on dataset labels and/or a fresh sim world")
-    ev.add_argument("model", help="checkpoint path, 'default' (the shipped checkpoint), 'geometric' or 'blind'")
-    ev.add_argument("--data", help="dataset folder (masked MAE, AUROC, baselines)")
-    ev.add_argument("--split", choices=("val", "all"), default="val",
-                    help="val: recordings the checkpoint did not train on")
-    ev.add_argument("--max-frames", type=int)
-    ev.add_argument("--scenario", help="also evaluate on a fresh sim world of this scenario")
-    ev.add_argument("--seed", type=int, default=100, help="sim world seed (use one not trained on)")
-    ev.add_argument("--frames", type=int, default=30)
-    ev.add_argument("--json", dest="json_path")
-    ev.add_argument("--report", default="eval_report", help="folder for report.md and example PNGs")
-    ev.add_argument("--device", default="cpu")
-    ev.add_argument("--quiet", action="store_true")
-    ev.set_defaults(func=cmd_eval)
-
     q = commands.add_parser("quantize", help="add an int8 model to a checkpoint, if it keeps masked MAE within 0.01")
     q.add_argument("model", help="checkpoint path or 'default'")
     q.add_argument("--calibration", required=True, help="dataset folder whose frames calibrate the activations (training data)")
@@ -74,22 +41,6 @@ def register(commands, benches) -> None:
     q.add_argument("--threads", type=int, default=2)
     q.add_argument("-o", "--out", required=True, help="checkpoint to write (may be MODEL itself)")
     q.set_defaults(func=cmd_quantize)
-
-    learn = commands.add_parser("learn", help="collect, build, train, evaluate and push to the running perception")
-    learn.add_argument("--preset", choices=("quick", "paper"), default="quick")
-    learn.add_argument("--work", default="learn", help="folder for runs/, data/, the model and reports")
-    learn.add_argument("--minutes", type=float, help="override the preset's sim minutes of driving")
-    learn.add_argument("--epochs", type=int, help="override the preset's epochs")
-    learn.add_argument("--from", dest="start", choices=("collect", "dataset", "train", "eval"), default="collect",
-                       help="resume at this stage, reusing what the earlier stages left in WORK")
-    learn.add_argument("--no-push", action="store_true")
-    learn.add_argument("--ship", action="store_true", help="also copy the model to the shipped default checkpoint")
-    learn.add_argument("--driver", choices=("auto", "controller", "teleop"),
-                       help="how collect drives (default: quick teleop, paper auto; see `wayfast collect --help`)")
-    learn.add_argument("--init", help="fine-tune this checkpoint ('default': the shipped one) instead of starting afresh")
-    learn.add_argument("--lr", type=float, help="override the preset's learning rate")
-    learn.add_argument("--profile", default="sim")
-    learn.set_defaults(func=cmd_learn)
 
 
 def add_train_args(p: argparse.ArgumentParser) -> None:
@@ -181,26 +132,6 @@ def _json_safe(obj):
     return obj
 
 
-def cmd_eval(args) -> int:
-    from services.perception.training.evaluate import evaluate
-
-    if not args.data and not args.scenario:
-        print("give --data and/or --scenario")
-        return 2
-    from services.perception.checkpoint import CheckpointError
-
-    try:
-        result = evaluate(args.model, args.data, args.scenario, args.seed, args.frames, args.report, args.max_frames,
-                          args.split, args.device, progress=not args.quiet)
-    except (FileNotFoundError, CheckpointError, ValueError) as exc:
-        print(f"cannot evaluate: {exc}")
-        return 2
-    print_summary(result)
-    if args.json_path:
-        Path(args.json_path).write_text(json.dumps(_json_safe(result), indent=2))
-    return 0
-
-
 def print_summary(result: dict) -> None:
     if "masked_mae" in result:
         print(f"{'model':<12} {'masked MAE':>10} {'AUROC mu<0.5':>13} {'pixels':>9}")
@@ -226,24 +157,3 @@ def cmd_quantize(args) -> int:
           f"{record['masked_mae_float32']:.4f} (delta {record['mae_delta']:+.4f}) on "
           f"{record['validation']['frames']} validation frames; calibrated on {record['calibration']['frames']}")
     return 0
-
-
-def cmd_collect(args) -> int:
-    from services.perception.training.collect import collect
-    from services.perception.training.settings import CollectSettings
-
-    settings = CollectSettings(scenario=args.scenario, minutes=args.minutes,
-                               seeds=[int(s) for s in args.seeds.split(",") if s.strip()], episode_s=args.episode_s,
-                               explore_fraction=args.explore, model=args.model, driver=args.driver,
-                               realtime_factor=args.realtime_factor)
-    paths = collect(settings, args.out, log_dir=args.log_dir)
-    print(f"{len(paths)} recording(s) in {args.out}")
-    return 0 if paths else 1
-
-
-def cmd_learn(args) -> int:
-    from services.perception.training.learn import learn
-
-    return learn(args.preset, args.work, minutes=args.minutes, epochs=args.epochs, start=args.start,
-                 push=not args.no_push, ship=args.ship, profile=args.profile, driver=args.driver,
-                 init=checkpoint_path(args.init), lr=args.lr)

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Iterable, Optional
 
 import numpy as np
 from tqdm import tqdm
@@ -134,49 +135,26 @@ def evaluate_dataset(models: dict[str, Model], data: str | os.PathLike, split: s
     return {name: a.result() | {"frames": len(entries)} for name, a in acc.items()}, shown
 
 
-def sim_poses(scenario, count: int, rng: np.random.Generator, clearance: float = 1.2, margin: float = 3.0):
-    """Random (x, y, yaw) in the world, at least `clearance` from every obstacle."""
-    half = scenario.size / 2.0 - margin
-    poses = []
-    for _ in range(count * 200):
-        if len(poses) == count:
-            break
-        x, y = rng.uniform(-half, half, 2)
-        if all(math.hypot(x - o.x, y - o.y) > o.bounding_radius() + clearance for o in scenario.obstacles):
-            poses.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
-    return poses
+@dataclass
+class SimFrames:
+    """A sim world to evaluate on: where it came from, and its frames as (RgbdFrame, class image,
+    class names) with each pixel's terrain class (the sim's class render; deploy.learn.sim_frames
+    makes them, since only what drives the stack may run the sim)."""
+
+    scenario: str
+    seed: int
+    frames: int
+    source: Iterable[tuple]
 
 
-def sim_world_frames(scenario: str, seed: int, frames: int):
-    """(RgbdFrame, class image, class names) from random poses of a fresh sim world.
-
-    Uses the sim's in-process API (services.sim.world.SimWorld and its class render): an evaluation
-    tool, not a stack service, imported here only when a sim evaluation is asked for."""
-    import importlib
-
-    world_mod = importlib.import_module("services.sim.world")
-    terrain = importlib.import_module("services.sim.terrain")
-    from common.messages import Pose3
-
-    world = world_mod.SimWorld(scenario, seed)
-    try:
-        rng = np.random.default_rng([seed, 77])
-        for x, y, yaw in sim_poses(world.scenario, frames, rng):
-            world.reset(start=Pose3(x=x, y=y, yaw=yaw))
-            frame = world.rgbd()
-            yield frame, world.render_classes(), terrain.CLASS_NAMES
-    finally:
-        world.close()
-
-
-def evaluate_sim(models: dict[str, Model], scenario: str, seed: int, frames: int, progress: bool = True,
+def evaluate_sim(models: dict[str, Model], sim: SimFrames, progress: bool = True,
                  examples: int = 3) -> tuple[dict, list]:
     """{model name: {terrain class: mean predicted mu}} over pixels with a depth return."""
     sums = {name: {} for name in models}
     counts: dict[str, int] = {}
     shown = []
-    bar = tqdm(total=frames, desc=f"sim {scenario} seed {seed}", unit="frame", disable=not progress)
-    for i, (frame, classes, names) in enumerate(sim_world_frames(scenario, seed, frames)):
+    bar = tqdm(total=sim.frames, desc=f"sim {sim.scenario} seed {sim.seed}", unit="frame", disable=not progress)
+    for i, (frame, classes, names) in enumerate(sim.source):
         camera = camera_of(frame.camera)
         depth_m = frame.depth.astype(np.float32) * frame.depth_scale
         valid = depth_m > 0
@@ -221,8 +199,8 @@ def acceptance(result: dict) -> dict:
     return checks
 
 
-def evaluate(model_name: str, data: Optional[str] = None, scenario: Optional[str] = None, seed: int = 100,
-             frames: int = 30, report_dir: Optional[str] = None, max_frames: Optional[int] = None,
+def evaluate(model_name: str, data: Optional[str] = None, sim: Optional[SimFrames] = None,
+             report_dir: Optional[str] = None, max_frames: Optional[int] = None,
              split: str = "val", device: str = "cpu", progress: bool = True) -> dict:
     model = resolve_model(model_name, device)
     models = {model_name: model}
@@ -236,14 +214,14 @@ def evaluate(model_name: str, data: Optional[str] = None, scenario: Optional[str
         per_model, dataset_examples = evaluate_dataset(models, data, split, max_frames, progress=progress)
         result.update(per_model[model_name])
         result["baselines"] = {b: per_model[b] for b in BUILTINS if b != model_name}
-    if scenario:
-        sim, sim_examples = evaluate_sim(models, scenario, seed, frames, progress)
-        result["mean_mu_by_terrain"] = sim["means"][model_name]
-        result["terrain_pixels"] = sim["pixels"]
-        result["sim"] = {"scenario": scenario, "seed": seed, "frames": frames}
+    if sim is not None:
+        by_class, sim_examples = evaluate_sim(models, sim, progress)
+        result["mean_mu_by_terrain"] = by_class["means"][model_name]
+        result["terrain_pixels"] = by_class["pixels"]
+        result["sim"] = {"scenario": sim.scenario, "seed": sim.seed, "frames": sim.frames}
         for b in BUILTINS:
             if b != model_name:
-                result.setdefault("baselines", {}).setdefault(b, {})["mean_mu_by_terrain"] = sim["means"][b]
+                result.setdefault("baselines", {}).setdefault(b, {})["mean_mu_by_terrain"] = by_class["means"][b]
     result["acceptance"] = acceptance(result)
     if report_dir:
         write_report(result, Path(report_dir), dataset_examples, sim_examples)

@@ -17,7 +17,6 @@ and cmd_vel, never truth/**. One MCAP file per episode, in the gateway recorder'
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 import queue
 import threading
@@ -39,8 +38,10 @@ from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GoalRe
 from common.robot_model import wrap_angle
 from common.node import query
 from common.session import open_session
+from deploy.launcher import Launcher
 from services.perception.training.recording import RecordingWriter
 from services.perception.training.settings import CollectSettings
+from services.sim.terrain import GROUND_CLASSES, make_scenario
 
 HARD_GROUND = ("snow", "mud", "sand", "tallgrass")
 SOLID = ("tree", "rock", "wall", "building")
@@ -63,11 +64,6 @@ class EpisodePlan:
     goal: tuple[float, float]
 
 
-def load_scenario(name: str, seed: int):
-    """The sim's scenario generator (deterministic in name and seed): the field as an operator knows it."""
-    return importlib.import_module("services.sim.terrain").make_scenario(name, seed)
-
-
 def _clear(scenario, x: float, y: float, clearance: float) -> bool:
     half = scenario.size / 2.0 - 2.0
     return abs(x) < half and abs(y) < half and all(
@@ -79,8 +75,7 @@ def _targets(scenario, kind: str) -> np.ndarray:
     if kind in SOLID:
         points = np.array([(o.x, o.y) for o in scenario.obstacles if o.kind == kind]).reshape(-1, 2)
         return np.concatenate([points, _border_points(scenario)]) if kind == "wall" else points
-    names = importlib.import_module("services.sim.terrain").GROUND_CLASSES
-    rows, cols = np.nonzero(scenario.classes == names.index(kind))
+    rows, cols = np.nonzero(scenario.classes == GROUND_CLASSES.index(kind))
     return np.stack([scenario.origin + (cols + 0.5) * scenario.cell, scenario.origin + (rows + 0.5) * scenario.cell], -1)
 
 
@@ -396,8 +391,6 @@ def router_listening(endpoints: list[str], timeout: float = 0.5) -> bool:
 def stack(profile: str, settings: CollectSettings, log_dir: str, seed: int):
     """The sim stack for driving: the running one if its router answers, else one started (and stopped) here
     in the world of `seed`. Yields (client settings, whether the stack is ours)."""
-    from deploy.launcher import Launcher
-
     client = client_settings(argparse.Namespace(profile=profile, connect=None, robot=None), "collect")
     launcher = None
     if not router_listening(client.zenoh.connect):
@@ -469,7 +462,7 @@ def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_fir
             teleop = bool(missing)
         if teleop:
             tqdm.write("collect: driving by teleop (straight at each goal from the estimator's pose)")
-        scenario = load_scenario(s.scenario, seed)
+        scenario = make_scenario(s.scenario, seed)  # the sim's generator: the field as an operator knows it
         reset = reset_first
         wait_for_pose(watch, s.startup_timeout_s)
         driven = 0.0

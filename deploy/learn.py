@@ -1,0 +1,288 @@
+"""`wayfast collect | eval | learn`: what drives the sim for learning, and the whole pipeline
+(collect -> dataset -> train -> evaluate -> push) in one command.
+
+The learning library (services/perception/training: recordings, labels, dataset, train, evaluate)
+knows nothing of the sim; collect's missions (deploy/collect.py) and the sim worlds that `eval`
+renders frames of are here, with what drives the whole stack.
+
+Both presets drive in mixed worlds (every ground class, trees and rocks) and, for a quarter of the
+time, in urban ones (walls and buildings, which mixed worlds lack). Presets (all other settings as in
+the paper):
+- paper: 60 + 20 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
+- quick: fits a 2-core CPU in one to two hours: 12 + 4 sim minutes of driving (16-35 wall minutes with
+  sim and estimator on 2 cores; at most 1920 frames at 2 fps), training at 212x120 (half the resolution
+  each way: 8.8 instead of 34 GFLOP per image and step) for 10 epochs with lr 5e-4 instead of 1e-4
+  (few steps from scratch: no ImageNet weights offline), evaluation on 30 frames of each of two sim
+  worlds whose seeds were not driven in. The checkpoint still runs at 424x240 (fully convolutional).
+  It drives by teleop (straight at each goal): MPPI with 2048 samples on 2 shared cores moves the
+  robot too slowly to gather much experience per sim minute.
+`--init` fine-tunes a checkpoint instead of starting from scratch: after more driving is appended to
+the dataset (`wayfast dataset build --append`), `--from train --init default` and a few epochs at a
+lower `--lr`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from services.perception.training.cli import _json_safe, checkpoint_path, print_summary
+from services.perception.training.evaluate import SimFrames
+from services.perception.training.settings import CollectSettings, DatasetSettings, TrainSettings
+
+
+@dataclass(frozen=True)
+class Drive:
+    """One collect run: a share of the driving, in worlds of one scenario."""
+
+    scenario: str
+    share: float  # of the preset's minutes
+    seeds: tuple[int, ...]
+
+
+DRIVES = (Drive("mixed", 0.75, (1, 2, 3, 4, 5)), Drive("urban", 0.25, (1, 2, 3, 4)))
+
+
+@dataclass(frozen=True)
+class Preset:
+    minutes: float
+    epochs: int
+    width: int
+    height: int
+    eval_frames: int
+    lr: float = 1e-4
+    driver: str = "auto"
+    eval_seeds: tuple[int, ...] = (101, 102)
+    drives: tuple[Drive, ...] = DRIVES
+
+
+PRESETS = {
+    "quick": Preset(minutes=16.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
+    "paper": Preset(minutes=80.0, epochs=50, width=424, height=240, eval_frames=100),
+}
+EVAL_SCENARIO = "mixed"
+
+
+def push_model(path: Path, profile: str = "sim", name: Optional[str] = None, timeout: float = 60.0) -> str:
+    """Send the checkpoint to the running perception service (ModelRequest swap); returns the active name."""
+    from common.cli_options import client_settings
+    from deploy.collect import router_listening
+
+    settings = client_settings(argparse.Namespace(profile=profile, connect=None, robot=None), "learn")
+    if not router_listening(settings.zenoh.connect):
+        raise RuntimeError("no stack is running")
+    return push_bytes(settings, path.read_bytes(), name or path.stem, timeout)
+
+
+def push_bytes(settings, data: bytes, name: str, timeout: float = 60.0) -> str:
+    from common import keys as K
+    from common.messages import ModelReply, ModelRequest
+    from common.node import query
+    from common.session import open_session
+
+    session = open_session(settings.zenoh)
+    try:
+        keys = K.Keys(settings.robot)
+        request = ModelRequest(action="swap", name=name, checkpoint=data, client="learn")
+        reply = query(session, keys(K.PERCEPTION_MODEL), request, ModelReply, timeout=timeout)
+    finally:
+        session.close()
+    if not reply.ok:
+        raise RuntimeError(f"perception refused the model: {reply.error}")
+    return reply.active.name if reply.active else name
+
+
+STAGES = ("collect", "dataset", "train", "eval")
+
+
+def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[float] = None,
+          epochs: Optional[int] = None, start: str = "collect", push: bool = True, ship: bool = False,
+          profile: str = "sim", driver: Optional[str] = None, init: Optional[str] = None,
+          lr: Optional[float] = None) -> int:
+    """The whole pipeline in `work`; `start` resumes a run at a stage, reusing what the earlier ones left."""
+    from deploy.collect import collect
+    from services.perception.training.dataset import build
+    from services.perception.training.evaluate import DEFAULT_CHECKPOINT, evaluate
+    from services.perception.training.train import train
+
+    p = PRESETS[preset]
+    work = Path(work)
+    runs, data, model = work / "runs", work / "data", work / "model.pt"
+    todo = set(STAGES[STAGES.index(start):])
+    summary_path = work / "learn.json"
+    timings = json.loads(summary_path.read_text()).get("timings", {}) if summary_path.exists() else {}
+    t0 = time.time()
+    if "collect" in todo:
+        for drive in p.drives:
+            settings = CollectSettings(scenario=drive.scenario, minutes=(minutes or p.minutes) * drive.share,
+                                       seeds=list(drive.seeds), driver=driver or p.driver)
+            collect(settings, runs, log_dir=str(work / "logs"), profile=profile)
+        timings["collect_s"] = round(time.time() - t0)
+    if "dataset" in todo:
+        recordings = sorted(runs.glob("*.mcap"))
+        if not recordings:
+            print(f"no recordings in {runs}")
+            return 1
+        t0 = time.time()
+        manifest = build(recordings, data, DatasetSettings())
+        timings["dataset_s"] = round(time.time() - t0)
+        print(f"dataset: {len(manifest['frames'])} frames, mu histogram {manifest['mu_histogram']}")
+        for name, reason in manifest["unreadable"].items():
+            print(f"  left out {name}: {reason}")
+    if "train" in todo:
+        t0 = time.time()
+        train(data, model, TrainSettings(epochs=epochs or p.epochs, width=p.width, height=p.height, lr=lr or p.lr,
+                                         init=init))
+        timings["train_s"] = round(time.time() - t0)
+    recipe = {"preset": preset, "init": init, "lr": lr or p.lr, "epochs": epochs or p.epochs}
+    summary_path.write_text(json.dumps({**recipe, "timings": timings}, indent=2))  # a resume keeps them
+    t0 = time.time()
+    results = {}
+    for i, seed in enumerate(p.eval_seeds):
+        results[seed] = evaluate(str(model), str(data) if i == 0 else None, sim_frames(EVAL_SCENARIO, seed, p.eval_frames),
+                                 str(work / f"report-seed{seed}"))
+        print(f"-- sim world {EVAL_SCENARIO} seed {seed} (not driven in)")
+        print_summary(results[seed])
+    timings["eval_s"] = round(time.time() - t0)
+    summary = {**recipe, "timings": timings, "eval": results}
+    (work / "learn.json").write_text(json.dumps(_json_safe(summary), indent=2, default=str))
+    if ship:
+        DEFAULT_CHECKPOINT.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(model, DEFAULT_CHECKPOINT)
+        shutil.copyfile(work / "learn.json", DEFAULT_CHECKPOINT.with_suffix(".eval.json"))
+        print(f"shipped {DEFAULT_CHECKPOINT}")
+    if push:
+        try:
+            print(f"pushed: perception now runs {push_model(model, profile)}")
+        except Exception as exc:  # the stack may not be up: learning still succeeded
+            print(f"not pushed ({exc}); with the stack up (`wayfast up`): `wayfast model push {model}`")
+    print(f"timings: {timings}")
+    return 0
+
+
+def sim_poses(scenario, count: int, rng: np.random.Generator, clearance: float = 1.2, margin: float = 3.0):
+    """Random (x, y, yaw) in the world, at least `clearance` from every obstacle."""
+    half = scenario.size / 2.0 - margin
+    poses = []
+    for _ in range(count * 200):
+        if len(poses) == count:
+            break
+        x, y = rng.uniform(-half, half, 2)
+        if all(math.hypot(x - o.x, y - o.y) > o.bounding_radius() + clearance for o in scenario.obstacles):
+            poses.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
+    return poses
+
+
+def sim_frames(scenario: str, seed: int, frames: int) -> SimFrames:
+    """Frames from random collision-free poses of a fresh sim world (the sim's in-process SimWorld and
+    its class render), rendered as they are evaluated."""
+
+    def source():
+        from common.messages import Pose3
+        from services.sim.terrain import CLASS_NAMES
+        from services.sim.world import SimWorld
+
+        world = SimWorld(scenario, seed)
+        try:
+            rng = np.random.default_rng([seed, 77])
+            for x, y, yaw in sim_poses(world.scenario, frames, rng):
+                world.reset(start=Pose3(x=x, y=y, yaw=yaw))
+                yield world.rgbd(), world.render_classes(), CLASS_NAMES
+        finally:
+            world.close()
+
+    return SimFrames(scenario, seed, frames, source())
+
+
+def register(commands, benches) -> None:
+    d = CollectSettings()
+    collect = commands.add_parser("collect", help="drive the sim robot autonomously and record frames + state to MCAP")
+    collect.add_argument("--scenario", default=d.scenario)
+    collect.add_argument("--minutes", type=float, default=d.minutes, help="sim minutes of driving")
+    collect.add_argument("--seeds", default=",".join(map(str, d.seeds)), help="comma-separated world seeds to drive in")
+    collect.add_argument("--episode-s", type=float, default=d.episode_s, help="sim seconds per episode")
+    collect.add_argument("--explore", type=float, default=d.explore_fraction,
+                         help="fraction of episodes aimed across hard terrain or into obstacles")
+    collect.add_argument("--model", choices=("geometric", "blind"), default=d.model)
+    collect.add_argument("--driver", choices=("auto", "controller", "teleop"), default=d.driver,
+                         help="controller: MPPI to each goal; teleop: steer straight at it; auto: MPPI if up")
+    collect.add_argument("--realtime-factor", type=float, default=d.realtime_factor, help="sim seconds per wall second")
+    collect.add_argument("--log-dir", default="logs")
+    collect.add_argument("-o", "--out", default="runs")
+    collect.set_defaults(func=cmd_collect)
+
+    ev = commands.add_parser("eval", help="evaluate a model on dataset labels and/or a fresh sim world")
+    ev.add_argument("model", help="checkpoint path, 'default' (the shipped checkpoint), 'geometric' or 'blind'")
+    ev.add_argument("--data", help="dataset folder (masked MAE, AUROC, baselines)")
+    ev.add_argument("--split", choices=("val", "all"), default="val",
+                    help="val: recordings the checkpoint did not train on")
+    ev.add_argument("--max-frames", type=int)
+    ev.add_argument("--scenario", help="also evaluate on a fresh sim world of this scenario")
+    ev.add_argument("--seed", type=int, default=100, help="sim world seed (use one not trained on)")
+    ev.add_argument("--frames", type=int, default=30)
+    ev.add_argument("--json", dest="json_path")
+    ev.add_argument("--report", default="eval_report", help="folder for report.md and example PNGs")
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+
+    learn = commands.add_parser("learn", help="collect, build, train, evaluate and push to the running perception")
+    learn.add_argument("--preset", choices=("quick", "paper"), default="quick")
+    learn.add_argument("--work", default="learn", help="folder for runs/, data/, the model and reports")
+    learn.add_argument("--minutes", type=float, help="override the preset's sim minutes of driving")
+    learn.add_argument("--epochs", type=int, help="override the preset's epochs")
+    learn.add_argument("--from", dest="start", choices=("collect", "dataset", "train", "eval"), default="collect",
+                       help="resume at this stage, reusing what the earlier stages left in WORK")
+    learn.add_argument("--no-push", action="store_true")
+    learn.add_argument("--ship", action="store_true", help="also copy the model to the shipped default checkpoint")
+    learn.add_argument("--driver", choices=("auto", "controller", "teleop"),
+                       help="how collect drives (default: quick teleop, paper auto; see `wayfast collect --help`)")
+    learn.add_argument("--init", help="fine-tune this checkpoint ('default': the shipped one) instead of starting afresh")
+    learn.add_argument("--lr", type=float, help="override the preset's learning rate")
+    learn.add_argument("--profile", default="sim")
+    learn.set_defaults(func=cmd_learn)
+
+
+def cmd_collect(args) -> int:
+    from deploy.collect import collect
+
+    settings = CollectSettings(scenario=args.scenario, minutes=args.minutes,
+                               seeds=[int(s) for s in args.seeds.split(",") if s.strip()], episode_s=args.episode_s,
+                               explore_fraction=args.explore, model=args.model, driver=args.driver,
+                               realtime_factor=args.realtime_factor)
+    paths = collect(settings, args.out, log_dir=args.log_dir)
+    print(f"{len(paths)} recording(s) in {args.out}")
+    return 0 if paths else 1
+
+
+def cmd_eval(args) -> int:
+    from services.perception.checkpoint import CheckpointError
+    from services.perception.training.evaluate import evaluate
+
+    if not args.data and not args.scenario:
+        print("give --data and/or --scenario")
+        return 2
+    sim = sim_frames(args.scenario, args.seed, args.frames) if args.scenario else None
+    try:
+        result = evaluate(args.model, args.data, sim, args.report, args.max_frames, args.split, args.device,
+                          progress=not args.quiet)
+    except (FileNotFoundError, CheckpointError, ValueError) as exc:
+        print(f"cannot evaluate: {exc}")
+        return 2
+    print_summary(result)
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(_json_safe(result), indent=2))
+    return 0
+
+
+def cmd_learn(args) -> int:
+    return learn(args.preset, args.work, minutes=args.minutes, epochs=args.epochs, start=args.start,
+                 push=not args.no_push, ship=args.ship, profile=args.profile, driver=args.driver,
+                 init=checkpoint_path(args.init), lr=args.lr)
