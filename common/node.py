@@ -16,7 +16,8 @@ Each diagnostics message also carries the process's CPU use (`detail.cpu_percent
 core) and the target of each rate the service declared with `rate_target` (`detail.rate_targets_hz`,
 in wall Hz: a sim clock running at half real time halves them) and the budget of each latency it
 declared with `latency_target` (`detail.latency_targets_ms`), so `wayfast status` and the operator's
-page can tell a service that keeps up from one that does not.
+page can tell a service that keeps up from one that does not; and what the network may send it
+(`detail.inputs` and `detail.queryables`: key -> schema id), which `wayfast bench fuzz` sends garbage.
 """
 from __future__ import annotations
 
@@ -160,6 +161,9 @@ class Node:
         self._last_reject_log: dict[str, float] = {}
         self._rate_targets: dict[str, float] = {}
         self._latency_targets: dict[str, float] = {}
+        # What the network may send this service: relative key -> schema id (subscriptions, queryables).
+        self.inputs: dict[str, str] = {}
+        self.queryables: dict[str, str] = {}
         self._process = psutil.Process()
         self._process.cpu_percent(None)  # the first reading only starts the interval
         self._owns_session = session is None
@@ -211,6 +215,7 @@ class Node:
 
     def subscribe(self, relative: str, cls: type[M], callback: Callable[[M], None], *, record: bool = True):
         decode_sample = self._decoder(relative, cls, record)
+        self.inputs[relative] = cls.schema_id()
 
         def on_sample(sample: zenoh.Sample) -> None:
             msg = decode_sample(sample)
@@ -251,6 +256,7 @@ class Node:
 
     def queryable(self, relative: str, request_cls: type[M], handler: Callable[[M], Message]):
         """Serve `relative`: decode the request, call handler, reply with its message (or an error)."""
+        self.queryables[relative] = request_cls.schema_id()
         def on_query(query: zenoh.Query) -> None:
             if query.payload is None:
                 self.reject(relative, "query without payload")
@@ -339,6 +345,7 @@ class Node:
             detail["rate_targets_hz"] = {k: round(hz * pace, 2) for k, hz in self._rate_targets.items()}
         if self._latency_targets:
             detail["latency_targets_ms"] = dict(self._latency_targets)
+        detail["inputs"], detail["queryables"] = dict(self.inputs), dict(self.queryables)
         self._diag.put(Diagnostics(service=self.service, status=self.status, rates_hz=rates,
                                    latencies_ms=lat, counters=counters, detail=detail))
 

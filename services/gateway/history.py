@@ -17,6 +17,7 @@ from common.colours import mu_rgb
 from common.messages import OperatorMap
 
 TileId = tuple[int, int]  # (tile column, tile row) on the world grid of the mosaic's resolution
+MAX_EXTENT_M = 1e6  # a map's origin farther than this from the world origin is not a field on Earth
 
 
 class GroundMosaic:
@@ -38,7 +39,10 @@ class GroundMosaic:
         self.resolution = None
 
     def add(self, levels: np.ndarray, origin_x: float, origin_y: float, resolution: float) -> set[TileId]:
-        """Paste one map (uint8 levels, OperatorMap's encoding) in; returns the tiles it changed."""
+        """Paste one map (uint8 levels, OperatorMap's encoding) in; returns the tiles it changed.
+        ValueError for a map no field has (an origin beyond MAX_EXTENT_M), and the mosaic stays."""
+        if not (abs(origin_x) <= MAX_EXTENT_M and abs(origin_y) <= MAX_EXTENT_M and resolution >= 1e-3):
+            raise ValueError(f"a map at ({origin_x:g}, {origin_y:g}) m with {resolution:g} m cells is no field")
         if self.resolution is None or not math.isclose(resolution, self.resolution, rel_tol=1e-6):
             self.clear()
             self.resolution = resolution

@@ -414,7 +414,10 @@ class Gateway:
         return web.json_response(reply, status=200 if reply["ok"] else 502)
 
     async def _api_model_upload(self, request: web.Request) -> web.Response:
-        form = await request.post()
+        try:
+            form = await request.post()
+        except ValueError as exc:  # a body that is not the multipart form it says it is
+            raise web.HTTPBadRequest(text=f"upload a multipart form: {exc}")
         upload = form.get("checkpoint")
         if not isinstance(upload, web.FileField):
             raise web.HTTPBadRequest(text="upload a file in the form field 'checkpoint'")
@@ -550,7 +553,12 @@ class Gateway:
             if levels is None or levels.dtype != np.uint8 or levels.shape != (m.rows, m.cols):
                 self.node.reject(K.OPERATOR_MAP, f"png is not an 8-bit {m.rows}x{m.cols} image")
             else:
-                for key in self.mosaic.add(levels, m.origin_x, m.origin_y, m.resolution):
+                try:
+                    changed = self.mosaic.add(levels, m.origin_x, m.origin_y, m.resolution)
+                except ValueError as exc:
+                    self.node.reject(K.OPERATOR_MAP, str(exc))
+                    changed = set()
+                for key in changed:
                     x, y = self.mosaic.corner(key)
                     header = {"type": "tile", "id": f"{key[0]}:{key[1]}", "x": x, "y": y,
                               "resolution": self.mosaic.resolution, "size": self.mosaic.tile}

@@ -147,6 +147,20 @@ def test_bad_requests_are_refused_and_the_gateway_keeps_serving(gateway, robot):
     assert robot.requests == []
 
 
+def test_a_malformed_upload_is_a_bad_request_not_a_server_error(gateway, robot):
+    # Found by `wayfast bench fuzz`: a multipart body without its boundary raised inside aiohttp's form parser.
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.post(base(gateway) + "/api/models/upload", data=b"\x00garbage",
+                                 headers={"Content-Type": "multipart/form-data; boundary=x"}) as r:
+                assert r.status == 400 and "multipart" in await r.text()
+            async with http.get(base(gateway) + "/api/status") as r:
+                assert r.status == 200  # and it keeps serving
+
+    run(go())
+    assert not any(q.checkpoint is not None for q in robot.model_requests)
+
+
 def test_goal_without_a_robot_is_a_clear_error(connect, tmp_path):
     with running_gateway(connect, tmp_path, query_timeout_s=0.5) as gw:
         async def go():

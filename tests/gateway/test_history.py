@@ -84,3 +84,16 @@ def test_a_jump_breaks_the_trail_and_clear_forgets_it():
     first = trail.first
     trail.add(0.0, 0.0, 0.3)
     assert trail.first == first and list(trail.take_changed()) == [first]  # numbering goes on: pages drop the old
+
+
+def test_a_map_no_field_has_is_refused_and_the_mosaic_stays():
+    mosaic = GroundMosaic(tile=4, max_tiles=10)
+    mosaic.add(np.full((2, 2), 9, np.uint8), 0.0, 0.0, 0.5)
+    for origin, resolution in [((1e308, 0.0), 0.01), ((0.0, -2e6), 0.25), ((0.0, 0.0), 1e-9)]:
+        try:
+            mosaic.add(np.full((2, 2), 1, np.uint8), *origin, resolution)
+        except ValueError as exc:
+            assert "no field" in str(exc)
+        else:
+            raise AssertionError(f"accepted a map at {origin}, {resolution} m cells")
+    assert list(mosaic.tiles) == [(0, 0)] and mosaic.resolution == 0.5
