@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
-import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -29,16 +28,14 @@ import numpy as np
 import zenoh
 
 from common import keys as K
-from common.cli_options import client_settings
 from common.codec import DecodeError, decode, decode_any, encode, encoding_for
 from common.keys import Keys
 from common.messages import (REGISTRY, Clock, Diagnostics, EpisodeRequest, Estop, GoalRequest, Message, ModelRequest, Plan,
                              WheelSpeeds)
-from common.session import open_session
 from common.testing import free_port
 from deploy.fuzz_payloads import Mutator
-from deploy.launcher import Launcher, profile_on_port, read_profile
-from deploy.mission import wait_for_perception, wait_for_services
+from deploy.launcher import Launcher
+from deploy.mission import stack_on_free_port
 
 # Inputs no service of the sim profile publishes: a valid example of each, to mutate.
 BUILT = {Estop: lambda: Estop(engaged=False, source="fuzz"), GoalRequest: lambda: GoalRequest(action="get"),
@@ -261,28 +258,13 @@ def rates_ok(diag: Diag) -> dict[str, dict]:
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    port, web_port, token = free_port(), free_port(), secrets.token_urlsafe(12)
-    with tempfile.TemporaryDirectory() as tmp:
-        profile = profile_on_port(args.profile, port, Path(tmp) / "stack.yaml", perception={"model": args.model},
-                                  gateway={"port": web_port, "token": token, "record_dir": str(out / "recordings")})
-        stack = [s for s in read_profile(profile).get("services", []) if s != "router"]
-        log = open(out / "services.log", "w")
-        launcher = Launcher(str(profile), log_dir=out / "logs", console=log)
-        settings = client_settings(argparse.Namespace(profile=str(profile), connect=None, robot=None))
-        launcher.start()
-        session = open_session(settings.zenoh)
-        keys = Keys(settings.robot)
+    web_port, token = free_port(), secrets.token_urlsafe(12)
+    with stack_on_free_port(args.profile, out, perception={"model": args.model},
+                            gateway={"port": web_port, "token": token, "record_dir": str(out / "recordings")}) as (
+            launcher, session, keys):
         diag = Diag(session, keys)
-        try:
-            missing = wait_for_services(session, keys, stack, timeout=240)
-            if missing or not wait_for_perception(session, keys, timeout=240):
-                raise SystemExit(f"services did not come up: {missing or 'perception'}; see {out / 'services.log'}")
-            time.sleep(3.0)  # a diagnostics period or two: every service's inputs known, rates settled
-            report = fuzz_stack(args, launcher, session, keys, diag, f"http://127.0.0.1:{web_port}", token)
-        finally:
-            session.close()
-            launcher.stop()
-            log.close()
+        time.sleep(3.0)  # a diagnostics period or two: every service's inputs known, rates settled
+        report = fuzz_stack(args, launcher, session, keys, diag, f"http://127.0.0.1:{web_port}", token)
     print_report(report)
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))

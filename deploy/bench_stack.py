@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import threading
 from collections import defaultdict
 from pathlib import Path
@@ -24,15 +23,11 @@ from typing import Optional
 import numpy as np
 
 from common import keys as K
-from common.cli_options import client_settings
 from common.config import read_profile
 from common.keys import Keys
 from common.messages import Clock, CmdVel, Diagnostics
-from common.session import open_session
-from common.testing import free_port
 from deploy.commands import KEEPS_UP_SHARE
-from deploy.launcher import Launcher, profile_on_port
-from deploy.mission import decoding, run_mission, wait_for_perception, wait_for_services
+from deploy.mission import decoding, run_mission, stack_on_free_port
 
 # The targets on a 2-core machine.
 TARGET_PERCEPTION_HZ = 5.0
@@ -155,24 +150,11 @@ def print_table(r: dict) -> None:
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    with tempfile.TemporaryDirectory() as tmp:
-        profile = profile_on_port(args.profile, port, Path(tmp) / "stack.yaml",
-                                  sim={"realtime_factor": args.rtf, "scenario": args.scenario})
-        stack = [s for s in read_profile(profile).get("services", []) if s != "gateway"]  # no operator needed
-        log = open(out / "services.log", "w")
-        launcher = Launcher(str(profile), services=stack, overrides=args.overrides, log_dir=out / "logs", console=log)
-        settings = client_settings(argparse.Namespace(profile=str(profile), connect=None, robot=None))
-        launcher.start()
-        session = open_session(settings.zenoh)
-        keys = Keys(settings.robot)
+    stack = [s for s in read_profile(args.profile).get("services", []) if s != "gateway"]  # no operator needed
+    with stack_on_free_port(args.profile, out, stack, args.overrides,
+                            sim={"realtime_factor": args.rtf, "scenario": args.scenario}) as (launcher, session, keys):
         watch = StackWatch(session, keys)
         try:
-            missing = wait_for_services(session, keys, [s for s in stack if s != "router"], timeout=240)
-            if missing:
-                raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
-            if not wait_for_perception(session, keys, timeout=240):
-                raise SystemExit(f"perception does not answer on its model key; see {out / 'services.log'}")
             missions: list[dict] = []
             driven, seed = 0.0, args.seed
             watch.recording = True
@@ -189,9 +171,6 @@ def run(args: argparse.Namespace) -> int:
             report = figures(watch, driven, missions)
         finally:
             watch.close()
-            session.close()
-            launcher.stop()
-            log.close()
     print_table(report)
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))

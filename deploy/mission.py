@@ -8,17 +8,25 @@ Truth is read here for evaluation only; no stack service reads it.
 """
 from __future__ import annotations
 
+import argparse
 import math
+import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from pathlib import Path
+from typing import Callable, Iterator, Optional
 
 import numpy as np
 import zenoh
 
 from common import keys as K
+from common.cli_options import client_settings
 from common.codec import DecodeError, decode
+from common.config import read_profile
+from common.session import open_session
+from common.testing import free_port
 from common.messages import (Clock, EpisodeReply, EpisodeRequest, GoalReply, GoalRequest, GoalStatus, ModelReply,
                              ModelRequest, TraversabilityMap, TruthPose, TruthTraction)
 from common.node import QueryError, query
@@ -280,3 +288,34 @@ def plot_missions(results: list[MissionResult], path, title: str) -> None:
     fig.suptitle(title)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+@contextmanager
+def stack_on_free_port(profile: str, out: Path, services: Optional[list[str]] = None, overrides: list[str] = (),
+                       **sections) -> Iterator[tuple]:
+    """The profile's stack, each service its own process under the launcher, on a free loopback port
+    (so it never meets another stack on the machine), `sections` updating per-service settings and
+    the logs in `out`. Yields (launcher, session, keys) once every service is up and perception (when
+    it runs) answers; stops it all on the way out."""
+    from deploy.launcher import Launcher, profile_on_port
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = profile_on_port(profile, free_port(), Path(tmp) / "stack.yaml", **sections)
+        names = services or read_profile(path).get("services", [])
+        log = open(out / "services.log", "w")
+        launcher = Launcher(str(path), services=names, overrides=list(overrides), log_dir=out / "logs", console=log)
+        settings = client_settings(argparse.Namespace(profile=str(path), connect=None, robot=None))
+        launcher.start()
+        session = open_session(settings.zenoh)
+        keys = K.Keys(settings.robot)
+        try:
+            missing = wait_for_services(session, keys, [n for n in names if n != "router"], timeout=240)
+            if missing:
+                raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
+            if "perception" in names and not wait_for_perception(session, keys, timeout=240):
+                raise SystemExit(f"perception does not answer on its model key; see {out / 'services.log'}")
+            yield launcher, session, keys
+        finally:
+            session.close()
+            launcher.stop()
+            log.close()

@@ -13,10 +13,9 @@ from deploy.fuzz_payloads import Mutator
 
 def test_mutations_are_seeded_and_of_every_kind():
     payload, enc = encode(State(pose=Pose3(x=1.0), covariance=np.eye(6))), encoding_for(State)
-    first = [Mutator(3, list(REGISTRY)).mutate(payload, enc) for _ in range(1)]
-    a, b = Mutator(3, list(REGISTRY)), Mutator(3, list(REGISTRY))
-    runs = [[m.mutate(payload, enc) for _ in range(200)] for m in (a, b)]
-    assert runs[0] == runs[1] and runs[0][0] == first[0]  # the seed decides everything
+    a, b, other = (Mutator(seed, list(REGISTRY)) for seed in (3, 3, 4))
+    runs = [[m.mutate(payload, enc) for _ in range(200)] for m in (a, b, other)]
+    assert runs[0] == runs[1] and runs[0] != runs[2]  # the seed decides everything
     kinds = Counter(name for _, _, name in runs[0])
     assert set(kinds) == {name for name, _ in a.kinds}
     outcomes = Counter()
