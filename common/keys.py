@@ -26,6 +26,7 @@ TRUTH_TRACTION = "truth/traction"
 TRUTH_TERRAIN = "truth/terrain"
 TRUTH_MAP = "truth/map"
 SIM_EPISODE = "sim/episode"
+SIM_FAULT = "sim/fault"  # sensor faults the sim injects (bench faults)
 OPERATOR_IMAGE = "operator/image"
 OPERATOR_MAP = "operator/map"
 

@@ -378,3 +378,23 @@ class EpisodeReply(Message):
     stuck: bool = False
     world_size: float = 0.0
     realtime_factor: Optional[float] = None  # the pace the episode runs at; None: as fast as it can
+
+
+# Sensor faults the sim injects (services.sim.faults says what each does).
+SimFaultKind = Literal["gnss_loss", "gnss_jump", "imu_nan", "imu_saturation", "camera_frozen", "depth_zero",
+                       "clock_back"]
+
+
+@message("wayfast.SimFault")
+class SimFault(Message):
+    kind: SimFaultKind
+    duration_s: float = Field(10.0, ge=0, le=3600.0)  # sim seconds; a clock step has none
+    magnitude: Optional[float] = Field(None, gt=0, le=1000.0)  # metres (gnss_jump) or seconds (clock_back)
+
+
+@message("wayfast.SimFaultReply")
+class SimFaultReply(Message):
+    ok: bool
+    error: str = ""
+    active: list[str] = Field(default_factory=list)  # the faults under way after this one
+    clock_offset: float = 0.0  # seconds every stamp is off the physics' time (clock steps so far)

@@ -106,6 +106,10 @@ class TypedPublisher(Generic[M]):
         self._pub.undeclare()
 
 
+# Seconds a message may be older than the newest held and still be a late one of the same timeline.
+REORDER_WINDOW_S = 1.0
+
+
 class Latest(Generic[M]):
     """Latest-value delivery: keeps only the newest message; readers never queue behind the network."""
 
@@ -116,10 +120,21 @@ class Latest(Generic[M]):
         self._fresh = False
         self._cond = threading.Condition()
 
-    def _set(self, msg: M) -> None:
+    def _set(self, msg: M) -> bool:
+        """Hold `msg` unless it is a little older than the one held (a duplicate, or one the network
+        reordered or held back); False if refused. A new timeline gets in: a message older by more than
+        REORDER_WINDOW_S, or any message once the held one is stamped that much after the clock's now
+        (the clock stepped back: a sim reset, an NTP step; a stamp a little ahead is a publisher whose
+        clock ran ahead of ours)."""
         with self._cond:
+            held = self._msg
+            if held is not None and held.header.stamp <= self._clock.now() + REORDER_WINDOW_S and (
+                    held.header.stamp - REORDER_WINDOW_S < msg.header.stamp < held.header.stamp
+                    or (msg.header.stamp == held.header.stamp and msg.header.seq == held.header.seq)):
+                return False
             self._msg, self._received_at, self._fresh = msg, self._clock.now(), True
             self._cond.notify_all()
+            return True
 
     def get(self) -> Optional[M]:
         return self._msg
@@ -235,7 +250,9 @@ class Node:
         box: Latest[M] = Latest(self.clock)
 
         def update(msg: M) -> None:
-            box._set(msg)
+            if not box._set(msg):
+                self.stats.count(f"out_of_order/{relative}")
+                return
             if on_update is not None:
                 on_update(msg)
 

@@ -51,6 +51,7 @@ class MissionResult:
     wall_s: float  # wall seconds the mission took, for time_s sim seconds
     trajectory: np.ndarray = field(repr=False)
     world: Optional[TraversabilityMap] = field(default=None, repr=False)
+    detail: str = ""  # the last goal status's detail (why it failed)
 
     @property
     def success(self) -> bool:
@@ -185,10 +186,12 @@ def use_model(session: zenoh.Session, keys: K.Keys, name: str, timeout: float = 
 def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, model: str,
                 time_limit_s: float = 180.0, progress: Callable[[str], None] = print,
                 goal: Optional[tuple[float, float]] = None, select_model: bool = True,
-                realtime_factor: Optional[float] = None) -> MissionResult:
+                realtime_factor: Optional[float] = None,
+                on_tick: Optional[Callable[[float], None]] = None) -> MissionResult:
     """One mission driven on the maps of `model` (their model_id); perception is switched to it unless
     `select_model` is False (the maps come from elsewhere, as the navigation benchmark's oracle).
-    The sim runs it at `realtime_factor` (None: the sim's own setting)."""
+    The sim runs it at `realtime_factor` (None: the sim's own setting). `on_tick(t)` is called about
+    every 0.1 s with the sim seconds since the goal was sent (a benchmark injects its faults there)."""
     watch = _Watch(session, keys)
     try:
         map_id = use_model(session, keys, model).active.name if select_model else model
@@ -216,6 +219,8 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
             if status is not None and status.status in ("reached", "failed", "canceled") and watch.sim_time - t0 > 1.0:
                 outcome = status.status
                 break
+            if on_tick is not None:
+                on_tick(watch.sim_time - t0)
             if time.monotonic() - last_print > 5.0:
                 last_print = time.monotonic()
                 d = status.distance if status is not None and status.distance is not None else float("nan")
@@ -223,6 +228,7 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
                          f"distance={d:5.1f} m")
             time.sleep(0.1)
         elapsed, wall = watch.sim_time - t0, time.monotonic() - wall0
+        detail = watch.status.detail if watch.status is not None else ""
         query(session, keys(K.GOAL), GoalRequest(action="cancel", client="mission"), GoalReply)
         final = query(session, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply, timeout=30.0)
         with watch.lock:
@@ -241,7 +247,7 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
                              collisions=final.collisions, stuck=final.stuck,
                              mean_true_mu=float(np.mean(mus)) if mus else float("nan"),
                              realtime_factor=episode.realtime_factor, wall_s=wall, trajectory=trail,
-                             world=watch.world)
+                             world=watch.world, detail=detail)
     finally:
         watch.close()
 

@@ -29,6 +29,7 @@ from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, Op
                              TraversabilityMap)
 from common.node import Node
 from services.perception import checkpoint as ckpt
+from services.perception.camera_health import CameraHealth
 from services.perception.geometric import GeometricParams
 from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, ModelCheckError, builtin, check_model
 from services.perception.pose_history import PoseHistory
@@ -99,9 +100,11 @@ class PerceptionApp:
         self._swap_lock = threading.Lock()
         self.active: Model = self._initial_model(settings.model)
         self.poses = PoseHistory(settings.pose_history_s, settings.max_pose_gap_s)
+        self.camera_health = CameraHealth(settings.frozen_after_s, settings.moving_speed, settings.moving_turn_rate)
+        self._motion = (0.0, 0.0)  # the estimator's (v, omega), newest
         self._taken = self._received = 0
         self.frames = node.latest(K.RGBD, RgbdFrame, on_update=self._on_frame)
-        node.subscribe(K.STATE, State, lambda s: self.poses.add(s.stamp, s.pose))
+        node.subscribe(K.STATE, State, self._on_state)
         self.maps = node.publisher(K.TRAVERSABILITY, TraversabilityMap, drop_when_congested=True)
         # On a congested field link the operator's view gives way first: dropped, and behind state and goal status.
         self.operator_view = node.publisher(K.OPERATOR_IMAGE, OperatorImage, drop_when_congested=True,
@@ -123,6 +126,10 @@ class PerceptionApp:
             return self.catalog.build("geometric")
 
     # ------------------------------------------------------------------ inference
+    def _on_state(self, s: State) -> None:
+        self.poses.add(s.stamp, s.pose)
+        self._motion = (s.v, s.omega)
+
     def _on_frame(self, _frame: RgbdFrame) -> None:
         self._received += 1
 
@@ -153,6 +160,13 @@ class PerceptionApp:
                 node.set_status("degraded", pose="no estimator pose at the frame stamp")
                 return None
             pose = Pose3()
+        frozen = self.camera_health.check(frame.rgb, frame.depth, frame.stamp, *self._motion)
+        if frozen:
+            node.stats.count("frames/frozen")
+            node.set_status("degraded", camera=frozen)
+            return None
+        if not frame.depth.any():
+            node.stats.count("frames/no_depth")  # a dead depth sensor, or tall grass nearer than its range
         c = frame.camera
         camera = PinholeCamera(c.fx, c.fy, c.cx, c.cy, c.width, c.height)
         if frame.rgb.shape[:2] != frame.depth.shape or (c.width, c.height) != frame.depth.shape[::-1]:
@@ -177,8 +191,9 @@ class PerceptionApp:
         self.maps.put(msg)
         node.stats.event("inference", ms)
         self._publish_operator_view(frame, msg)
-        if node.status == "degraded" and "pose" in node.detail:
-            node.detail.pop("pose")
+        if node.status == "degraded" and ("pose" in node.detail or "camera" in node.detail):
+            node.detail.pop("pose", None)
+            node.detail.pop("camera", None)
             node.set_status("ok" if "model_error" not in node.detail else "degraded")
         return msg
 

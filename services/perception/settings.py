@@ -24,6 +24,11 @@ class PerceptionSettings(ServiceSettings):
     pose_history_s: float = Field(2.0, gt=0)  # state messages kept to interpolate the pose at a frame stamp
     max_pose_gap_s: float = Field(0.2, gt=0)  # a frame stamp further than this from any state gets no pose
     require_pose: bool = True  # skip frames without an estimator pose (a map in an unknown frame is unusable)
+    # A frozen camera (services.perception.camera_health): identical frames for this long while the
+    # estimator says the robot moves faster than these.
+    frozen_after_s: float = Field(0.3, gt=0)
+    moving_speed: float = Field(0.1, gt=0)  # m/s
+    moving_turn_rate: float = Field(0.1, gt=0)  # rad/s
     max_range_m: float = Field(5.0, gt=0)  # beyond this (horizontal, from the base) a map says nothing
     step_height_m: float = Field(0.15, gt=0)
     ground_band_m: float = Field(0.5, gt=0)

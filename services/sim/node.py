@@ -5,7 +5,8 @@ cmd_vel (or stops when that is older than `cmd_timeout` sim seconds), steps the 
 `clock`, then whichever sensors and truth are due in sim time. It paces itself to
 `realtime_factor` (or the pace an episode request names, for that episode), or runs as fast as it
 can with `fast`. Episode requests (keys.SIM_EPISODE) are handed to that thread and answered once
-it has reset the world.
+it has reset the world. Fault requests (keys.SIM_FAULT, services.sim.faults) corrupt what it publishes
+from then on, as failing drivers and clocks would; the physics itself is untouched.
 """
 from __future__ import annotations
 
@@ -17,9 +18,10 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 from common import keys as K
-from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame,
-                             TraversabilityMap, TruthPose, TruthTerrain, TruthTraction, WheelSpeeds)
+from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame, SimFault,
+                             SimFaultReply, TraversabilityMap, TruthPose, TruthTerrain, TruthTraction, WheelSpeeds)
 from common.node import Node
+from services.sim.faults import FaultInjector
 from services.sim.ros2_robot import Ros2Robot
 from services.sim.settings import SimSettings
 from services.sim.world import SimWorld
@@ -57,6 +59,8 @@ class SimService:
         self._status: Optional[EpisodeReply] = None
         self._frame: Optional[tuple[Future, float]] = None  # a camera frame being drawn, its capture time
         self._realtime_factor = self.settings.realtime_factor  # of the running episode; the physics thread's
+        self.faults = FaultInjector(self.settings.seed)
+        self._faults_lock = threading.Lock()
         self.ros2: Optional[Ros2Robot] = None
         if self.settings.ros2.enabled:  # a ROS 2 robot: sensors and commands only on ROS 2 topics
             self.ros2 = robot = Ros2Robot(node.session, self.settings.ros2, self._on_ros2_cmd,
@@ -76,6 +80,7 @@ class SimService:
         self._pub_terrain = node.publisher(K.TRUTH_TERRAIN, TruthTerrain)
         self._pub_map = node.publisher(K.TRUTH_MAP, TraversabilityMap)
         node.queryable(K.SIM_EPISODE, EpisodeRequest, self._on_episode)
+        node.queryable(K.SIM_FAULT, SimFault, self._on_fault)
         self._physics = node.thread(self._run, name="physics")
 
     # ------------------------------------------------------------------ inputs
@@ -101,6 +106,22 @@ class SimService:
         if not job.done.wait(RESET_TIMEOUT_S):
             return EpisodeReply(ok=False, error=f"reset not done within {RESET_TIMEOUT_S:.0f} s")
         return job.reply
+
+    def _on_fault(self, request: SimFault) -> SimFaultReply:
+        with self._faults_lock:
+            try:
+                self.faults.start(request.kind, self._sim_time, request.duration_s, request.magnitude)
+            except ValueError as exc:
+                return SimFaultReply(ok=False, error=str(exc))
+            active, offset = self.faults.active(self._sim_time), self.faults.clock_offset
+        self.node.log.warning("fault injected: %s for %.1f s%s", request.kind, request.duration_s,
+                              "" if request.magnitude is None else f" (magnitude {request.magnitude:g})")
+        self.node.stats.count(f"faults/{request.kind}")
+        return SimFaultReply(ok=True, active=active, clock_offset=offset)
+
+    def _stamp(self, t: float) -> float:
+        """The time the robot reports for physics time t (off by any clock step injected)."""
+        return t + self.faults.clock_offset
 
     def _command(self, now: float) -> tuple[float, float]:
         with self._cmd_lock:
@@ -172,11 +193,11 @@ class SimService:
     def _schedules(self, world: SimWorld) -> list[_Schedule]:
         s = self.settings
         out = [
-            _Schedule(1.0 / s.imu_hz, lambda: self._pub_imu.put(world.imu(), stamp=world.time)),
+            _Schedule(1.0 / s.imu_hz, lambda: self._publish_imu(world)),
             _Schedule(1.0 / s.gnss_hz, lambda: self._publish_gnss(world)),
-            _Schedule(1.0 / s.wheels_hz, lambda: self._pub_wheels.put(world.wheels(), stamp=world.time)),
+            _Schedule(1.0 / s.wheels_hz, lambda: self._pub_wheels.put(world.wheels(), stamp=self._stamp(world.time))),
             _Schedule(1.0 / s.truth_hz, lambda: self._publish_truth(world)),
-            _Schedule(s.truth_map_period, lambda: self._pub_map.put(world.truth_map(), stamp=world.time)),
+            _Schedule(s.truth_map_period, lambda: self._pub_map.put(world.truth_map(), stamp=self._stamp(world.time))),
         ]
         if world.rendering:
             out.append(_Schedule(1.0 / s.rgbd_hz, lambda: self._capture_frame(world)))
@@ -185,28 +206,39 @@ class SimService:
     def _capture_frame(self, world: SimWorld) -> None:
         """Start rendering a frame; the previous one (if still drawing) is waited for and sent first."""
         self._publish_frame(wait=True)
-        self._frame = (world.request_rgbd(), world.time)
+        self._frame = (world.request_rgbd(), world.time)  # physics time: the faults in force then apply
 
     def _publish_frame(self, wait: bool) -> None:
         if self._frame is None or not (wait or self._frame[0].done()):
             return
-        future, stamp = self._frame
+        future, t = self._frame
         self._frame = None
         try:
-            self._pub_rgbd.put(future.result(), stamp=stamp)
+            frame = future.result()
+            with self._faults_lock:
+                frame = self.faults.rgbd(frame, t)
+            self._pub_rgbd.put(frame, stamp=self._stamp(t))
         except Exception:
             self.node.stats.count("errors/render")
             self.node.log.exception("camera frame failed")
 
+    def _publish_imu(self, world: SimWorld) -> None:
+        with self._faults_lock:
+            imu = self.faults.imu(world.imu(), world.time)
+        self._pub_imu.put(imu, stamp=self._stamp(world.time))
+
     def _publish_gnss(self, world: SimWorld) -> None:
         fix = world.gnss()
+        if fix is not None:
+            with self._faults_lock:
+                fix = self.faults.gnss(fix, world.time)
         if fix is None:
             self.node.stats.count("gnss_dropouts")
             return
-        self._pub_gnss.put(fix, stamp=world.time)
+        self._pub_gnss.put(fix, stamp=self._stamp(world.time))
 
     def _publish_truth(self, world: SimWorld) -> None:
-        t = world.time
+        t = self._stamp(world.time)
         v, omega = world.body_velocity()
         self._pub_pose.put(TruthPose(pose=world.pose(), v=v, omega=omega), stamp=t)
         mu, nu = world.traction()
@@ -215,6 +247,7 @@ class SimService:
         self._pub_terrain.put(TruthTerrain(terrain=world.terrain_under()), stamp=t)
 
     def _publish_clock(self, now: float) -> None:
+        now = self._stamp(now)
         if self.ros2 is not None:
             self.ros2.put_clock(now)
         else:
@@ -247,6 +280,8 @@ class SimService:
             return
         with self._cmd_lock:
             self._cmd = None
+        with self._faults_lock:
+            self.faults.clear()
         self._realtime_factor = req.realtime_factor or self.settings.realtime_factor
         self._sim_time = world.time
         self._publish_episode_start(world)

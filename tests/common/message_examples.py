@@ -1,4 +1,6 @@
 """Hypothesis strategies that build a valid instance of every wire message."""
+from typing import get_args
+
 import numpy as np
 from hypothesis import strategies as st
 
@@ -88,6 +90,10 @@ STRATEGIES = {
                               seed=st.integers(0, 10**6), sim_time=st.floats(0, 1e6), start=st.none() | poses,
                               goal_x=st.none() | finite, goal_y=st.none() | finite, collisions=st.integers(0, 100),
                               stuck=st.booleans(), world_size=st.floats(0, 1e3)),
+    m.SimFault: st.builds(m.SimFault, header=headers, kind=st.sampled_from(list(get_args(m.SimFaultKind))),
+                          duration_s=st.floats(0, 3600), magnitude=st.none() | st.floats(0.01, 1000)),
+    m.SimFaultReply: st.builds(m.SimFaultReply, header=headers, ok=st.booleans(), error=text,
+                               active=st.lists(text, max_size=3), clock_offset=finite),
 }
 
 

@@ -149,7 +149,9 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                     return pts.map(([x, y]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
                       const d = c.getImageData(Math.round(px), Math.round(py), 1, 1).data;
                       return Math.abs(d[0] - 0x1b) + Math.abs(d[1] - 0x1f) + Math.abs(d[2] - 0x24) > 12; }); }""",
-                                      [p for p in trail if math.hypot(p[0] - trail[0][0], p[1] - trail[0][1]) > 1.0])
+                                      # past the first 1.5 m: the camera's view starts 0.55 m ahead of the robot,
+                                      # and the route memory's first map may come once it has driven a little
+                                      [p for p in trail if math.hypot(p[0] - trail[0][0], p[1] - trail[0][1]) > 1.5])
                 assert drawn and sum(drawn) >= 0.8 * len(drawn), drawn
                 # A reload shows the same trail (the robot stands at its goal).
                 page.reload()

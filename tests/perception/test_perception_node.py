@@ -26,8 +26,24 @@ def make_frame():
     return msg, on_box
 
 
+class Camera:
+    """Puts frames as a real camera does: its noise makes no two alike (a repeated buffer is a frozen
+    driver, services.perception.camera_health)."""
+
+    def __init__(self, client):
+        self._pub = client.publisher(K.RGBD, RgbdFrame)
+        self._count = 0
+
+    def put(self, frame, stamp=None):
+        self._count += 1
+        rgb = frame.rgb.copy()
+        rgb.flat[self._count % rgb.size] ^= 1
+        self._pub.put(frame.model_copy(update={"rgb": rgb}), stamp=stamp)
+
+
 def pose_at(t, t0):
-    """The estimator's (made-up) trajectory: 2 m/s along +x while turning at 0.5 rad/s."""
+    """The estimator's (made-up) trajectory: 2 m/s along +x while turning at 0.5 rad/s (publish_states says
+    so in v and omega too)."""
     return Pose3(x=2.0 * (t - t0), y=1.0, yaw=0.5 * (t - t0))
 
 
@@ -63,18 +79,19 @@ def publish_states(client, start, until, origin):
     states = client.publisher(K.STATE, State)
     t = start
     while t <= until:
-        states.put(State(pose=pose_at(t, origin), covariance=np.eye(6)), stamp=t)
+        states.put(State(pose=pose_at(t, origin), v=2.0, omega=0.5, covariance=np.eye(6)), stamp=t)
         t += 0.05
 
 
 def test_frames_in_maps_out_with_stamp_pose_and_model(stack):
     app, server, client, maps = stack
-    frames = client.publisher(K.RGBD, RgbdFrame)
+    frames = Camera(client)
     frame, on_box = make_frame()
     t0 = time.time()
     # Connection setup: keep publishing until the node answers, then check one frame precisely.
     assert wait_for(lambda: (publish_states(client, t0 - 1.0, time.time() + 0.2, t0), frames.put(frame), maps)[-1])
     maps.clear()
+    time.sleep(0.2)  # the frame below is stamped after the last of those (an older one would be out of order)
     now = time.time()
     publish_states(client, now - 1.0, now + 0.2, t0)
     stamp = now - 0.123  # between two states 50 ms apart
@@ -92,12 +109,41 @@ def test_frames_in_maps_out_with_stamp_pose_and_model(stack):
 
 def test_stale_frames_are_dropped_and_frames_without_pose_are_skipped(stack):
     app, server, client, maps = stack
-    frames = client.publisher(K.RGBD, RgbdFrame)
+    frames = Camera(client)
     frame, _ = make_frame()
     assert wait_for(lambda: (frames.put(frame, stamp=time.time() - 5.0),
                              server.stats.counters.get("frames/stale", 0) > 0)[-1])
     assert wait_for(lambda: (frames.put(frame), server.stats.counters.get("frames/no_pose", 0) > 0)[-1])
     assert server.status == "degraded" and not maps
+
+
+def test_a_frozen_camera_gives_no_map_and_depth_without_returns_still_does(stack):
+    """The same buffer again while the estimator says the robot drives (a frozen driver): no map, the
+    service degraded with why, and maps again once live frames come. A frame without depth returns (a
+    dead depth sensor, or tall grass nearer than its range) is counted and still mapped."""
+    app, server, client, maps = stack
+    raw, camera = client.publisher(K.RGBD, RgbdFrame), Camera(client)
+    frame, _ = make_frame()
+    t0 = time.time()
+
+    def feed(put, f):
+        now = time.time()
+        publish_states(client, now - 0.5, now + 0.1, t0)  # driving at 2 m/s
+        put(f, stamp=now)
+
+    assert wait_for(lambda: (feed(camera.put, frame), maps)[-1])
+    assert wait_for(lambda: (feed(raw.put, frame), server.stats.counters.get("frames/frozen", 0) > 2)[-1])
+    maps.clear()
+    time.sleep(0.5)
+    feed(raw.put, frame)
+    time.sleep(0.5)
+    assert not maps and "frozen" in server.detail["camera"]
+    assert wait_for(lambda: (feed(camera.put, frame), maps)[-1])  # the driver is back
+    assert wait_for(lambda: server.status == "ok" and "camera" not in server.detail)
+    maps.clear()
+    no_depth = frame.model_copy(update={"depth": np.zeros_like(frame.depth)})
+    assert wait_for(lambda: (feed(camera.put, no_depth), server.stats.counters.get("frames/no_depth", 0) > 0)[-1])
+    assert wait_for(lambda: maps)
 
 
 def query_model(client, **kw):
@@ -119,7 +165,7 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     assert app.active.forward.runtime == "onnxruntime"  # runtime auto on a CPU: served through ONNX Runtime
     assert query_model(client, action="get").active.name == "tiny"
 
-    frames = client.publisher(K.RGBD, RgbdFrame)
+    frames = Camera(client)
     frame, _ = make_frame()
     t0 = time.time()
 
@@ -163,7 +209,7 @@ def _reachable(client):
 
 def test_other_frame_sizes_are_resized_and_inconsistent_frames_rejected(stack):
     app, server, client, maps = stack
-    frames = client.publisher(K.RGBD, RgbdFrame)
+    frames = Camera(client)
     small, _ = make_frame()
     big = RgbdFrame(rgb=np.repeat(np.repeat(small.rgb, 2, 0), 2, 1), depth=np.repeat(np.repeat(small.depth, 2, 0), 2, 1),
                     camera=CameraInfo(fx=2 * CAMERA.fx, fy=2 * CAMERA.fy, cx=2 * CAMERA.cx + 0.5, cy=2 * CAMERA.cy + 0.5,
@@ -187,7 +233,7 @@ def test_other_frame_sizes_are_resized_and_inconsistent_frames_rejected(stack):
 def test_a_burst_of_frames_is_not_queued_the_newest_wins(stack):
     app, server, client, maps = stack
     app.settings.max_frame_age_s = 5.0  # a loaded test machine must not turn the burst's tail stale
-    frames = client.publisher(K.RGBD, RgbdFrame)
+    frames = Camera(client)
     frame, _ = make_frame()
     t0 = time.time()
     assert wait_for(lambda: (publish_states(client, time.time() - 0.3, time.time() + 1.0, t0),
@@ -212,7 +258,7 @@ def test_operator_view_is_small_rate_limited_and_only_made_when_wanted(stack):
     from common.messages import OperatorImage
 
     app, server, client, maps = stack
-    frames = client.publisher(K.RGBD, RgbdFrame)
+    frames = Camera(client)
     frame, _ = make_frame()
     t0 = time.time()
     assert wait_for(lambda: (publish_states(client, t0 - 1.0, time.time() + 0.2, t0), frames.put(frame), maps)[-1])

@@ -90,9 +90,12 @@ def test_a_mission_through_ros2_reaches_its_goal(tmp_path):
 
 def test_wall_clock_header_stamps_drive_the_stack(tmp_path):
     """As on hardware: the robot stamps headers with the wall clock, publishes no /clock, and every
-    service runs on `clock: wall`."""
+    service runs on `clock: wall`. On open grass: the point is the clock, not the terrain (in the
+    profile's mixed world the 3 m ahead of the start end in tall grass, which the geometric model
+    reads as an obstacle)."""
     launcher, session, keys, missing = start(
-        tmp_path, "wall", sim={"realtime_factor": 1.0, "ros2": {"enabled": True, "stamp": "wall"}},
+        tmp_path, "wall", sim={"realtime_factor": 1.0, "scenario": "uniform:grass",
+                               "ros2": {"enabled": True, "stamp": "wall"}},
         ros2={"follow_clock": False, "topics": {"joint_states": "/joint_states"}})
     poses: list[TruthPose] = []
     states: list[tuple[float, State]] = []

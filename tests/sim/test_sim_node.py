@@ -10,9 +10,9 @@ import zenoh
 from common import keys as K
 from common.codec import decode, encode, encoding_for
 from common.config import ZenohSettings
-from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame,
-                             TraversabilityMap, TruthPose, TruthTraction, WheelSpeeds)
-from common.node import Node, query
+from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame, SimFault,
+                             SimFaultReply, TraversabilityMap, TruthPose, TruthTraction, WheelSpeeds)
+from common.node import Node, QueryError, query
 from common.session import open_session
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from services.sim.node import SimService
@@ -175,4 +175,33 @@ def test_stale_command_stops_the_robot(sim):
         assert wait_for(lambda: service.node.stats.counters.get(f"rejected/{K.CMD_VEL}", 0) >= 1, timeout=5)
     finally:
         pub.undeclare()
+        rec.close()
+
+
+def test_faults_through_the_queryable_reach_what_the_sim_publishes(sim):
+    service, client = sim(render=False, scenario="uniform:grass", realtime_factor=2.0)
+    keys = K.Keys(ROBOT)
+    rec = Recorder(client, {K.GNSS: GnssFix, K.CLOCK: Clock, K.TRUTH_POSE: TruthPose})
+    try:
+        assert wait_for(lambda: rec.stamps[K.GNSS] and rec.stamps[K.CLOCK])
+        reply = query(client, keys(K.SIM_FAULT), SimFault(kind="gnss_loss", duration_s=2.0), SimFaultReply)
+        assert reply.ok and reply.active == ["gnss_loss"]
+        t0 = rec.stamps[K.CLOCK][-1]
+        assert wait_for(lambda: rec.stamps[K.CLOCK][-1] > t0 + 1.5)
+        assert not [t for t in rec.stamps[K.GNSS] if t0 + 0.3 < t < t0 + 1.5]  # lost
+        assert wait_for(lambda: rec.stamps[K.GNSS][-1] > t0 + 2.5)  # and back
+
+        before = rec.stamps[K.CLOCK][-1]
+        step = query(client, keys(K.SIM_FAULT), SimFault(kind="clock_back", magnitude=2.0), SimFaultReply)
+        assert step.ok and step.clock_offset == -2.0
+        n = len(rec.stamps[K.CLOCK])
+        assert wait_for(lambda: len(rec.stamps[K.CLOCK]) > n + 5)
+        after = rec.stamps[K.CLOCK][n + 5]
+        assert before - 2.0 < after < before  # every stamp stepped back, the clock's too
+        assert rec.stamps[K.TRUTH_POSE][-1] < before
+
+        with pytest.raises(QueryError):  # a kind the schema does not know: refused at decoding
+            query(client, keys(K.SIM_FAULT), SimFault.model_construct(kind="meteor", duration_s=1.0,
+                                                                        magnitude=None), SimFaultReply)
+    finally:
         rec.close()

@@ -1,0 +1,43 @@
+"""A frozen camera: a driver whose capture died while its publisher runs repeats one buffer, freshly
+stamped.
+
+A live sensor's noise never gives two identical frames, but a rendered camera can while the robot
+stands still, and the estimated pose wanders by centimetres meanwhile. So identical content (colour
+and depth) is judged frozen once it has lasted `frozen_after_s` while the estimator said the robot was
+moving (|v| > `moving_speed` or |omega| > `moving_turn_rate`): a camera that shows the same picture
+while the robot drives or turns is not looking. The node drops such frames, so no map comes and the
+controller stops on its stale map.
+
+Depth without returns is not judged here: inside tall grass every blade is nearer than the camera's
+minimum range, so a working camera returns nothing there, and TravNet still reads the colour.
+"""
+from __future__ import annotations
+
+import hashlib
+from typing import Optional
+
+import numpy as np
+
+
+class CameraHealth:
+    def __init__(self, frozen_after_s: float, moving_speed: float, moving_turn_rate: float):
+        self.frozen_after_s = frozen_after_s
+        self.moving_speed, self.moving_turn_rate = moving_speed, moving_turn_rate
+        self._digest: Optional[bytes] = None
+        self._moving_since: Optional[float] = None  # stamp of the first frame of this content seen while moving
+
+    def check(self, rgb: np.ndarray, depth: np.ndarray, stamp: float, v: float, omega: float) -> Optional[str]:
+        """Why the frame (at `stamp`, the estimator's speeds then) is frozen, or None."""
+        digest = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=16)
+        digest.update(np.ascontiguousarray(depth).data)
+        digest = digest.digest()
+        moving = abs(v) > self.moving_speed or abs(omega) > self.moving_turn_rate
+        if digest != self._digest:
+            self._digest, self._moving_since = digest, stamp if moving else None
+        elif not moving:
+            self._moving_since = None
+        elif self._moving_since is None:
+            self._moving_since = stamp
+        elif stamp - self._moving_since >= self.frozen_after_s:
+            return f"frozen: the same frame for {stamp - self._moving_since:.1f} s while the robot moved"
+        return None
