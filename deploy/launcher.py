@@ -10,10 +10,15 @@ after `grace_s`, so nothing is left running.
 Each child runs within its CPU budget (common.cpu: threads, cores, nice, from the profile section,
 the overrides and the defaults for this machine's core count): its thread counts are in its
 environment before its libraries load, and its affinity and nice level are set the moment it exists.
+
+$WAYFAST_RUN_DIR (logs/run) is a folder that outlives a service's restarts within one run of the
+launcher, and no longer: each start() empties it. A service keeps there what it must not forget when it
+is restarted (the controller's e-stop latch).
 """
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -63,10 +68,12 @@ class Launcher:
         self.console = console
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.run_dir = self.log_dir / "run"
         self._stop = threading.Event()
         self._print_lock = threading.Lock()
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-                    "WAYFAST_SUPERVISOR_PID": str(os.getpid()), **(env or {})}
+                    "WAYFAST_SUPERVISOR_PID": str(os.getpid()), "WAYFAST_RUN_DIR": str(self.run_dir.resolve()),
+                    **(env or {})}
         per_service: dict[str, list[str]] = {}
         for item in overrides or []:
             svc, _, rest = item.partition(".")
@@ -104,6 +111,8 @@ class Launcher:
         self._emit(child, f"started pid {child.proc.pid} ({child.budget.describe()}): {' '.join(child.argv[1:])}\n")
 
     def start(self) -> None:
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+        self.run_dir.mkdir(parents=True)
         for child in self.children:
             self._start(child)
             if child.name == "router":

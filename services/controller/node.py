@@ -8,7 +8,10 @@ reported (`stalls`, each time the navigator begins acting on one; the goal statu
 """
 from __future__ import annotations
 
+import json
+import os
 import threading
+from pathlib import Path
 from typing import NamedTuple, Optional
 
 import cv2
@@ -57,6 +60,36 @@ def operator_map(mu: np.ndarray, remembered: np.ndarray, origin, resolution: flo
                        route=np.zeros((0, 2), np.float32) if route is None else np.asarray(route, np.float32))
 
 
+def latch_file(setting: str) -> Optional[Path]:
+    """Where the e-stop latch is kept across restarts (ControllerSettings.estop_latch_file)."""
+    if setting:
+        return Path(setting).expanduser()
+    run_dir = os.environ.get("WAYFAST_RUN_DIR")
+    return Path(run_dir) / "controller-estop.json" if run_dir else None
+
+
+def load_latch(path: Optional[Path]) -> Estop:
+    """The latch as kept in `path`: released if there is none; engaged if the file cannot be read,
+    since a latch nobody can read may be an engaged one."""
+    if path is None or not path.exists():
+        return Estop(engaged=False, source="controller", reason="not engaged since the controller started")
+    try:
+        kept = json.loads(path.read_text())
+        engaged, reason = bool(kept["engaged"]), str(kept.get("reason", ""))
+        return Estop(engaged=engaged, source=str(kept.get("source", "")),
+                     reason=f"latched before the controller restarted: {reason}" if engaged else reason)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        return Estop(engaged=True, source="controller", reason=f"the kept latch {path} is unreadable ({exc})")
+
+
+def keep_latch(path: Path, estop: Estop) -> None:
+    """Write the latch whole or not at all (a rename), so a crash mid-write leaves the last one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"engaged": estop.engaged, "source": estop.source, "reason": estop.reason}))
+    os.replace(tmp, path)
+
+
 class ControllerApp:
     def __init__(self, node: Node):
         s: ControllerSettings = node.settings
@@ -66,7 +99,11 @@ class ControllerApp:
         self._map: Optional[MapInUse] = None
         self._stopped_for_stale_map = False
         self._stalled = False
-        self._estop = Estop(engaged=False, source="controller", reason="not engaged since the controller started")
+        # The latch outlives this process: a restarted controller must not forget an operator's e-stop.
+        self._latch_file = latch_file(s.estop_latch_file)
+        self._estop = load_latch(self._latch_file)
+        if self._estop.engaged:
+            node.log.warning("estop ENGAGED from the start: %s (%s)", self._estop.reason, self._estop.source)
         self._estop_lock = threading.Lock()
 
         self.cmd = node.publisher(keys.CMD_VEL, CmdVel, express=True)
@@ -114,6 +151,12 @@ class ControllerApp:
             changed = self._estop.engaged != msg.engaged
             if changed:
                 self._estop = Estop(engaged=msg.engaged, source=msg.source, reason=msg.reason)
+                if self._latch_file is not None:
+                    try:
+                        keep_latch(self._latch_file, self._estop)
+                    except OSError as exc:
+                        self.node.stats.count("errors/estop_latch_file")
+                        self.node.log.error("could not keep the e-stop latch in %s: %s", self._latch_file, exc)
         if msg.engaged:
             self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
         if changed:

@@ -106,6 +106,9 @@ class ControllerSettings(ServiceSettings):
     # drops: continue toward the accepted goal, or stop (the goal is canceled).
     on_operator_lost: Literal["continue", "stop"] = "continue"
     operator_service: str = "gateway"
+    # The latched e-stop survives a restart of this service in this file ("": controller-estop.json in
+    # $WAYFAST_RUN_DIR, the launcher's folder for this run, when the launcher runs it; else only in memory).
+    estop_latch_file: str = ""
 
     # ---------------------------------------------------------------- node
     control_rate_hz: float = Field(10.0, ge=10, le=20)

@@ -1,4 +1,5 @@
 """The controller node over real Zenoh on loopback: goals, stale inputs, estop latching, the operator's views."""
+import json
 import threading
 import time
 
@@ -12,7 +13,7 @@ from common.messages import OperatorMap, TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from controller_sim import bev_message, image_message
-from services.controller.node import build
+from services.controller.node import build, load_latch
 from services.controller.settings import ControllerSettings
 
 
@@ -157,6 +158,49 @@ def test_estop_latches_until_released(stack):
     assert all(c.v == 0.0 and c.omega == 0.0 for t, c in peer.cmds[-5:])
     peer.estop.put(Estop(engaged=False, source="test"))
     assert peer.wait_for(lambda: moving(peer))
+
+
+def test_an_engaged_estop_outlives_a_restart_of_the_controller(tmp_path):
+    """A controller killed while an operator's e-stop held the robot comes back holding it: the latch
+    is kept on disk, and a goal sent to the new controller does not move the robot."""
+    port, latch = free_port(), tmp_path / "controller-estop.json"
+
+    def controller():
+        settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), samples=256, device="cpu",
+                                      control_rate_hz=20.0, estop_latch_file=str(latch))
+        node = Node("controller", settings)
+        return node, build(node)
+
+    node, app = controller()
+    peer = Peer(port)
+    try:
+        assert peer.wait_for(lambda: app.state.get() is not None, timeout=10)
+        peer.estop.put(Estop(engaged=True, source="test", reason="button"))
+        assert peer.wait_for(lambda: peer.estop_states and peer.estop_states[-1][1].engaged)
+        assert json.loads(latch.read_text())["engaged"]
+        app.close()
+        node.close()  # nothing released on the way down, as after kill -9
+
+        node, app = controller()
+        assert app._estop.engaged and "before the controller restarted: button" in app._estop.reason
+        assert peer.wait_for(lambda: app.state.get() is not None, timeout=10)
+        assert peer.goal(action="set", x=5.0, y=0.0).accepted
+        time.sleep(1.0)
+        assert len(peer.cmds) > 5 and all(c.v == 0.0 and c.omega == 0.0 for t, c in peer.cmds[-5:])
+        peer.estop.put(Estop(engaged=False, source="test"))
+        assert peer.wait_for(lambda: moving(peer))
+        assert not json.loads(latch.read_text())["engaged"]
+    finally:
+        peer.close()
+        app.close()
+        node.close()
+
+
+def test_an_unreadable_latch_is_an_engaged_one(tmp_path):
+    latch = tmp_path / "controller-estop.json"
+    latch.write_text('{"engaged": tr')  # torn
+    assert load_latch(latch).engaged and "unreadable" in load_latch(latch).reason
+    assert not load_latch(tmp_path / "none.json").engaged
 
 
 def test_the_latched_estop_is_published_from_the_start_and_at_once_on_change(stack):

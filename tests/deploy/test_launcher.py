@@ -147,3 +147,20 @@ def test_unknown_profile_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "deploy.cli", "up", "--profile", "nope"], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode != 0 and "profile 'nope' not found" in out.stderr
+
+
+def test_each_run_starts_with_an_empty_run_folder_its_services_are_told_of(tmp_path):
+    """$WAYFAST_RUN_DIR outlives a service's restarts (the controller keeps its e-stop latch there) but not
+    the run: what a run before left there (an e-stop engaged at a demo last week) is gone."""
+    profile = _profile(tmp_path, free_port(), "[router]")
+    left = tmp_path / "logs" / "run" / "controller-estop.json"
+    left.parent.mkdir(parents=True)
+    left.write_text('{"engaged": true}')
+    launcher = Launcher(str(profile), log_dir=tmp_path / "logs", console=io.StringIO())
+    launcher.start()
+    try:
+        assert not left.exists() and left.parent.is_dir()
+        child = launcher.children[0]
+        assert psutil.Process(child.proc.pid).environ()["WAYFAST_RUN_DIR"] == str(left.parent.resolve())
+    finally:
+        launcher.stop()
