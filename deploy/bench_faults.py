@@ -39,6 +39,7 @@ from common import keys as K
 from common.messages import (GoalStatus, ModelReply, ModelRequest, SimFault, SimFaultReply, State, TruthPose,
                              TruthTraction)
 from common.node import query
+from deploy.bench_fuzz import Diag
 from deploy.launcher import Launcher
 from deploy.mission import decoding, run_mission, stack_on_free_port
 from services.controller.settings import ControllerSettings
@@ -279,9 +280,11 @@ def stop_limit_ms(fault: Fault, limits: dict) -> Optional[float]:
     return round(1e3 * (limits[fault.stale] + limits["control_period"] + detection), 1)
 
 
-def run_fault(fault: Fault, args, launcher: Launcher, session, keys: K.Keys, observer: Observer,
+def run_fault(fault: Fault, args, launcher: Launcher, session, keys: K.Keys, observer: Observer, diag: Diag,
               rng: np.random.Generator, limits: dict) -> dict:
     at_s = float(rng.uniform(*FAULT_AT_S))
+    refused = f"out_of_order/{fault.target}"
+    refused0 = diag.counter(refused)
     restarts0 = {c.name: c.restarts for c in launcher.children}
     observer.reset(tuple(args.goal))
     injector = Injector(fault, at_s, launcher, session, keys, rng, observer)
@@ -318,7 +321,9 @@ def run_fault(fault: Fault, args, launcher: Launcher, session, keys: K.Keys, obs
     if fault.name.startswith("gnss") and t_fault is not None:
         out["position_error"] = observer.error_figures(t_fault, t_fault + fault.duration_s)
     if injector.replayer is not None:
+        time.sleep(1.5)  # a diagnostics period, for the receivers' counts
         out["copies_put"] = injector.replayer.sent
+        out["refused_out_of_order"] = diag.counter(refused) - refused0  # by every latest-value receiver
     if injector.error:
         out["error"] = injector.error
     return out
@@ -350,11 +355,11 @@ def run(args: argparse.Namespace) -> int:
     report: dict = {"faults": {}, "scenario": args.scenario, "seed": args.seed, "model": args.model}
     with stack_on_free_port(args.profile, out, None, args.overrides,
                             sim={"realtime_factor": args.rtf, "scenario": args.scenario}) as (launcher, session, keys):
-        observer = Observer(session, keys)
+        observer, diag = Observer(session, keys), Diag(session, keys)
         try:
             for i, fault in enumerate(chosen):
                 print(f"[{i + 1}/{len(chosen)}] {fault.name}", flush=True)
-                r = run_fault(fault, args, launcher, session, keys, observer, rng, limits)
+                r = run_fault(fault, args, launcher, session, keys, observer, diag, rng, limits)
                 report["faults"][fault.name] = r
                 print(f"  -> stop {r['stop_ms']} ms (limit {r['stop_limit_ms']}), {r['status']}, "
                       f"crashed {r['crashed'] or 'none'}", flush=True)

@@ -30,8 +30,9 @@ import zenoh
 from common import keys as K
 from common.codec import DecodeError, decode, decode_any, encode, encoding_for
 from common.keys import Keys
-from common.messages import (REGISTRY, Clock, Diagnostics, EpisodeRequest, Estop, GoalRequest, Message, ModelRequest, Plan,
-                             WheelSpeeds)
+from common.messages import (REGISTRY, Clock, Diagnostics, EpisodeReply, EpisodeRequest, Estop, GoalRequest, Message,
+                             ModelRequest, Plan, SimFault, WheelSpeeds)
+from common.node import query
 from common.testing import free_port
 from deploy.fuzz_payloads import Mutator
 from deploy.launcher import Launcher
@@ -40,12 +41,13 @@ from deploy.mission import stack_on_free_port
 # Inputs no service of the sim profile publishes: a valid example of each, to mutate.
 BUILT = {Estop: lambda: Estop(engaged=False, source="fuzz"), GoalRequest: lambda: GoalRequest(action="get"),
          ModelRequest: lambda: ModelRequest(action="list"), EpisodeRequest: lambda: EpisodeRequest(action="status"),
+         SimFault: lambda: SimFault(kind="gnss_loss", duration_s=0.0),
          WheelSpeeds: lambda: WheelSpeeds(commanded=np.zeros(4), measured=np.zeros(4)),
          Plan: lambda: Plan(trajectory=np.zeros((31, 3), np.float32), controls=np.zeros((31, 2), np.float32),
                             rollouts=np.zeros((4, 31, 3), np.float32), rollout_costs=np.zeros(4, np.float32))}
 # A request each queryable must still answer after its fuzzing (else it hangs).
 PROBES = {"goal": GoalRequest(action="get"), "perception/model": ModelRequest(action="get"),
-          "sim/episode": EpisodeRequest(action="status")}
+          "sim/episode": EpisodeRequest(action="status"), "sim/fault": SimFault(kind="gnss_loss", duration_s=0.0)}
 HTTP = [("POST", "/api/goal"), ("POST", "/api/goal/cancel"), ("GET", "/api/goal"), ("POST", "/api/estop"),
         ("POST", "/api/models/swap"), ("POST", "/api/models/upload"), ("POST", "/api/record"), ("GET", "/api/status"),
         ("GET", "/api/models"), ("GET", "/api/record")]
@@ -281,8 +283,9 @@ def fuzz_stack(args, launcher: Launcher, session, keys: Keys, diag: Diag, base: 
     results: dict[str, dict] = {}
     skipped: dict[str, str] = {}
     restarts0 = {c.name: c.restarts for c in launcher.children}
-    # The clock last: every service's time depends on it.
-    order = sorted(receivers.items(), key=lambda item: (item[0] == K.CLOCK, item[0]))
+    # The clock last but one: every service's time depends on it. The sim's faults last: a mutation that
+    # stays valid injects one, and the episode reset after them clears them all.
+    order = sorted(receivers.items(), key=lambda item: (item[0] == K.SIM_FAULT, item[0] == K.CLOCK, item[0]))
     for i, (key, entry) in enumerate(order):
         if key in args.skip:
             skipped[key] = "--skip"
@@ -305,6 +308,9 @@ def fuzz_stack(args, launcher: Launcher, session, keys: Keys, diag: Diag, base: 
         print(f"[{i + 1}/{len(receivers)}] {key}: {r['sent']} sent, {r['rejected']} rejected by "
               f"{', '.join(entry['services'])}, errors {r['errors'] or 'none'}, crashed {r['crashed'] or 'none'}"
               + (f", hang {r['hang']}" if "hang" in r else ""), flush=True)
+    if K.SIM_FAULT in results:
+        query(session, keys(K.SIM_EPISODE), EpisodeRequest(action="reset"), EpisodeReply, timeout=60.0)
+        time.sleep(3.0)  # the estimator starts over on the new episode
     http = fuzz_http(base, token, args.per_key, rng)
     print(f"gateway HTTP: {http['sent']} requests, statuses {http['statuses']}, {http['server_error_count']} 5xx", flush=True)
     websocket = fuzz_websocket(base, token, min(args.per_key, 2000), rng)

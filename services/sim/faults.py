@@ -59,7 +59,10 @@ class FaultInjector:
         if magnitude is not None and not (math.isfinite(magnitude) and magnitude > 0.0):
             raise ValueError(f"magnitude must be finite and > 0, got {magnitude}")
         if kind == "clock_back":
-            self.clock_offset -= magnitude or DEFAULT_CLOCK_STEP_S
+            step = magnitude or DEFAULT_CLOCK_STEP_S
+            if now + self.clock_offset - step < 0.0:
+                raise ValueError(f"the clock is at {now + self.clock_offset:.1f} s: it cannot step back {step:g} s")
+            self.clock_offset -= step
             return
         self._active.append(_Active(kind, now, now + duration, magnitude))
 

@@ -229,8 +229,10 @@ def test_operator_map_holds_the_remembered_ground_and_the_route(stack):
     wall = lambda x, y: np.where((x > 2.0) & (x < 2.5) & (np.abs(y) < 1.5), 0.0, 1.0).astype(np.float32)
     peer.traversability = image_message(wall, Pose3())
     assert peer.goal(action="set", x=5.0, y=0.0).accepted
-    assert peer.wait_for(lambda: any(len(m.route) > 2 for m in peer.operator_maps), timeout=5.0)
-    m = next(m for m in reversed(peer.operator_maps) if len(m.route) > 2)
+    # round the wall, not through it (a map folded before the wall's may still show the straight route)
+    around = lambda m: len(m.route) > 2 and np.abs(m.route[:, 1]).max() > 1.4
+    assert peer.wait_for(lambda: any(around(m) for m in peer.operator_maps), timeout=10.0)
+    m = next(m for m in reversed(peer.operator_maps) if around(m))
     levels = cv2.imdecode(np.frombuffer(m.png, np.uint8), cv2.IMREAD_UNCHANGED)
     assert levels.shape == (m.rows, m.cols) and levels.dtype == np.uint8
 
@@ -243,7 +245,6 @@ def test_operator_map_holds_the_remembered_ground_and_the_route(stack):
     assert level_at(-8.0, 0.0) == OperatorMap.UNSEEN  # behind the camera: unseen, not mu 0
     assert np.allclose(m.route[0], [0.0, 0.0], atol=m.resolution)
     assert np.linalg.norm(m.route[-1] - [5.0, 0.0]) < 0.3
-    assert np.abs(m.route[:, 1]).max() > 1.4  # round the wall, not through it
     # Without a goal there is no route, and the ground stays.
     assert peer.goal(action="cancel").accepted
     n = len(peer.operator_maps)

@@ -212,3 +212,20 @@ def test_fixes_can_be_added_without_solving_when_behind():
     snap = est.snapshot(6.0)
     assert math.hypot(snap.x - truth[0], snap.y - truth[1]) < 0.15
     assert snap.mu == pytest.approx(mu, abs=0.1)
+
+
+def test_a_nudge_back_and_forth_does_not_set_the_heading():
+    """As a robot starting a turn: commands back, then forward, netting a little reverse, while the robot
+    creeps 15 cm forward. That track says nothing about the heading; started from it, yaw was off by pi
+    (and mu collapsed, the robot stalled). The compass, with the offset not yet known, holds it."""
+    def truth(t):
+        return (0.05, 0.0) if 1.0 <= t < 4.0 else (0.0, 0.0)
+
+    def told(t):
+        return (-0.1, 0.0) if 1.0 <= t < 2.6 else (0.1, 0.0) if 2.6 <= t < 4.0 else (0.0, 0.0)
+
+    streams = drive(6.0, PATCHES[:1], dtheta=0.2, seed=5, gnss_sigma=0.01, command=truth)
+    streams.cmd = [(t, *told(t)) for t, _, _ in streams.cmd]
+    _, rows = run_core(streams)
+    err = np.abs(wrap_angle(column(rows, "yaw", 1.5) - column(rows, "tyaw", 1.5)))
+    assert err.max() < 0.5, err.max()  # the compass and the offset's prior (0 for 0.2): about 0.2

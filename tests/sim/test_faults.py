@@ -76,6 +76,8 @@ def test_clock_steps_accumulate_until_the_next_episode():
     assert f.clock_offset == pytest.approx(-2.5)
     f.clear()
     assert f.clock_offset == 0.0
+    with pytest.raises(ValueError, match="cannot step back"):  # the clock never goes below 0
+        f.start("clock_back", now=1.0, duration=0.0, magnitude=2.0)
 
 
 @pytest.mark.parametrize("kind, duration, magnitude", [("meteor", 1.0, None), ("gnss_loss", math.nan, None),
