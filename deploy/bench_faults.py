@@ -22,6 +22,7 @@ status and its detail. GNSS faults add the estimate's position error before and 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import heapq
 import json
 import math
@@ -86,6 +87,10 @@ FAULTS: tuple[Fault, ...] = (
 )
 
 
+def digest(payload: bytes) -> bytes:
+    return hashlib.blake2b(payload, digest_size=16).digest()
+
+
 class Replayer:
     """Puts copies of what the real publisher sends on one key: duplicated, reordered or delayed. The
     copies are byte for byte the publisher's (same stamp and sequence number), as a network that
@@ -96,7 +101,7 @@ class Replayer:
         self.active = False
         self.sent = 0
         self._pub = session.declare_publisher(key)
-        self._ours: set[bytes] = set()  # our own copies come back to our subscriber: never copied again
+        self._ours: set[bytes] = set()  # digests of our copies, which come back to our subscriber: never copied again
         self._previous: Optional[tuple[bytes, str]] = None
         self._late: list[tuple[float, int, bytes, str]] = []
         self._lock = threading.Lock()
@@ -107,7 +112,7 @@ class Replayer:
 
     def _put(self, payload: bytes, encoding: str) -> None:
         with self._lock:
-            self._ours.add(payload)
+            self._ours.add(digest(payload))
             if len(self._ours) > 4096:
                 self._ours.clear()
         self._pub.put(payload, encoding=encoding)
@@ -116,7 +121,7 @@ class Replayer:
     def _on(self, sample) -> None:
         payload, encoding = sample.payload.to_bytes(), str(sample.encoding)
         with self._lock:
-            if payload in self._ours:
+            if digest(payload) in self._ours:
                 return
         if not self.active:
             self._previous = None

@@ -153,7 +153,6 @@ class MovingHorizon:
         # Information on m from the fixes that have left the window: the arrival prior's weight.
         self._m_info = np.asarray(self.cfg.initial_P_m, float)
         self._solved_with: tuple[np.ndarray, float] = (self._m_info, 1.0)  # (prior weight, fixes weighed)
-        self._offset_held = False  # the last window was too slow to say anything of the compass offset
         self._prior: Optional[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = None
         self._consecutive_outliers = 0
         self._cusum = np.zeros(2)  # along-track innovations, ahead of and behind the prediction
@@ -329,13 +328,6 @@ class MovingHorizon:
             m_prior = np.asarray(self.cfg.initial_m, float)
             P_x, P_m = np.asarray(self.cfg.initial_P_x), np.asarray(self.cfg.initial_P_m)
         weighed = (np.asarray(P_m, float), max(fixes_weighed, 1.0))
-        # Below heading_min_speed the track is centimetres of slip and noise: fitted, it turned the heading
-        # (through the offset) to wherever the commands and the noise agreed, up to pi. The offset is held.
-        driven = controls[pad:, 0]
-        self._offset_held = not driven.size or float(np.mean(np.abs(driven))) < self.cfg.heading_min_speed
-        if self._offset_held:
-            P_m = np.array(P_m, float)
-            P_m[DTHETA] = max(P_m[DTHETA], self.cfg.P_m[DTHETA])
         window = Window(gnss=gnss, gnss_sqrt_w=gnss_w, compass=compass, compass_sqrt_w=compass_w,
                         controls=controls, dt=dt, x_prior=x_prior, m_prior=m_prior, sqrt_P_x=np.sqrt(P_x),
                         sqrt_P_m=np.sqrt(P_m), sqrt_P_q=sqrt_pq)
@@ -375,10 +367,7 @@ class MovingHorizon:
         for j, node in enumerate(self.nodes):
             node.est = solution.states[pad + j].copy()
             node.var = solution.state_var(pad + j).copy()
-        held_var = self._m_var[DTHETA]
         self._m_var = solution.m_var.copy()
-        if self._offset_held:  # the hold is no knowledge: the offset is as uncertain as before
-            self._m_var[DTHETA] = held_var
         # The next window shares all but one fix with this one: taking this posterior as its prior would
         # count those fixes again at every slide, and m (dtheta above all, which no cap holds) would lock
         # onto its first noisy values. The prior gains one fix's share of what this window added.

@@ -40,10 +40,6 @@ class NmheSettings(BaseModel):
     initial_P_x: tuple[float, float, float] = (1.0, 1.0, 1e-4)
     initial_P_m: tuple[float, float, float] = (1.0, 1.0, 1e-4)
     initial_m: tuple[float, float, float] = (1.0, 1.0, 0.0)
-    # A window whose mean commanded speed is below this holds the compass offset (at P_m's weight) instead of
-    # fitting it: turning in place or creeping, the track is centimetres of slip and noise in any direction, and
-    # a heading fitted to it was off by up to pi (a robot nudging back and forth as it began to turn).
-    heading_min_speed: float = Field(0.3, ge=0)
     min_fixes: int = Field(3, ge=2, description="GNSS fixes a window needs before it is solved")
 
 
