@@ -19,6 +19,8 @@ from common.robot_model import wrap_angle
 
 X, Y, YAW, MU, NU, DTHETA = range(6)
 ANGLES = (YAW, DTHETA)
+# An error e in an assumed compass offset puts yaw = compass - dtheta off by -e.
+OFFSET_ERROR = np.array([0.0, 0.0, -1.0, 0.0, 0.0, 1.0])
 
 
 class Ekf:
@@ -72,6 +74,12 @@ class Ekf:
         self._history.append((t, s.copy()))
         while self._history and self._history[0][0] < t - self.history_s:
             self._history.popleft()
+
+    def widen(self, direction: np.ndarray, var: float) -> None:
+        """P += var d d': the uncertainty along d that an assumption had taken away, given back."""
+        if self.P is not None:
+            d = np.asarray(direction, float)
+            self.P = self.P + var * np.outer(d, d)
 
     def _state_at(self, t: float) -> np.ndarray:
         stamps = [h[0] for h in self._history]

@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 
 from common.robot_model import wrap_angle
-from services.estimator.ekf import Ekf
+from services.estimator.ekf import OFFSET_ERROR, Ekf
 from services.estimator.horizon import MovingHorizon, Update
 from services.estimator.settings import EstimatorSettings
 
@@ -83,6 +83,8 @@ class TractionEstimator:
         self._last_solve_failed = False
         self._last_reason = ""
         self.last_update: Optional[Update] = None
+        self._offset_assumed = True  # the EKF holds the horizon's assumed compass offset
+        self._restarts_seen = self.horizon.restarts
 
     # ------------------------------------------------------------------ inputs
     def _follow_clock(self, now: Optional[float]) -> Optional[float]:
@@ -170,8 +172,15 @@ class TractionEstimator:
         if not (np.isfinite(z).all() and np.isfinite(R).all()):
             self._last_solve_failed = True
             return
+        released = self._offset_assumed and self.horizon.heading.shown
+        self._offset_assumed = not self.horizon.heading.shown
+        # a window started over because the fixes left the prediction: the EKF's prediction was as wrong
+        restarted = self._restarts_seen != self.horizon.restarts
+        self._restarts_seen = self.horizon.restarts
         with self._ekf_lock:
-            if self.ekf.initialized:
+            if self.ekf.initialized and not restarted:
+                if released:  # the offset the EKF followed was assumed: its uncertainty comes back
+                    self.ekf.widen(OFFSET_ERROR, self.settings.ekf.initial_sigma[5] ** 2)
                 self.ekf.correct(est.t, z, R)
             else:
                 self.ekf.reset(est.t, z, R)

@@ -11,6 +11,13 @@ that have left the window contributed (so a compass offset that was not yet obse
 loosely held, and no fix is counted twice). Nodes weigh less with age, fast across a traction
 change that a CUSUM on the fixes detects, slowly otherwise. Fixes far from the prediction are
 gated out; a run of them restarts.
+
+The compass offset dtheta is held at its prior until the track has shown the heading
+(OneWayTrack): a robot nudged back and forth while it turns, or creeping against its commands
+as it slips, moves centimetres that the model explains as well with the heading turned by pi
+and mu near 0; left free, dtheta followed them there and a robot that believed it could not
+move never drove. While held, the offset is assumed (the EKF follows it) but counted unknown
+(status, gates, arrival weights).
 """
 from __future__ import annotations
 
@@ -96,6 +103,48 @@ class CompassHistory:
         return self._yaw[j] if abs(ts[j] - t) <= self.max_gap_s else None
 
 
+class OneWayTrack:
+    """Whether the robot has gone the way it was told far enough for the track to show its heading.
+
+    A run is the commands since |v| last reached min_speed with the other sign (standing between
+    them does not end it). From the last fix before the run, the fixes must get `sigmas` fix sigmas
+    away, no further than the run commanded (a robot pushed or sliding does not show where it
+    points), and the window must hold no command of the other sign, so none that decides the
+    offset mixes the two ways."""
+
+    def __init__(self, sigmas: float, min_speed: float):
+        self.sigmas, self.min_speed = sigmas, min_speed
+        self.shown = False
+        self._sign = 0.0
+        self._reversed_at = -math.inf
+        self._last_fix: Optional[np.ndarray] = None
+        self._anchor: Optional[np.ndarray] = None
+        self._commanded = 0.0
+
+    def add(self, t: float, dt: float, v: float, gnss: Optional[np.ndarray], gnss_var: np.ndarray,
+            window_start: float) -> None:
+        """One node: the command over the step that ends at t, its fix (None if it has none)."""
+        if self.shown:
+            return
+        if abs(v) >= self.min_speed and math.copysign(1.0, v) != self._sign:
+            if self._sign != 0.0:
+                self._reversed_at = t
+            self._sign, self._anchor, self._commanded = math.copysign(1.0, v), self._last_fix, 0.0
+        self._commanded += max(0.0, self._sign * v) * dt
+        if gnss is None:
+            return
+        self._last_fix = gnss.copy()
+        if self._sign == 0.0:
+            return
+        if self._anchor is None:
+            self._anchor, self._commanded = self._last_fix, 0.0
+            return
+        sigma = math.sqrt(float(np.max(gnss_var)))
+        moved = float(np.linalg.norm(gnss - self._anchor))
+        self.shown = (self.sigmas * sigma <= moved <= self._commanded + 3.0 * sigma
+                      and self._reversed_at < window_start)
+
+
 @dataclass
 class _Node:
     t: float
@@ -136,6 +185,7 @@ class MovingHorizon:
         self.dt_nominal = 1.0 / nmhe.rate_hz
         self.problem = NmheProblem(nmhe.nodes, max_iter=nmhe.max_iter, tol=nmhe.tol)
         self._cmd_timeout_s = cmd_timeout_s
+        self.restarts = 0  # windows started over because the fixes left the prediction
         self.restart()
 
     def restart(self) -> None:
@@ -145,13 +195,20 @@ class MovingHorizon:
         self.compass = CompassHistory(max_gap_s=0.1, keep_s=keep)
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the window and the estimate (the inputs stay)."""
+    def reset(self, offset: Optional[tuple[float, float]] = None) -> None:
+        """Forget the window and the estimate (the inputs stay), but for `offset`, a compass offset
+        (value, information) that was learned: it is the mounting's, whatever made the window wrong."""
         self.nodes: deque[_Node] = deque()
         self.estimate: Optional[Estimate] = None
-        self._m_var = 1.0 / np.asarray(self.cfg.initial_P_m)
         # Information on m from the fixes that have left the window: the arrival prior's weight.
-        self._m_info = np.asarray(self.cfg.initial_P_m, float)
+        self._m_info = np.asarray(self.cfg.initial_P_m, float).copy()
+        self.heading = OneWayTrack(self.cfg.heading_track_sigmas, self.cfg.heading_min_speed)
+        self.assumed_offset = float(self.cfg.initial_m[DTHETA])
+        if offset is not None:
+            self.assumed_offset, self._m_info[DTHETA] = offset
+            self.heading.shown = True
+        self._first_P_m = self._m_info.copy()  # the arrival weight on m until the window first slides
+        self._m_var = 1.0 / self._m_info
         self._solved_with: tuple[np.ndarray, float] = (self._m_info, 1.0)  # (prior weight, fixes weighed)
         self._prior: Optional[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = None
         self._consecutive_outliers = 0
@@ -185,7 +242,10 @@ class MovingHorizon:
             self._consecutive_outliers += 1
             if self._consecutive_outliers <= self.gate.max_consecutive:
                 return Update("outlier", self.estimate, reason="fix outside the gate")
-            self.reset()  # the prediction, not the fixes, must be wrong: start over from this fix
+            # the prediction, not the fixes, must be wrong: start over from this fix (a mounting's offset stays)
+            known = self.heading.shown and self.dtheta_sigma < 0.1
+            self.restarts += 1
+            self.reset((float(self.estimate.m[DTHETA]), float(self._m_info[DTHETA])) if known else None)
             innovation = None  # against a prediction just discarded: no evidence of a traction change
         self._consecutive_outliers = 0
         if innovation is not None:
@@ -270,7 +330,7 @@ class MovingHorizon:
             var = np.r_[var3, self.estimate.covariance[2, 2] + 1.0 / self.cfg.P_q[2]]
         else:
             est = np.array([*(xy if xy is not None else self.nodes[-1].est[:2]),
-                            (compass if compass is not None else 0.0) - self.cfg.initial_m[DTHETA]])
+                            (compass if compass is not None else 0.0) - self.assumed_offset])
             var = 1.0 / np.asarray(self.cfg.initial_P_x)
         outlier = 0
         if compass is not None and self.estimate is not None and self._m_var[DTHETA] < 0.1**2:
@@ -282,14 +342,16 @@ class MovingHorizon:
         while len(self.nodes) > self.cfg.nodes:
             self.nodes.popleft()
             first = self.nodes[0]
-            m = self.estimate.m if self.estimate is not None else np.asarray(self.cfg.initial_m, float)
+            m = self.estimate.m if self.estimate is not None else self._initial_m()
             P_x = np.minimum(np.asarray(self.cfg.P_x), 1.0 / np.maximum(first.var, 1e-12))
             P_m = np.minimum(np.asarray(self.cfg.P_m), self._m_info)
             self._prior = (first.est.copy(), m.copy(), P_x, P_m)
+        self.heading.add(t, t - t_prev, float(control[0]), xy, var_xy, self.nodes[0].t)
         return outlier
 
     def _window(self) -> tuple[Window, np.ndarray, tuple[np.ndarray, float]]:
-        """The problem data, the initial guess, and (the arrival weight on m, the fixes weighed in)."""
+        """The problem data, the initial guess, and (the arrival weight on m that informs it, the fixes
+        weighed in)."""
         n, nodes = self.cfg.nodes, list(self.nodes)
         pad = n - len(nodes)
         sqrt_pw = np.sqrt(np.asarray(self.cfg.P_w))
@@ -325,16 +387,24 @@ class MovingHorizon:
             x_prior, m_prior, P_x, P_m = self._prior
         else:
             x_prior = nodes[0].est
-            m_prior = np.asarray(self.cfg.initial_m, float)
-            P_x, P_m = np.asarray(self.cfg.initial_P_x), np.asarray(self.cfg.initial_P_m)
+            m_prior = self._initial_m()
+            P_x, P_m = np.asarray(self.cfg.initial_P_x), self._first_P_m
         weighed = (np.asarray(P_m, float), max(fixes_weighed, 1.0))
+        if not self.heading.shown:
+            m_prior, P_m = np.array(m_prior, float), np.array(P_m, float)
+            m_prior[DTHETA], P_m[DTHETA] = self.assumed_offset, self.cfg.heading_hold_sigma**-2
         window = Window(gnss=gnss, gnss_sqrt_w=gnss_w, compass=compass, compass_sqrt_w=compass_w,
                         controls=controls, dt=dt, x_prior=x_prior, m_prior=m_prior, sqrt_P_x=np.sqrt(P_x),
                         sqrt_P_m=np.sqrt(P_m), sqrt_P_q=sqrt_pq)
         m0 = self.estimate.m if self.estimate is not None else m_prior
-        if self.estimate is None or self._m_var[DTHETA] > 0.1**2:
+        if not self.heading.shown:
+            m0 = np.r_[m0[:DTHETA], m_prior[DTHETA]]
+        if self.heading.shown and self._m_var[DTHETA] > 0.1**2:
             states, m0 = self._heading_from_track(states, pad, m0)
         return window, self.problem.initial_guess(states, m0), weighed
+
+    def _initial_m(self) -> np.ndarray:
+        return np.r_[np.asarray(self.cfg.initial_m[:DTHETA], float), self.assumed_offset]
 
     def _heading_from_track(self, states: np.ndarray, pad: int, m0: np.ndarray):
         """While the compass offset is unknown, start yaw and dtheta from the GNSS track, if it moved."""
@@ -363,6 +433,8 @@ class MovingHorizon:
         return self.problem.solve(window, w0, self.cfg.solver)
 
     def _accept(self, solution: Solution) -> None:
+        if not self.heading.shown:
+            self._unknown_offset(solution)
         pad = self.cfg.nodes - len(self.nodes)
         for j, node in enumerate(self.nodes):
             node.est = solution.states[pad + j].copy()
@@ -378,3 +450,12 @@ class MovingHorizon:
         self.estimate = Estimate(t=last.t, state=last.est.copy(), m=solution.m.copy(),
                                  covariance=solution.covariance.copy(), solve_ms=solution.solve_ms,
                                  iterations=solution.iterations)
+
+    def _unknown_offset(self, solution: Solution) -> None:
+        """A held dtheta is assumed, not known. The EKF gets the held solution (its yaw follows the compass
+        and the assumed offset), but the window's own bookkeeping treats dtheta as unknown: its variance
+        is its informative prior's, every node's yaw (= compass - dtheta) inherits it, so no arrival prior
+        pins the yaw once the offset is free, and the held windows add nothing to its arrival weight."""
+        var = 1.0 / float(self._solved_with[0][DTHETA])
+        solution.marginal_var[2: 3 * self.cfg.nodes: 3] += var
+        solution.marginal_var[-1] = var

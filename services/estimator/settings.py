@@ -41,6 +41,10 @@ class NmheSettings(BaseModel):
     initial_P_m: tuple[float, float, float] = (1.0, 1.0, 1e-4)
     initial_m: tuple[float, float, float] = (1.0, 1.0, 0.0)
     min_fixes: int = Field(3, ge=2, description="GNSS fixes a window needs before it is solved")
+    # The compass offset is held at initial_m's until the track has shown the heading (horizon.OneWayTrack).
+    heading_track_sigmas: float = Field(15.0, gt=0, description="GNSS track, in fix sigmas, driven one way, that shows the heading")
+    heading_min_speed: float = Field(0.05, gt=0, description="commanded |v| (m/s) below which a drive is not one way")
+    heading_hold_sigma: float = Field(1e-3, gt=0, description="how tightly (rad) the offset is held until then")
 
 
 class GateSettings(BaseModel):

@@ -117,6 +117,8 @@ def test_a_datum_jump_restarts_the_window():
     assert np.abs(ex).max() < 0.3
     # the 20 m jump is not a traction change: the restarted window does not take the short memory
     assert not column(rows, "changing", 8.0, 10.0).any()
+    # the compass offset is the mounting's: the restart holds the one learned, not the prior's 0
+    assert np.abs(column(rows, "dtheta", 8.0) - 0.3).max() < 0.05
 
 
 def test_solver_failure_keeps_the_last_estimate():
@@ -214,9 +216,6 @@ def test_fixes_can_be_added_without_solving_when_behind():
     assert snap.mu == pytest.approx(mu, abs=0.1)
 
 
-@pytest.mark.xfail(strict=True, reason="open (#22 note): a heading fitted to a noise-level track flips by pi; "
-                                       "holding the offset below a speed fixed it but made the live and the "
-                                       "replayed estimator diverge (tests/ros2/test_bags.py)")
 def test_a_nudge_back_and_forth_does_not_set_the_heading():
     """As a robot starting a turn: commands back, then forward, netting a little reverse, while the robot
     creeps 15 cm forward. That track says nothing about the heading, yet the fitted yaw comes out off by
@@ -232,3 +231,24 @@ def test_a_nudge_back_and_forth_does_not_set_the_heading():
     _, rows = run_core(streams)
     err = np.abs(wrap_angle(column(rows, "yaw", 1.5) - column(rows, "tyaw", 1.5)))
     assert err.max() < 0.5, err.max()  # the compass and the offset's prior (0 for 0.2): about 0.2
+
+
+def test_after_a_turn_in_place_with_a_little_reverse_the_drive_ahead_shows_the_heading():
+    """The field rig's start: MPPI turns in place with a little reverse (the robot slips a few cm
+    forward instead), then drives ahead. The offset waits for the drive ahead, then is learned; mu
+    stays the ground's, so the robot is not believed stuck."""
+    def truth(t):
+        return (0.03, 1.5) if 1.0 <= t < 2.5 else (0.8, 0.0) if t >= 2.5 else (0.0, 0.0)
+
+    def told(t):
+        return (-0.15, 1.5) if 1.0 <= t < 2.5 else (0.8, 0.0) if t >= 2.5 else (0.0, 0.0)
+
+    streams = drive(8.0, PATCHES[:1], dtheta=0.6, seed=7, gnss_sigma=0.02, command=truth)
+    streams.cmd = [(t, *told(t)) for t, _, _ in streams.cmd]
+    est, rows = run_core(streams)
+    err = np.abs(wrap_angle(column(rows, "yaw", 1.0) - column(rows, "tyaw", 1.0)))
+    assert err.max() < 0.8, err.max()  # held at the prior (0 for 0.6) until the drive ahead
+    assert np.abs(wrap_angle(column(rows, "dtheta", 6.5) - 0.6)).max() < 0.05
+    assert err[column(rows, "t", 1.0) >= 6.5].max() < 0.05
+    assert column(rows, "mu", 6.5).min() > 0.7  # the ground's 0.9
+    assert rows[-1]["status"] == "ok" and est.horizon.dtheta_sigma < 0.1

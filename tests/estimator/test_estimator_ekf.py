@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from services.estimator.ekf import Ekf
+from services.estimator.ekf import OFFSET_ERROR, Ekf
 
 Q = np.array([0.05**2, 0.05**2, 0.02**2, 0.5**2, 0.5**2, 1e-8])
 
@@ -47,3 +47,19 @@ def test_corrections_wrap_angles_and_clip_traction():
     assert innovation[2] == pytest.approx(2 * math.pi - 6.2, abs=1e-9)
     assert -math.pi <= ekf.s[2] < math.pi
     assert 0.0 <= ekf.s[3] <= 1.0 and 0.0 <= ekf.s[4] <= 1.0
+
+
+def test_an_assumed_offset_withdrawn_moves_yaw_and_offset_together():
+    """The filter followed an assumed compass offset (0.2, tightly). Once the NMHE learns it is 0.6, the
+    assumption's uncertainty is given back: yaw and offset move to the NMHE's, their sum (the compass) stays."""
+    ekf = started(yaw=0.5)
+    z = np.array([0.0, 0.0, 0.1, 0.5, 1.0, 0.6])
+    R = np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
+    held = started(yaw=0.5)
+    held.correct(0.0, z, R)
+    assert held.s[5] == pytest.approx(0.4, abs=0.01)  # without: halfway, as if the assumption were a measurement
+    ekf.widen(OFFSET_ERROR, 10.0)
+    ekf.correct(0.0, z, R)
+    assert ekf.s[2] == pytest.approx(0.1, abs=1e-3) and ekf.s[5] == pytest.approx(0.6, abs=1e-3)
+    assert ekf.s[2] + ekf.s[5] == pytest.approx(0.7, abs=1e-3)
+    assert np.all(np.linalg.eigvalsh(ekf.P) > 0)
