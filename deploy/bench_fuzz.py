@@ -22,7 +22,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import zenoh
@@ -34,6 +34,7 @@ from common.messages import (REGISTRY, Clock, Diagnostics, EpisodeReply, Episode
                              ModelRequest, Plan, SimFault, WheelSpeeds)
 from common.node import query
 from common.testing import free_port
+from deploy import fuzz_ros2 as fuzz_ros2_lib
 from deploy.fuzz_payloads import Mutator
 from deploy.launcher import Launcher
 from deploy.mission import stack_on_free_port
@@ -76,6 +77,9 @@ class Diag:
 
     def counter(self, name: str) -> int:
         return sum(d.counters.get(name, 0) for d in self.latest.values())
+
+    def counter_prefix(self, prefix: str) -> int:
+        return sum(v for d in self.latest.values() for k, v in d.counters.items() if k.startswith(prefix))
 
     def errors(self) -> dict[str, int]:
         """Every `errors/...` counter of every service: exceptions that escaped a callback, a handler or a timer."""
@@ -283,10 +287,28 @@ def fuzz_stack(args, launcher: Launcher, session, keys: Keys, diag: Diag, base: 
     results: dict[str, dict] = {}
     skipped: dict[str, str] = {}
     restarts0 = {c.name: c.restarts for c in launcher.children}
+
+    def measured(rejections: Callable[[], int], fuzz: Callable[[], dict]) -> dict:
+        """fuzz(), then what the receivers counted and which services crashed meanwhile."""
+        nonlocal restarts0
+        rejected, errors = rejections(), diag.errors()
+        t0 = time.monotonic()
+        r = fuzz()
+        time.sleep(2.5)  # the receivers' next diagnostics carry the counts
+        launcher.poll()
+        r.update(seconds=round(time.monotonic() - t0, 1), rejected=rejections() - rejected,
+                 errors={k: v - errors.get(k, 0) for k, v in diag.errors().items() if v > errors.get(k, 0)},
+                 crashed=[c.name for c in launcher.children if c.restarts > restarts0[c.name]])
+        restarts0 = {c.name: c.restarts for c in launcher.children}
+        return r
+
     # The clock last but one: every service's time depends on it. The sim's faults last: a mutation that
     # stays valid injects one, and the episode reset after them clears them all.
     order = sorted(receivers.items(), key=lambda item: (item[0] == K.SIM_FAULT, item[0] == K.CLOCK, item[0]))
+    ros2_results: Optional[dict[str, dict]] = None
     for i, (key, entry) in enumerate(order):
+        if key == K.SIM_FAULT:  # the ROS 2 topics before the faults, on a sim that still runs as it should
+            ros2_results = fuzz_ros2(args, session, diag, now, measured, skipped)
         if key in args.skip:
             skipped[key] = "--skip"
             continue
@@ -294,20 +316,15 @@ def fuzz_stack(args, launcher: Launcher, session, keys: Keys, diag: Diag, base: 
         if example is None:
             skipped[key] = f"no example of {entry['schema']}"
             continue
-        rejected, errors = diag.counter(f"rejected/{key}"), diag.errors()
-        t0 = time.monotonic()
-        r = fuzz_key(session, keys, key, entry, example, mutator, args.per_key, args.bytes_per_s, PROBES.get(key), now)
-        time.sleep(2.5)  # the receivers' next diagnostics carry the counts
-        launcher.poll()
-        r.update(seconds=round(time.monotonic() - t0, 1),
-                 rejected=diag.counter(f"rejected/{key}") - rejected,
-                 errors={k: v - errors.get(k, 0) for k, v in diag.errors().items() if v > errors.get(k, 0)},
-                 crashed=[c.name for c in launcher.children if c.restarts > restarts0[c.name]])
-        restarts0 = {c.name: c.restarts for c in launcher.children}
+        r = measured(lambda: diag.counter(f"rejected/{key}"),
+                     lambda: fuzz_key(session, keys, key, entry, example, mutator, args.per_key, args.bytes_per_s,
+                                      PROBES.get(key), now))
         results[key] = r
         print(f"[{i + 1}/{len(receivers)}] {key}: {r['sent']} sent, {r['rejected']} rejected by "
               f"{', '.join(entry['services'])}, errors {r['errors'] or 'none'}, crashed {r['crashed'] or 'none'}"
               + (f", hang {r['hang']}" if "hang" in r else ""), flush=True)
+    if ros2_results is None:
+        ros2_results = fuzz_ros2(args, session, diag, now, measured, skipped)
     if K.SIM_FAULT in results:
         query(session, keys(K.SIM_EPISODE), EpisodeRequest(action="reset"), EpisodeReply, timeout=60.0)
         time.sleep(3.0)  # the estimator starts over on the new episode
@@ -318,14 +335,38 @@ def fuzz_stack(args, launcher: Launcher, session, keys: Keys, diag: Diag, base: 
     time.sleep(4.0)  # rates over a diagnostics period after the last payload
     launcher.poll()
     after = rates_ok(diag)
-    crashes = sum(len(r["crashed"]) for r in results.values()) + sum(
-        c.restarts > restarts0[c.name] for c in launcher.children)
-    return {"per_key": args.per_key, "seed": args.seed, "keys": results, "skipped": skipped, "http": http,
-            "websocket": websocket, "rates_before": before, "rates_after": after,
+    every = [*results.values(), *ros2_results.values()]
+    crashes = sum(len(r["crashed"]) for r in every) + sum(c.restarts > restarts0[c.name] for c in launcher.children)
+    return {"per_key": args.per_key, "seed": args.seed, "keys": results, "ros2_topics": ros2_results,
+            "skipped": skipped, "http": http, "websocket": websocket, "rates_before": before, "rates_after": after,
             "crashes": crashes, "hangs": sum(bool(r.get("hang")) for r in results.values()),
-            "errors": sum(sum(r["errors"].values()) for r in results.values()) + http["server_error_count"],
+            "errors": sum(sum(r["errors"].values()) for r in every) + http["server_error_count"],
             "services_keep_up": all(v["ok"] for v in after.values()),
-            "payloads": sum(r["sent"] for r in results.values()) + http["sent"] + websocket["sent"]}
+            "payloads": sum(r["sent"] for r in every) + http["sent"] + websocket["sent"]}
+
+
+def fuzz_ros2(args, session, diag: Diag, now: Now, measured, skipped: dict) -> dict[str, dict]:
+    """Every ROS 2 topic the bridge takes (none outside the ROS 2 profiles), /clock last."""
+    topics, domain = fuzz_ros2_lib.ros2_receivers(diag.latest)
+    if not topics:
+        return {}
+    recorded = fuzz_ros2_lib.record_examples(session, domain, 3.0)
+    mutator = fuzz_ros2_lib.RosMutator(args.seed)
+    results = {}
+    for i, (topic, entry) in enumerate(sorted(topics.items(), key=lambda item: (item[0] == "/clock", item[0]))):
+        name = f"ros2:{topic}"
+        example = fuzz_ros2_lib.example_for(topic, entry["type"], domain, recorded, now())
+        if name in args.skip or example is None:
+            skipped[name] = "--skip" if name in args.skip else f"nothing published {entry['type']} to start from"
+            continue
+        r = measured(lambda: diag.counter_prefix(f"rejected/ros2{topic}/"),
+                     lambda: fuzz_ros2_lib.fuzz_topic(session, domain, topic, entry["type"], example, mutator,
+                                                      args.per_key, args.bytes_per_s, now, RESTAMP_AHEAD_S))
+        r["receivers"] = entry["services"]
+        results[topic] = r
+        print(f"[ros2 {i + 1}/{len(topics)}] {topic} ({entry['type']}): {r['sent']} sent, {r['rejected']} rejected, "
+              f"errors {r['errors'] or 'none'}, crashed {r['crashed'] or 'none'}", flush=True)
+    return results
 
 
 def print_report(r: dict) -> None:
@@ -333,6 +374,9 @@ def print_report(r: dict) -> None:
     for key, k in r["keys"].items():
         print(f"{key:<28} {k['sent']:>7} {k['rejected']:>9} {sum(k['errors'].values()):>7}  {','.join(k['receivers'])}"
               f" / {','.join(k['crashed']) or '-'} / {k.get('hang', '-')}")
+    for topic, k in r["ros2_topics"].items():
+        print(f"{'ros2:' + topic:<28} {k['sent']:>7} {k['rejected']:>9} {sum(k['errors'].values()):>7}  "
+              f"{','.join(k['receivers'])} / {','.join(k['crashed']) or '-'} / -")
     for key, why in r["skipped"].items():
         print(f"{key:<28} skipped: {why}")
     print(f"crashes {r['crashes']}, hangs {r['hangs']}, unhandled errors {r['errors']}; services keep up afterwards: "

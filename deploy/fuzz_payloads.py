@@ -22,6 +22,7 @@ from common.codec import ARRAY_EXT, MIME
 _LENGTH = struct.Struct("<I")
 ODD_VALUES = (None, 2 ** 70, -(2 ** 63), -1, 0, float("nan"), float("inf"), -1e308, "", "x" * 300, [], [1, "a", None],
               {"a": {"b": []}}, True, b"\x00\xff")
+BYTE_KINDS = 7  # the first kinds work on any bytes
 ARRAY_DTYPES = ("<f4", "<f8", "|u1", "<u2", "<i8", "|b1", "<c16", "O", "")
 
 
@@ -46,6 +47,11 @@ class Mutator:
             name, out = "bitflip", self._bitflip(bytearray(payload), encoding)
         data, enc = out
         return bytes(data), enc, name
+
+    def mutate_bytes(self, payload: bytes) -> tuple[bytes, str]:
+        """A byte-level mutation only (payloads in another layout than ours: CDR), and its name."""
+        name, fn = self.kinds[int(self.rng.integers(BYTE_KINDS))]
+        return bytes(fn(bytearray(payload), None)[0]), name
 
     # ---------------------------------------------------------------- bytes
     def _bitflip(self, b: bytearray, enc):

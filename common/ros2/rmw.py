@@ -103,7 +103,15 @@ class Attachment:
     gid: bytes
 
 
+# Two int64 and the GID as a zenoh-ext byte sequence (LEB128 length 16, one byte, then the bytes).
+ATTACHMENT_SIZE = 8 + 8 + 1 + GID_SIZE
+
+
 def decode_attachment(data: bytes) -> Attachment:
+    # zenoh-ext allocates a sequence's declared length before reading it: a garbled length byte asked
+    # for petabytes and aborted the process. Only the one layout rmw_zenoh sends reaches it.
+    if len(data) != ATTACHMENT_SIZE or data[16] != GID_SIZE:
+        raise ConvertError("bad_attachment", f"attachment of {len(data)} bytes is not rmw_zenoh's (seq, stamp, gid)")
     try:
         seq, stamp, gid = z_deserialize(tuple[Int64, Int64, bytes], zenoh.ZBytes(data))
     except (ZDeserializeError, ValueError, TypeError) as exc:

@@ -60,6 +60,17 @@ class ModelCatalog:
         threads = cpu.budget_of("perception", s).threads  # ONNX Runtime's pool is the service's CPU budget too
         return travnet_model(data, name, self.device, s.runtime, s.onnx_cache_dir, threads, source, s.int8)
 
+    def digest(self, name: str) -> str:
+        """What the model `name` would be built from: its checkpoint's sha256, or the built-in's name."""
+        if name in BUILTINS:
+            return f"builtin:{name}"
+        if name in self.uploads:
+            return hashlib.sha256(self.uploads[name]).hexdigest()
+        files = self.files()
+        if name in files:
+            return hashlib.sha256(ckpt.read(files[name])).hexdigest()
+        raise KeyError(f"no model named {name!r}; known: {', '.join(self.names())}")
+
     def build(self, name: str) -> Model:
         if name in BUILTINS:
             return builtin(name, self.params)
@@ -117,12 +128,14 @@ class PerceptionApp:
 
     def _initial_model(self, name: str) -> Model:
         try:
+            self._active_digest = self.catalog.digest(name)
             model = self.catalog.build(name)
             check_model(model)
             return model
         except Exception as exc:  # a bad configured checkpoint must not keep the service down
             self.node.log.error("model %r unusable (%s); starting with 'geometric'", name, exc)
             self.node.set_status("degraded", model_error=f"{name}: {exc}")
+            self._active_digest = self.catalog.digest("geometric")
             return self.catalog.build("geometric")
 
     # ------------------------------------------------------------------ inference
@@ -160,10 +173,11 @@ class PerceptionApp:
                 node.set_status("degraded", pose="no estimator pose at the frame stamp")
                 return None
             pose = Pose3()
-        frozen = self.camera_health.check(frame.rgb, frame.depth, frame.stamp, *self._motion)
-        if frozen:
-            node.stats.count("frames/frozen")
-            node.set_status("degraded", camera=frozen)
+        verdict = self.camera_health.check(frame.rgb, frame.depth, frame.stamp, *self._motion)
+        if verdict != "fresh":
+            node.stats.count(f"frames/{verdict}")
+            if verdict == "frozen":
+                node.set_status("degraded", camera=self.camera_health.reason)
             return None
         if not frame.depth.any():
             node.stats.count("frames/no_depth")  # a dead depth sensor, or tall grass nearer than its range
@@ -228,14 +242,21 @@ class PerceptionApp:
         with self._swap_lock:
             try:
                 if req.checkpoint is not None:
+                    digest = hashlib.sha256(req.checkpoint).hexdigest()
                     model = self.catalog.upload(req.checkpoint, req.name)
                 else:
+                    digest = self.catalog.digest(req.name)
+                    # Every mission asks for its model: rebuilding the one running (its ONNX session, its
+                    # probe) each time only grew the process, as freed native memory is seldom returned.
+                    if req.name == self.active.name and digest == self._active_digest:
+                        self.node.stats.count("model/unchanged")
+                        return ModelReply(ok=True, active=info(self.active))
                     model = self.catalog.build(req.name)
                     check_model(model)
             except (ckpt.CheckpointError, ModelCheckError, KeyError, ValueError, RuntimeError) as exc:
                 reason = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
                 return self._refused(f"model rejected: {reason}")
-            previous, self.active = self.active, model
+            previous, self.active, self._active_digest = self.active, model, digest
         self.node.stats.count("model/swaps")
         self.node.detail.pop("model_error", None)
         self.node.set_status("ok" if "pose" not in self.node.detail else "degraded", model=model.name)

@@ -44,6 +44,8 @@ class Ros2Bridge:
         self.ros = RosNode(node.session, s.node_name, s.namespace, domain_id=s.domain_id, distro=s.distro,
                            attachment_format=s.attachment_format)
         self._goals: "queue.Queue[GoalRequest]" = queue.Queue(GOAL_QUEUE)
+        # What the ROS 2 graph may send us (topic -> type), as node.inputs says it of our keys: bench fuzz's list.
+        node.detail["ros2_inputs"], node.detail["ros2_domain_id"] = {}, s.domain_id
 
         self._gnss = node.publisher(K.GNSS, GnssFix)
         self._imu = node.publisher(K.IMU, Imu)
@@ -102,21 +104,23 @@ class Ros2Bridge:
         """Subscribe to a ROS topic; each message is converted and handed to `deliver`. A conversion may give
         a list (the RGB-D pairs a message completes)."""
         stats = self.node.stats
+        self.node.detail["ros2_inputs"][self.ros.resolve(topic)] = ros_type
 
         def on_message(msg: Any, _: Received) -> None:
             if self.node.stopping.is_set():
                 return
             try:
                 out = convert_fn(msg)
+                stats.event(f"ros2/in{topic}")
+                for ours in out if isinstance(out, list) else [out]:
+                    deliver(ours)
             except ConvertError as exc:
                 self._reject(topic, exc.kind, str(exc))
-                return
             except queue.Full:
                 self._reject(topic, "busy", "goal poses arrive faster than the goal queryable answers")
-                return
-            stats.event(f"ros2/in{topic}")
-            for ours in out if isinstance(out, list) else [out]:
-                deliver(ours)
+            except Exception:  # a conversion that missed a case: counted and logged, the bridge goes on
+                stats.count(f"errors/ros2{topic}")
+                self.node.log.exception("converting %s failed", topic)
 
         def on_reject(kind: str, reason: str) -> None:
             self._reject(topic, kind, reason)

@@ -1,5 +1,5 @@
 """A frozen camera (the same buffer, freshly stamped, while the robot drives or turns) is told from a still
-robot's identical rendered frames."""
+robot's identical rendered frames; a repeat while moving is dropped at once, called frozen after a while."""
 import numpy as np
 import pytest
 
@@ -18,30 +18,32 @@ def health():
 def test_identical_frames_from_a_still_robot_are_fine():
     h, (rgb, depth) = health(), frame(0)
     for i in range(100):  # 6.7 s at 15 Hz, the estimate's speeds a little off zero
-        assert h.check(rgb, depth, i / 15, v=0.02, omega=-0.03) is None
+        assert h.check(rgb, depth, i / 15, v=0.02, omega=-0.03) == "fresh"
 
 
 @pytest.mark.parametrize("v, omega", [(1.0, 0.0), (0.0, 0.5), (-0.4, 0.0)])
 def test_identical_frames_while_the_robot_drives_or_turns_are_frozen_after_a_while(v, omega):
     h, (rgb, depth) = health(), frame(1)
-    assert h.check(rgb, depth, 0.0, 0.0, 0.0) is None  # standing
-    assert h.check(rgb, depth, 1.0, v, omega) is None  # starts moving: the next frame will differ
-    assert h.check(rgb, depth, 1.2, v, omega) is None  # not yet
-    assert h.check(rgb, depth, 1.3, v, omega).startswith("frozen")
+    assert h.check(rgb, depth, 0.0, 0.0, 0.0) == "fresh"  # standing
+    assert h.check(rgb, depth, 1.0, v, omega) == "repeated"  # moving, the same picture: no news, no map
+    assert h.check(rgb, depth, 1.2, v, omega) == "repeated"  # not frozen yet
+    assert h.check(rgb, depth, 1.3, v, omega) == "frozen" and h.reason.startswith("frozen")
     rgb2, depth2 = frame(2)
-    assert h.check(rgb2, depth2, 1.4, v, omega) is None  # new content: the camera is back
+    assert h.check(rgb2, depth2, 1.4, v, omega) == "fresh"  # new content: the camera is back
+    assert h.check(rgb2, depth2, 1.5, v, omega) == "repeated"
+    assert h.check(rgb2, depth2, 1.7, v, omega) == "frozen"  # counted from the content's first frame (1.4)
 
 
 def test_stopping_restarts_the_count():
     h, (rgb, depth) = health(), frame(3)
-    assert h.check(rgb, depth, 0.0, 1.0, 0.0) is None
-    assert h.check(rgb, depth, 0.2, 0.0, 0.0) is None
-    assert h.check(rgb, depth, 0.4, 1.0, 0.0) is None
-    assert h.check(rgb, depth, 0.6, 1.0, 0.0) is None
+    assert h.check(rgb, depth, 0.0, 1.0, 0.0) == "fresh"
+    assert h.check(rgb, depth, 0.2, 0.0, 0.0) == "fresh"
+    assert h.check(rgb, depth, 0.4, 1.0, 0.0) == "repeated"
+    assert h.check(rgb, depth, 0.6, 1.0, 0.0) == "repeated"  # 0.2 s since moving again: not frozen
 
 
 def test_depth_alone_repeating_is_not_frozen():
     h, (rgb, depth) = health(), frame(4)
     for i in range(10):
         rgb_i, _ = frame(10 + i)
-        assert h.check(rgb_i, depth, 0.1 * i, 1.0, 0.0) is None
+        assert h.check(rgb_i, depth, 0.1 * i, 1.0, 0.0) == "fresh"

@@ -196,6 +196,11 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     from services.perception.models import DEFAULT_CHECKPOINT
 
     assert names == {"geometric", "blind", "tiny"} | ({"default"} if DEFAULT_CHECKPOINT.is_file() else set())
+    running = app.active
+    assert query_model(client, action="swap", name="blind").ok and app.active is running  # running: not rebuilt
+    assert server.stats.counters["model/unchanged"] == 1
+    assert query_model(client, action="swap", name="tiny").ok and app.active.name == "tiny"
+    assert query_model(client, action="swap", name="tiny").ok and server.stats.counters["model/unchanged"] == 2
     assert time.time() - t0 < 120
 
 

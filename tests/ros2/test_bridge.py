@@ -18,6 +18,7 @@ from common.node import Node
 from common.ros2 import convert, rmw
 from common.ros2.types import TYPESTORE, serialize
 from common.testing import connect_zenoh, free_port, listen_zenoh, wait_until
+from deploy import fuzz_ros2
 from services.ros2.node import Ros2Bridge
 from services.ros2.settings import Ros2Settings
 
@@ -247,3 +248,41 @@ def test_goal_pose_goes_through_the_goal_queryable_and_a_bool_latches_estop(rig)
     assert got[K.ESTOP].items[0].engaged
     c = bridge.node.stats.counters
     assert wait_until(lambda: c.get("rejected/goal_pose") == 1 and c.get(f"rejected/ros2{topics.goal_pose}/bad_frame") == 1)
+
+
+def test_a_seeded_fuzz_of_every_ros2_input_is_refused_or_passed_and_nothing_escapes(rig):
+    """deploy/fuzz_ros2.py's mutations (CDR bytes, odd field values, another type hash or name, a bad
+    attachment) on each ROS 2 topic the bridge says it takes: each topic refuses some, no conversion
+    raises past the bridge (`errors/...`), and good messages still go through afterwards."""
+    bridge, robot, probe, got = rig
+    topics = bridge.settings.topics
+    probe.queryable(K.GOAL, GoalRequest, lambda r: GoalReply(accepted=False, reason="fuzz"))
+    frame = camera_frame(1.0, 424, 240)
+    color, depth, info = convert.ros_images_from_rgbd(frame)
+    examples = {topics.gnss: fix(1.0), topics.imu: imu(1.0), topics.color: color, topics.depth: depth,
+                topics.camera_info: info, topics.tf_static: convert.tf_static_from_rgbd(frame),
+                topics.clock: convert.clock_from_time(1.0),
+                topics.goal_pose: fuzz_ros2.BUILT["geometry_msgs/msg/PoseStamped"](1.0),
+                topics.estop: fuzz_ros2.BUILT["std_msgs/msg/Bool"](1.0)}
+    inputs = bridge.node.detail["ros2_inputs"]
+    assert set(inputs) == set(examples)  # what it declares is what it subscribes to
+    t = [10.0]
+
+    def now():
+        t[0] += 0.01
+        return t[0]
+
+    mutator = fuzz_ros2.RosMutator(seed=3)
+    sent = {}
+    for topic, example in examples.items():
+        sent[topic] = fuzz_ros2.fuzz_topic(probe.session, 0, topic, inputs[topic], example, mutator, 150, 50e6, now,
+                                           0.0)["mutations"]
+    assert set().union(*sent.values()) >= {"bitflip", "field", "type_hash", "type_name", "attachment"}, sent
+    c = bridge.node.stats.counters
+    assert wait_until(lambda: all(sum(v for k, v in c.items() if k.startswith(f"rejected/ros2{topic}/")) > 0
+                                  for topic in examples)), c
+    time.sleep(0.5)
+    assert not {k: v for k, v in c.items() if k.startswith("errors/")}, c
+    n = len(got[K.GNSS])
+    robot.publisher(topics.gnss, "sensor_msgs/msg/NavSatFix").publish(fix(now() + 100.0))
+    assert wait_until(lambda: len(got[K.GNSS]) == n + 1)

@@ -48,7 +48,8 @@ def test_attachment_is_33_bytes_seq_stamp_gid():
     assert data[16] == 16 and data[17:] == gid  # the GID's length prefix, then its bytes
     a = rmw.decode_attachment(data)
     assert (a.sequence, a.source_timestamp_ns, a.gid) == (7, 1_700_000_000_123_456_789, gid)
-    for bad in (b"", data[:20], b"\xff" * 40, data[:16] + b"\x04abcd"):
+    # the last: a length byte that zenoh-ext would have tried to allocate (7 PB) before reading, aborting
+    for bad in (b"", data[:20], b"\xff" * 40, data[:16] + b"\x04abcd", data[:16] + bytes.fromhex("a5a5a5a5a5a5a5a501") + gid[:8]):
         with pytest.raises(ConvertError) as exc:
             rmw.decode_attachment(bad)
         assert exc.value.kind == "bad_attachment"
