@@ -182,11 +182,13 @@ def _leaves(msg: Any, depth: int = 0):
 
 def fuzz_topic(session, domain_id: int, topic: str, ros_type: str, example: Any, mutator: RosMutator, n: int,
                bytes_per_s: float, now: Callable[[], float], ahead_s: float) -> dict:
-    """n mutations of `example` on the topic's data key; what was sent, by kind."""
+    """n mutations of `example` on the topic's data key; what was sent, by kind. The stamps run on from the
+    stack's clock at the start: fuzzing /clock moves that clock, and the fuzz must not follow its own garbage."""
     prefix = topic_key(domain_id, topic, ros_type, type_hash(ros_type)).rsplit("/", 2)[0]
     kinds: dict[str, int] = {}
+    start, wall = now() + ahead_s, time.monotonic()
     for i in range(n):
-        msg = restamped(example, now() + ahead_s + 1e-6 * i)
+        msg = restamped(example, start + time.monotonic() - wall + 1e-6 * i)
         dds, hash_, payload, attachment, kind = mutator.mutate(msg, ros_type)
         kind = kind.split(":")[0]
         kinds[kind] = kinds.get(kind, 0) + 1

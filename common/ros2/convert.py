@@ -35,6 +35,7 @@ inverses (tested through CDR bytes).
 from __future__ import annotations
 
 import functools
+import math
 from collections import deque
 from dataclasses import dataclass
 from functools import cached_property
@@ -127,7 +128,10 @@ def stamp_s(stamp) -> float:
 
 
 def ros_time(t: float):
-    """Seconds -> builtin_interfaces/msg/Time (nanoseconds rounded, always below 1e9)."""
+    """Seconds -> builtin_interfaces/msg/Time (nanoseconds rounded, always below 1e9); ConvertError
+    "bad_stamp" for a time its int32 seconds cannot hold (or not finite)."""
+    if not (math.isfinite(t) and 0.0 <= t < 2.0**31):
+        raise ConvertError("bad_stamp", f"time {t} does not fit builtin_interfaces/Time")
     sec, nanosec = divmod(round(t * 1e9), 1_000_000_000)
     return _T["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=int(nanosec))
 

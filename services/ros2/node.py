@@ -83,10 +83,14 @@ class Ros2Bridge:
         grid_pub = self.ros.publisher(t.traversability_grid, "nav_msgs/msg/OccupancyGrid", DEFAULT_QOS)
 
         def traversability(m: TraversabilityMap) -> None:
-            if m.kind == "image":
-                image_pub.publish(convert.image_from_traversability(m))
-            else:
-                grid_pub.publish(convert.occupancy_from_traversability(m, frame_id=s.odom_frame))
+            try:
+                if m.kind == "image":
+                    image_pub.publish(convert.image_from_traversability(m))
+                else:
+                    grid_pub.publish(convert.occupancy_from_traversability(m, frame_id=s.odom_frame))
+            except ConvertError as exc:  # ours, but not what a ROS message can carry (a stamp beyond int32)
+                node.reject(K.TRAVERSABILITY, str(exc))
+                return
             node.stats.event(f"ros2/out/{K.TRAVERSABILITY}")
 
         node.subscribe(K.TRAVERSABILITY, TraversabilityMap, traversability)
@@ -162,7 +166,11 @@ class Ros2Bridge:
         stats = self.node.stats
 
         def forward(msg) -> None:
-            pub.publish(to_ros(msg))
+            try:
+                pub.publish(to_ros(msg))
+            except ConvertError as exc:
+                self.node.reject(relative, str(exc))
+                return
             stats.event(f"ros2/out/{relative}")
 
         self.node.subscribe(relative, cls, forward)

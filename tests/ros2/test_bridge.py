@@ -286,3 +286,22 @@ def test_a_seeded_fuzz_of_every_ros2_input_is_refused_or_passed_and_nothing_esca
     n = len(got[K.GNSS])
     robot.publisher(topics.gnss, "sensor_msgs/msg/NavSatFix").publish(fix(now() + 100.0))
     assert wait_until(lambda: len(got[K.GNSS]) == n + 1)
+
+
+def test_our_messages_a_ros_message_cannot_carry_are_refused_not_raised(rig):
+    """Found by bench fuzz: a map stamped 1e308 s, a state stamped past int32 seconds (a clock fuzzed far
+    ahead) made the bridge's callbacks raise; they are refused and counted, and the next good one goes out."""
+    bridge, robot, probe, got = rig
+    topics = bridge.settings.topics
+    odom = Box()
+    robot.subscription(topics.odom_out, "nav_msgs/msg/Odometry", odom, lambda kind, reason: None)
+    state, maps = probe.publisher(K.STATE, State), probe.publisher(K.TRAVERSABILITY, TraversabilityMap)
+    time.sleep(0.5)
+    state.put(State(pose=Pose3(x=1.0), covariance=np.eye(6)), stamp=1e12)
+    maps.put(TraversabilityMap(kind="image", mu=np.ones((4, 6), np.float32), source_stamp=1e308,
+                               camera=CameraInfo(fx=5.0, fy=5.0, cx=2.5, cy=1.5, width=6, height=4)))
+    c = bridge.node.stats.counters
+    assert wait_until(lambda: c.get("rejected/state") == 1 and c.get("rejected/traversability") == 1), c
+    state.put(State(pose=Pose3(x=2.0), covariance=np.eye(6)), stamp=100.0)
+    assert wait_until(lambda: len(odom) == 1) and odom.items[0].pose.pose.position.x == 2.0
+    assert not {k: v for k, v in c.items() if k.startswith("errors/")}, c
