@@ -17,6 +17,7 @@ Rejections are the bridge's `rejected/ros2<topic>/<kind>` counters.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from typing import Any, Callable, Optional
@@ -79,7 +80,7 @@ def example_for(topic: str, ros_type: str, domain_id: int, recorded: dict[str, b
 
 def restamped(msg: Any, t: float) -> Any:
     """The message at time t (a copy): its header's stamp, each transform's, or a Clock's time."""
-    msg = _copy(msg)
+    msg = copy.deepcopy(msg)
     stamp = convert.ros_time(t)
     if hasattr(msg, "header"):
         msg.header.stamp = stamp
@@ -87,16 +88,6 @@ def restamped(msg: Any, t: float) -> Any:
         msg.clock = stamp
     for transform in getattr(msg, "transforms", []):
         transform.header.stamp = stamp
-    return msg
-
-
-def _copy(msg: Any) -> Any:
-    if dataclasses.is_dataclass(msg):
-        return type(msg)(**{f.name: _copy(getattr(msg, f.name)) for f in dataclasses.fields(msg)})
-    if isinstance(msg, list):
-        return [_copy(m) for m in msg]
-    if isinstance(msg, np.ndarray):
-        return msg.copy()
     return msg
 
 
@@ -131,7 +122,7 @@ class RosMutator:
 
     def _field(self, msg: Any, ros_type: str, valid: bytes) -> tuple[bytes, str]:
         """One leaf of the message set to an odd value, serialized again; bytes mutated if it does not serialize."""
-        odd = _copy(msg)
+        odd = copy.deepcopy(msg)
         leaves = list(_leaves(odd))
         if leaves:
             box, name = leaves[int(self.rng.integers(len(leaves)))]
