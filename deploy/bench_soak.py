@@ -7,9 +7,10 @@ Each mission is recorded through the gateway's API, as an operator's record butt
 (psutil). At the end every recording is read back whole with the mcap library's own reader.
 
 Figures per service: RSS at the first and last sample, its growth in MB/h (least squares over the
-samples after `--warmup-minutes`, when caches and arenas have filled), file descriptors (first, last,
-max) and restarts. Targets at M = 60: growth <= 20 MB/h, file descriptors flat, no restart, every
-recording readable.
+samples after `--warmup-minutes`, when caches and arenas have filled), file descriptors (first, at the
+end of the warm-up, last, max; the kinds held more of at the end than then) and restarts, with the
+series and a plot (RSS, the part of it that is Zenoh's shared memory, descriptors). Targets at M = 60:
+growth <= 20 MB/h, descriptors flat past the warm-up, no restart, every recording readable.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import os
 import secrets
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Optional
 
@@ -37,13 +39,45 @@ FD_SLACK = 2  # descriptors a service may hold open beyond its first sample (a s
 
 
 def proc_sample(pid: int) -> Optional[dict]:
-    """Resident memory (MB) and open file descriptors of a running process; None if it is gone."""
+    """Resident memory (MB: all of it, and the part that is shared memory), open file descriptors of a
+    running process; None if it is gone."""
     try:
         p = psutil.Process(pid)
         with p.oneshot():
-            return {"rss_mb": p.memory_info().rss / 2**20, "fds": p.num_fds()}
+            out = {"rss_mb": p.memory_info().rss / 2**20, "fds": p.num_fds(), "shmem_mb": 0.0}
     except psutil.Error:
         return None
+    try:  # Linux: Zenoh's shared-memory pools (ours and the peers' we read) count in RSS as RssShmem
+        with open(f"/proc/{pid}/status") as f:
+            out["shmem_mb"] = next((int(line.split()[1]) / 1024 for line in f if line.startswith("RssShmem")), 0.0)
+    except OSError:
+        pass
+    return out
+
+
+def fd_kinds(pid: int) -> Counter:
+    """What a process holds open, by kind: 'socket', 'pipe', 'anon_inode:[eventfd]', or a file's path.
+
+    Sockets and pipes are counted by kind, not inode, so that the first and last sample of a process
+    compare: a descriptor that leaks shows as a kind whose count grew."""
+    kinds: Counter = Counter()
+    fd_dir = Path(f"/proc/{pid}/fd")
+    try:
+        entries = list(fd_dir.iterdir())
+    except OSError:
+        return kinds
+    for entry in entries:
+        try:
+            target = os.readlink(entry)
+        except OSError:  # closed between the listing and the read
+            continue
+        kinds[target.split(":", 1)[0] if target.startswith(("socket:", "pipe:")) else target] += 1
+    return kinds
+
+
+def fds_grown(first: Counter, last: Counter) -> dict[str, int]:
+    """The kinds of descriptor a process holds more of at its last sample than at its first."""
+    return {kind: last[kind] - first[kind] for kind in sorted(last) if last[kind] > first[kind]}
 
 
 def set_recording(api: str, token: str, on: bool) -> dict:
@@ -57,10 +91,13 @@ def set_recording(api: str, token: str, on: bool) -> dict:
 class Sampler:
     """Samples every child of the launcher every `period_s` on a thread of its own."""
 
-    def __init__(self, launcher: Launcher, period_s: float):
-        self.launcher, self.period_s = launcher, period_s
+    def __init__(self, launcher: Launcher, period_s: float, warmup_s: float):
+        self.launcher, self.period_s, self.warmup_s = launcher, period_s, warmup_s
         self.t0 = time.monotonic()
         self.samples: dict[str, list[tuple[float, float, int]]] = {c.name: [] for c in launcher.children}
+        self.shmem_mb: dict[str, list[float]] = {c.name: [] for c in launcher.children}
+        self.fds_settled: dict[str, Counter] = {}  # what each held open at its first sample past the warm-up
+        self.fds_last: dict[str, Counter] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="soak-sampler", daemon=True)
         self._thread.start()
@@ -72,6 +109,10 @@ class Sampler:
             s = proc_sample(proc.pid) if proc is not None and proc.poll() is None else None
             if s is not None:
                 self.samples[child.name].append((t, s["rss_mb"], s["fds"]))
+                self.shmem_mb[child.name].append(s["shmem_mb"])
+                self.fds_last[child.name] = fd_kinds(proc.pid)
+                if t >= self.warmup_s:
+                    self.fds_settled.setdefault(child.name, self.fds_last[child.name])
 
     def _run(self) -> None:
         self.sample()
@@ -105,6 +146,13 @@ def readable(path: str) -> dict:
         return {"path": path, "readable": False, "error": f"{type(exc).__name__}: {exc}"}
 
 
+def fds_after_warmup(samples: list[tuple[float, float, int]], warmup_s: float) -> Optional[int]:
+    """Descriptors at the first sample past the warm-up: the baseline of 'flat'. In the warm-up a
+    service maps each peer's Zenoh shared-memory segment (one descriptor each) at the first large
+    message it reads from that peer; those stay open for the peer's life, as they should."""
+    return next((s[2] for s in samples if s[0] >= warmup_s), None)
+
+
 def service_figures(launcher: Launcher, sampler: Sampler, warmup_s: float) -> dict:
     out = {}
     for child in launcher.children:
@@ -114,12 +162,18 @@ def service_figures(launcher: Launcher, sampler: Sampler, warmup_s: float) -> di
             continue
         growth = growth_mb_per_h(s, warmup_s)
         fds = [x[2] for x in s]
+        settled = fds_after_warmup(s, warmup_s)
         out[child.name] = {
             "samples": len(s), "rss_mb_first": round(s[0][1], 1), "rss_mb_last": round(s[-1][1], 1),
             "rss_growth_mb_per_h": None if growth is None else round(growth, 1),
             "fds_first": fds[0], "fds_last": fds[-1], "fds_max": max(fds), "restarts": child.restarts,
+            "fds_settled": settled,
+            "fds_grown": fds_grown(sampler.fds_settled.get(child.name, Counter()),
+                                   sampler.fds_last.get(child.name, Counter())),
             "rss_ok": growth is None or growth <= TARGET_RSS_MB_PER_H,
-            "fds_flat": fds[-1] <= fds[0] + FD_SLACK,
+            "fds_flat": settled is None or fds[-1] <= settled + FD_SLACK,
+            "series": {"t_s": [round(x[0], 1) for x in s], "rss_mb": [round(x[1], 1) for x in s], "fds": fds,
+                       "shmem_mb": [round(x, 1) for x in sampler.shmem_mb[child.name]]},
         }
     return out
 
@@ -136,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
                             sim={"realtime_factor": args.rtf, "scenario": args.scenario},
                             gateway={"port": web_port, "token": token, "record_dir": str(record_dir)}) as (
             launcher, session, keys):
-        sampler = Sampler(launcher, args.sample_s)
+        sampler = Sampler(launcher, args.sample_s, 60.0 * args.warmup_minutes)
         deadline = time.monotonic() + 60.0 * args.minutes
         seed = args.seed
         try:
@@ -161,7 +215,8 @@ def run(args: argparse.Namespace) -> int:
         services = service_figures(launcher, sampler, 60.0 * args.warmup_minutes)
     reads = [readable(p) for p in recordings]
     report = {
-        "minutes": args.minutes, "scenario": args.scenario, "model": args.model, "missions": len(missions),
+        "minutes": args.minutes, "warmup_minutes": args.warmup_minutes, "scenario": args.scenario,
+        "model": args.model, "missions": len(missions),
         "outcomes": {o: sum(m["outcome"] == o for m in missions) for o in sorted({m["outcome"] for m in missions})},
         "services": services,
         "recordings": len(reads), "recordings_readable": sum(r["readable"] for r in reads),
@@ -178,19 +233,56 @@ def run(args: argparse.Namespace) -> int:
     print_table(report)
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(report, indent=2))
+    plot = Path(args.plot) if args.plot else out / "soak.png"
+    plot_services(report, plot)
+    print(f"  plot: {plot}")
     return 0
+
+
+def plot_services(report: dict, path: Path) -> None:
+    """RSS and open descriptors of every service over the soak, the warm-up shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_rss, ax_fds) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    for name, s in report["services"].items():
+        series = s.get("series")
+        if not series:
+            continue
+        minutes = np.asarray(series["t_s"]) / 60.0
+        rss = np.asarray(series["rss_mb"])
+        growth = s["rss_growth_mb_per_h"]
+        line, = ax_rss.plot(minutes, rss - rss[0], label=f"{name} ({'-' if growth is None else f'{growth:.1f}'} MB/h)")
+        if any(series["shmem_mb"]):
+            ax_rss.plot(minutes, series["shmem_mb"], ls=":", color=line.get_color())
+        ax_fds.step(minutes, series["fds"], where="post", label=name)
+    for ax in (ax_rss, ax_fds):
+        ax.axvspan(0, report["warmup_minutes"], color="0.9", label="warm-up (not in the growth)" if ax is ax_rss else None)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+    ax_rss.set_ylabel("RSS since the first sample (MB)\n(dotted: Zenoh shared memory in it)")
+    ax_fds.set_ylabel("open file descriptors")
+    ax_fds.set_xlabel("wall minutes")
+    ax_rss.set_title(f"soak: {report['minutes']:g} min, {report['missions']} missions ({report['scenario']})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def print_table(r: dict) -> None:
     print(f"\nsoak: {r['minutes']:g} min, {r['missions']} missions {r['outcomes']}")
-    print(f"  {'service':<11} {'RSS MB first':>12} {'last':>7} {'MB/h':>7} {'fds':>9} {'restarts':>9}")
+    print(f"  {'service':<11} {'RSS MB first':>12} {'last':>7} {'MB/h':>7} {'fds first/warm/last':>19} {'restarts':>9}")
     for name, s in r["services"].items():
         if not s.get("samples"):
             print(f"  {name:<11} (never sampled) restarts {s['restarts']}")
             continue
         growth = "-" if s["rss_growth_mb_per_h"] is None else f"{s['rss_growth_mb_per_h']:.1f}"
         print(f"  {name:<11} {s['rss_mb_first']:>12.1f} {s['rss_mb_last']:>7.1f} {growth:>7} "
-              f"{s['fds_first']:>4}->{s['fds_last']:<4} {s['restarts']:>9}")
+              f"{s['fds_first']:>7}/{'-' if s['fds_settled'] is None else s['fds_settled']:>4}/{s['fds_last']:<6} "
+              f"{s['restarts']:>9}"
+              + (f"  more open: {s['fds_grown']}" if s.get("fds_grown") else ""))
     print(f"  recordings: {r['recordings_readable']} of {r['recordings']} readable, {r['recording_messages']} messages")
     print("  targets: " + ", ".join(f"{k} {'met' if ok else 'MISSED'}" for k, ok in r["targets_met"].items()))
 
@@ -209,5 +301,6 @@ def register(benches) -> None:
     p.add_argument("--warmup-minutes", type=float, default=5.0, help="samples before this are left out of the growth")
     p.add_argument("--out", default="out/bench_soak", help="services' logs and the recordings")
     p.add_argument("--json", dest="json_path")
+    p.add_argument("--plot", help="PNG of RSS and descriptors over time (default: soak.png under --out)")
     p.add_argument("overrides", nargs="*", help="per-service setting overrides: SERVICE.field=value")
     p.set_defaults(func=run)

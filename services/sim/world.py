@@ -47,6 +47,7 @@ import numpy as np
 
 from common.geometry import PinholeCamera, pose_to_matrix
 from common.messages import CameraInfo, GnssFix, Imu, Pose3, RgbdFrame, TraversabilityMap, WheelSpeeds
+from common.memory import trim_heap
 from common.robot_model import wrap_angle
 from services.sim.camera_render import OffscreenCamera, RenderWorker
 from services.sim.model import build_mjcf
@@ -172,6 +173,7 @@ class SimWorld:
             self._renderer = None
         if self.rendering:
             self._renderer = RenderWorker(m, "rgbd", s.camera.width, s.camera.height)
+        trim_heap()  # the last world's model and GL context are freed: without this the sim keeps their pages
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -6,7 +6,8 @@ import sys
 import pytest
 from mcap.writer import Writer
 
-from deploy.bench_soak import growth_mb_per_h, proc_sample, readable
+from deploy.bench_soak import (fd_kinds, fds_after_warmup, fds_grown, growth_mb_per_h, plot_services, print_table,
+                               proc_sample, readable)
 
 
 def test_growth_is_the_slope_after_the_warm_up():
@@ -23,6 +24,38 @@ def test_a_process_is_sampled_and_a_gone_one_is_not():
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     child.wait()
     assert proc_sample(child.pid) is None
+
+
+def test_descriptors_a_process_opened_since_its_first_sample_are_named_by_kind(tmp_path):
+    first = fd_kinds(os.getpid())
+    r, w = os.pipe()
+    log = open(tmp_path / "service.log", "w")
+    try:
+        grown = fds_grown(first, fd_kinds(os.getpid()))
+    finally:
+        os.close(r)
+        os.close(w)
+        log.close()
+    assert grown == {"pipe": 2, str(tmp_path / "service.log"): 1}
+    assert fds_grown(first, fd_kinds(os.getpid())) == {}  # closed again: nothing left over
+
+
+def test_descriptors_are_judged_from_the_end_of_the_warm_up_and_the_report_plots(tmp_path, capsys):
+    # A peer's shared-memory segment is mapped at its first large message (minute 1), then nothing opens.
+    samples = [(60.0 * m, 300.0 + m, 40 if m < 1 else 44) for m in range(0, 12)]
+    assert fds_after_warmup(samples, warmup_s=300.0) == 44
+    assert fds_after_warmup(samples, warmup_s=3600.0) is None  # a soak shorter than its warm-up
+    service = {"samples": 12, "rss_mb_first": 300.0, "rss_mb_last": 311.0, "rss_growth_mb_per_h": 60.0,
+               "fds_first": 40, "fds_settled": 44, "fds_last": 44, "fds_max": 44, "restarts": 0, "fds_grown": {},
+               "series": {"t_s": [s[0] for s in samples], "rss_mb": [s[1] for s in samples],
+                          "fds": [s[2] for s in samples], "shmem_mb": [16.0] * 12}}
+    report = {"minutes": 12, "warmup_minutes": 5, "missions": 3, "scenario": "mixed", "outcomes": {"reached": 3},
+              "services": {"sim": service}, "recordings": 3, "recordings_readable": 3, "recording_messages": 9,
+              "targets_met": {"file descriptors flat": True}}
+    plot_services(report, tmp_path / "soak.png")
+    assert (tmp_path / "soak.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    print_table(report)
+    assert "40/  44/44" in capsys.readouterr().out
 
 
 def test_a_whole_recording_reads_and_a_torn_one_does_not(tmp_path):

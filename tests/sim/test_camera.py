@@ -84,3 +84,39 @@ def test_tall_grass_is_seen_in_depth_but_not_solid():
         assert world.episode.collisions == 0
     finally:
         world.close()
+
+
+
+def _heap_left_free_by_each_reset(worlds: int, frames: int) -> list[float]:
+    """MB of private memory a heap trim gives back right after each new world (in a fresh process)."""
+    from common.memory import trim_heap
+
+    def rss_anon() -> float:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) / 1024 for line in f if line.startswith("RssAnon"))
+
+    world = SimWorld("mixed", 0)
+    out = []
+    try:
+        for seed in range(1, worlds + 1):
+            for _ in range(frames):
+                world.step(0.05)
+                world.rgbd()
+            world.reset("mixed", seed)
+            held = rss_anon()
+            trim_heap()
+            out.append(held - rss_anon())
+    finally:
+        world.close()
+    return out
+
+
+def test_a_new_world_gives_back_the_memory_of_the_last():
+    """bench soak: the sim grew 154 MB/h over missions, each a new world. The freed pages of the last
+    world's model and GL context stayed in the process (17-40 MB a world), and its resident size
+    climbed to the largest it had held; a trim after each build gives them back."""
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        left_free = pool.apply(_heap_left_free_by_each_reset, (4, 5))
+    assert max(left_free) < 5.0, [round(x, 1) for x in left_free]
