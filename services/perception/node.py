@@ -43,6 +43,7 @@ class ModelCatalog:
     def __init__(self, settings: PerceptionSettings, params: GeometricParams, device: str):
         self.settings, self.params, self.device = settings, params, device
         self.uploads: dict[str, bytes] = {}
+        self._file_digests: dict[Path, tuple[tuple[int, int, int], str]] = {}
 
     def files(self) -> dict[str, Path]:
         out = {"default": DEFAULT_CHECKPOINT} if DEFAULT_CHECKPOINT.is_file() else {}
@@ -68,8 +69,22 @@ class ModelCatalog:
             return hashlib.sha256(self.uploads[name]).hexdigest()
         files = self.files()
         if name in files:
-            return hashlib.sha256(ckpt.read(files[name])).hexdigest()
+            return self._file_digest(files[name])
         raise KeyError(f"no model named {name!r}; known: {', '.join(self.names())}")
+
+    def _file_digest(self, path: Path) -> str:
+        """A checkpoint file's sha256, read again only when the file changed (its inode, size or mtime):
+        every mission asks for its model, and a TravNet checkpoint is about 45 MB."""
+        try:
+            st = path.stat()
+        except OSError as exc:
+            raise ckpt.CheckpointError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from exc
+        key = (st.st_ino, st.st_size, st.st_mtime_ns)
+        known = self._file_digests.get(path)
+        if known is None or known[0] != key:
+            known = (key, hashlib.sha256(ckpt.read(path)).hexdigest())
+            self._file_digests[path] = known
+        return known[1]
 
     def build(self, name: str) -> Model:
         if name in BUILTINS:

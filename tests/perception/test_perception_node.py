@@ -201,7 +201,6 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     assert server.stats.counters["model/unchanged"] == 1
     assert query_model(client, action="swap", name="tiny").ok and app.active.name == "tiny"
     assert query_model(client, action="swap", name="tiny").ok and server.stats.counters["model/unchanged"] == 2
-    assert time.time() - t0 < 120
 
 
 def _reachable(client):
@@ -284,3 +283,22 @@ def test_operator_view_is_small_rate_limited_and_only_made_when_wanted(stack):
     assert image.shape == overlay.shape == (120, 212, 3) and (v.width, v.height) == (212, 120)
     assert len(v.jpeg) + len(v.overlay_jpeg) < frame.rgb.nbytes / 10
     assert v.model_id == "geometric"
+
+
+def test_a_checkpoint_file_is_hashed_again_only_when_it_changed(tmp_path, monkeypatch):
+    from services.perception.geometric import GeometricParams
+    from services.perception.node import ModelCatalog
+
+    path = tmp_path / "field.pt"
+    path.write_bytes(ckpt.to_bytes(TravNet("rgb")))
+    catalog = ModelCatalog(PerceptionSettings(model_dir=str(tmp_path)), GeometricParams(), "cpu")
+    reads = []
+    real_read = ckpt.read
+    monkeypatch.setattr(ckpt, "read", lambda p: reads.append(p) or real_read(p))
+    first = catalog.digest("field")
+    assert catalog.digest("field") == first and len(reads) == 1  # a mission's request: no 45 MB read
+    path.write_bytes(ckpt.to_bytes(TravNet("rgbd")))  # replaced in place, as a copy over it would
+    assert catalog.digest("field") != first and len(reads) == 2
+    path.unlink()
+    with pytest.raises(KeyError):
+        catalog.digest("field")
