@@ -99,6 +99,13 @@ class Navigator:
             self._set_status("active", f"goal from {req.client or 'a client'}")
             return GoalReply(accepted=True, status=self.goal_status())
 
+    def lost(self, x: float, y: float, detail: str) -> None:
+        """A goal this navigator did not drive to and will not: reported failed, with why."""
+        with self._lock:
+            self.goal = Goal(float(x), float(y), self.settings.goal_tolerance)
+            self.distance = None
+            self._set_status("failed", detail)
+
     def cancel(self, detail: str) -> bool:
         """Cancel the active goal (the robot stops); False if there is none."""
         with self._lock:

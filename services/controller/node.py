@@ -60,12 +60,21 @@ def operator_map(mu: np.ndarray, remembered: np.ndarray, origin, resolution: flo
                        route=np.zeros((0, 2), np.float32) if route is None else np.asarray(route, np.float32))
 
 
-def latch_file(setting: str) -> Optional[Path]:
-    """Where the e-stop latch is kept across restarts (ControllerSettings.estop_latch_file)."""
+def kept_file(setting: str, name: str) -> Optional[Path]:
+    """Where something is kept across restarts: the setting's path, else `name` in the launcher's folder
+    for this run ($WAYFAST_RUN_DIR), else nowhere (only in memory)."""
     if setting:
         return Path(setting).expanduser()
     run_dir = os.environ.get("WAYFAST_RUN_DIR")
-    return Path(run_dir) / "controller-estop.json" if run_dir else None
+    return Path(run_dir) / name if run_dir else None
+
+
+def keep(path: Path, record: dict) -> None:
+    """Write the record whole or not at all (a rename), so a crash mid-write leaves the last one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, path)
 
 
 def load_latch(path: Optional[Path]) -> Estop:
@@ -83,11 +92,28 @@ def load_latch(path: Optional[Path]) -> Estop:
 
 
 def keep_latch(path: Path, estop: Estop) -> None:
-    """Write the latch whole or not at all (a rename), so a crash mid-write leaves the last one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"engaged": estop.engaged, "source": estop.source, "reason": estop.reason}))
-    os.replace(tmp, path)
+    keep(path, {"engaged": estop.engaged, "source": estop.source, "reason": estop.reason})
+
+
+def keep_goal(path: Path, status: GoalStatus) -> None:
+    keep(path, {"status": status.status, "goal_x": status.goal_x, "goal_y": status.goal_y, "detail": status.detail})
+
+
+def lost_goal(path: Optional[Path]) -> Optional[tuple[float, float]]:
+    """(x, y) of the goal the last controller was driving to when it went down, if it was.
+
+    A restarted controller does not drive on by itself toward it: it reports it failed, with the
+    reason, and the operator sends it again. No record, one that cannot be read, or a goal that had
+    ended: no goal."""
+    if path is None or not path.exists():
+        return None
+    try:
+        kept = json.loads(path.read_text())
+        if kept["status"] != "active":
+            return None
+        return float(kept["goal_x"]), float(kept["goal_y"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 class ControllerApp:
@@ -100,11 +126,17 @@ class ControllerApp:
         self._stopped_for_stale_map = False
         self._stalled = False
         # The latch outlives this process: a restarted controller must not forget an operator's e-stop.
-        self._latch_file = latch_file(s.estop_latch_file)
+        self._latch_file = kept_file(s.estop_latch_file, "controller-estop.json")
         self._estop = load_latch(self._latch_file)
         if self._estop.engaged:
             node.log.warning("estop ENGAGED from the start: %s (%s)", self._estop.reason, self._estop.source)
         self._estop_lock = threading.Lock()
+        self._goal_file = kept_file(s.goal_file, "controller-goal.json")
+        lost = lost_goal(self._goal_file)
+        if lost is not None:
+            x, y = lost
+            self.navigator.lost(x, y, "the controller restarted while driving to this goal: send it again")
+            node.log.warning("goal (%.2f, %.2f) lost: the controller restarted while driving to it", x, y)
 
         self.cmd = node.publisher(keys.CMD_VEL, CmdVel, express=True)
         # What the operator watches across the field link is dropped, never waited for, when that link
@@ -233,11 +265,18 @@ class ControllerApp:
             self._publish_status(changed=True)
 
     def _publish_status(self, changed: bool = False) -> None:
-        """Put the goal status; a change (tracking, turning, recovering, failed and why) also goes to the log."""
+        """Put the goal status; a change (tracking, turning, recovering, failed and why) also goes to the log,
+        and to the goal file a restarted controller reads."""
         status = self.navigator.goal_status()
         self.goal_status.put(status)
         if changed:
             self.node.log.info("goal %s: %s (%.1f m to go)", status.status, status.detail, status.distance or 0.0)
+            if self._goal_file is not None:
+                try:
+                    keep_goal(self._goal_file, status)
+                except OSError as exc:
+                    self.node.stats.count("errors/goal_file")
+                    self.node.log.error("could not keep the goal in %s: %s", self._goal_file, exc)
 
     def close(self) -> None:
         """Leave the robot with a zero command when the service goes down."""

@@ -109,6 +109,9 @@ class ControllerSettings(ServiceSettings):
     # The latched e-stop survives a restart of this service in this file ("": controller-estop.json in
     # $WAYFAST_RUN_DIR, the launcher's folder for this run, when the launcher runs it; else only in memory).
     estop_latch_file: str = ""
+    # The goal being driven to, kept the same way (controller-goal.json): a restarted controller reports
+    # it failed ("the controller restarted while driving to this goal") instead of forgetting it.
+    goal_file: str = ""
 
     # ---------------------------------------------------------------- node
     control_rate_hz: float = Field(10.0, ge=10, le=20)
