@@ -13,7 +13,7 @@ environment before its libraries load, and its affinity and nice level are set t
 
 $WAYFAST_RUN_DIR (logs/run) is a folder that outlives a service's restarts within one run of the
 launcher, and no longer: each start() empties it. A service keeps there what it must not forget when it
-is restarted (the controller's e-stop latch).
+is restarted (the controller's e-stop latch, and the goal it was driving to).
 """
 from __future__ import annotations
 

@@ -70,9 +70,11 @@ def kept_file(setting: str, name: str) -> Optional[Path]:
 
 
 def keep(path: Path, record: dict) -> None:
-    """Write the record whole or not at all (a rename), so a crash mid-write leaves the last one."""
+    """Write the record whole or not at all (a rename), so a crash mid-write leaves the last one. The
+    temporary file is the writer thread's own: two threads keeping at once each rename a whole record
+    (with one shared name, the second rename found the file gone: bench fuzz on /goal_pose)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     tmp.write_text(json.dumps(record))
     os.replace(tmp, path)
 
@@ -132,6 +134,7 @@ class ControllerApp:
             node.log.warning("estop ENGAGED from the start: %s (%s)", self._estop.reason, self._estop.source)
         self._estop_lock = threading.Lock()
         self._goal_file = kept_file(s.goal_file, "controller-goal.json")
+        self._status_lock = threading.Lock()
         lost = lost_goal(self._goal_file)
         if lost is not None:
             x, y = lost
@@ -267,9 +270,11 @@ class ControllerApp:
     def _publish_status(self, changed: bool = False) -> None:
         """Put the goal status; a change (tracking, turning, recovering, failed and why) also goes to the log,
         and to the goal file a restarted controller reads."""
-        status = self.navigator.goal_status()
-        self.goal_status.put(status)
-        if changed:
+        with self._status_lock:  # the goal queryable and the control tick both publish: the file keeps the last
+            status = self.navigator.goal_status()
+            self.goal_status.put(status)
+            if not changed:
+                return
             self.node.log.info("goal %s: %s (%.1f m to go)", status.status, status.detail, status.distance or 0.0)
             if self._goal_file is not None:
                 try:

@@ -13,7 +13,7 @@ from common.messages import OperatorMap, TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from controller_sim import bev_message, image_message
-from services.controller.node import build, load_latch
+from services.controller.node import build, keep, load_latch
 from services.controller.settings import ControllerSettings
 
 
@@ -231,6 +231,25 @@ def test_a_goal_the_controller_died_driving_to_is_reported_failed_with_why(tmp_p
         peer.close()
         app.close()
         node.close()
+
+
+def test_threads_keeping_a_record_at_once_each_write_it_whole(tmp_path):
+    path, errors = tmp_path / "controller-goal.json", []
+
+    def writer(i):
+        for n in range(200):
+            try:
+                keep(path, {"writer": i, "n": n})
+            except OSError as exc:
+                errors.append(exc)
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and json.loads(path.read_text())["n"] == 199
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary file left behind
 
 
 def test_an_unreadable_latch_is_an_engaged_one(tmp_path):
