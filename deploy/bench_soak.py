@@ -35,7 +35,7 @@ from deploy.launcher import Launcher
 from deploy.mission import run_mission, stack_on_free_port
 
 TARGET_RSS_MB_PER_H = 20.0
-FD_SLACK = 2  # descriptors a service may hold open beyond its first sample (a socket being replaced)
+FD_SLACK = 2  # descriptors a service may hold beyond its first sample past the warm-up (a socket being replaced)
 
 
 def proc_sample(pid: int) -> Optional[dict]:
