@@ -2,6 +2,7 @@
 import json
 import threading
 import time
+from functools import partial
 
 import numpy as np
 import pytest
@@ -160,17 +161,20 @@ def test_estop_latches_until_released(stack):
     assert peer.wait_for(lambda: moving(peer))
 
 
+def kept_controller(port: int, **kept_files):
+    """A controller whose e-stop latch and goal are kept in the files named, as the launcher's run folder
+    keeps them across a restart; call it again for the restarted one."""
+    settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), samples=256, device="cpu",
+                                  control_rate_hz=20.0, **kept_files)
+    node = Node("controller", settings)
+    return node, build(node)
+
+
 def test_an_engaged_estop_outlives_a_restart_of_the_controller(tmp_path):
     """A controller killed while an operator's e-stop held the robot comes back holding it: the latch
     is kept on disk, and a goal sent to the new controller does not move the robot."""
     port, latch = free_port(), tmp_path / "controller-estop.json"
-
-    def controller():
-        settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), samples=256, device="cpu",
-                                      control_rate_hz=20.0, estop_latch_file=str(latch))
-        node = Node("controller", settings)
-        return node, build(node)
-
+    controller = partial(kept_controller, port, estop_latch_file=str(latch), goal_file=str(tmp_path / "goal.json"))
     node, app = controller()
     peer = Peer(port)
     try:
@@ -200,13 +204,7 @@ def test_a_goal_the_controller_died_driving_to_is_reported_failed_with_why(tmp_p
     """bench faults, kill -9 of the controller: the restarted one held no goal and said "idle", and the
     mission ran out its time with no word of why. It now reports the goal failed, and stands still."""
     port, kept = free_port(), tmp_path / "controller-goal.json"
-
-    def controller():
-        settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), samples=256, device="cpu",
-                                      control_rate_hz=20.0, goal_file=str(kept), estop_latch_file=str(tmp_path / "l"))
-        node = Node("controller", settings)
-        return node, build(node)
-
+    controller = partial(kept_controller, port, goal_file=str(kept), estop_latch_file=str(tmp_path / "latch.json"))
     node, app = controller()
     peer = Peer(port)
     try:
