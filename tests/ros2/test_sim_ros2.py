@@ -66,10 +66,16 @@ def test_a_mission_through_ros2_reaches_its_goal(tmp_path):
     try:
         assert not missing, tails(tmp_path)
         assert wait_for_perception(session, keys, timeout=120), tails(tmp_path)
-        nodes = {(e.kind, e.node) for e in rmw.graph(session)}
-        assert {("NN", "sim_robot"), ("NN", "wayfast_bridge")} <= nodes  # what `ros2 node list` shows
-        topics = {(e.kind, e.topic) for e in rmw.graph(session)}
-        assert {("MP", "/gnss/fix"), ("MS", "/gnss/fix"), ("MP", "/cmd_vel"), ("MS", "/cmd_vel")} <= topics
+        # What `ros2 node list` and `ros2 topic list` show. The graph is a liveliness query: on a loaded
+        # machine one 2 s query came back empty (make test from a clean clone), so ask until it answers,
+        # as a graph cache would.
+        wanted = {("NN", "sim_robot", None), ("NN", "wayfast_bridge", None), ("MP", None, "/gnss/fix"),
+                  ("MS", None, "/gnss/fix"), ("MP", None, "/cmd_vel"), ("MS", None, "/cmd_vel")}
+        deadline, seen = time.monotonic() + 30.0, set()
+        while not wanted <= seen and time.monotonic() < deadline:
+            for e in rmw.graph(session):
+                seen |= {(e.kind, e.node, None), (e.kind, None, e.topic)}
+        assert wanted <= seen, wanted - seen
 
         result = run_mission(session, keys, "forest", 3, "geometric", time_limit_s=90, goal=(6.0, 0.0),
                              progress=lambda line: None)
