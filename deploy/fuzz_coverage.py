@@ -215,6 +215,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{' '.join(args.seeds)}: no channel any decoder takes (our encoding, or CDR of {len(ROS2_INBOUND)} ROS types)",
               file=sys.stderr)
         return 2
+    if len(seeds) > 256:  # an input's first byte picks its decoder
+        print(f"fuzz-coverage: {len(seeds)} channels to fuzz, at most 256 in one run: name fewer seed files",
+              file=sys.stderr)
+        return 2
     artifacts = Path(args.artifacts)
     artifacts.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as corpus:
