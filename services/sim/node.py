@@ -20,6 +20,7 @@ from typing import Callable, Optional
 from common import keys as K
 from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame, SimFault,
                              SimFaultReply, TraversabilityMap, TruthPose, TruthTerrain, TruthTraction, WheelSpeeds)
+from common.memory import trim_heap
 from common.node import Node
 from services.sim.faults import FaultInjector
 from services.sim.ros2_robot import Ros2Robot
@@ -81,6 +82,7 @@ class SimService:
         self._pub_map = node.publisher(K.TRUTH_MAP, TraversabilityMap)
         node.queryable(K.SIM_EPISODE, EpisodeRequest, self._on_episode)
         node.queryable(K.SIM_FAULT, SimFault, self._on_fault)
+        node.every(self.settings.trim_heap_period_s, trim_heap, name="trim_heap", wall=True)
         self._physics = node.thread(self._run, name="physics")
 
     # ------------------------------------------------------------------ inputs

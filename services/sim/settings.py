@@ -112,6 +112,8 @@ class SimSettings(ServiceSettings):
     stuck_time: float = Field(10.0, gt=0)
     stuck_distance: float = Field(0.3, gt=0)
     settle_time: float = Field(0.3, ge=0)  # physics run after a reset before time starts
+    # memory: free heap pages given back every this many wall seconds (common/memory.py says why)
+    trim_heap_period_s: float = Field(60.0, gt=0)
 
     @field_validator("terrain", mode="before")
     @classmethod
