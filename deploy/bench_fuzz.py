@@ -10,8 +10,9 @@ payloads sent, the rejections the receiving services counted (diagnostics `rejec
 exceptions that escaped into any service's callbacks, handlers or timers meanwhile (`errors/...`),
 crashes (a service process that exited; the launcher restarts it and counts) and hangs (a queryable
 that no longer answers a valid request). The gateway's HTTP endpoints get mutated JSON and raw bytes
-(a 5xx is an unhandled error) and its websocket random frames. Afterwards every service must still
-publish at its declared rates.
+(a 5xx is an unhandled error) and its websocket random frames. Afterwards every service must be back
+at its declared rates within RECOVER_WITHIN_S (`recovered_s`; `rates_after` is the first look, right
+after the last payload).
 """
 from __future__ import annotations
 
@@ -55,6 +56,8 @@ HTTP = [("POST", "/api/goal"), ("POST", "/api/goal/cancel"), ("GET", "/api/goal"
 RESTAMP_AHEAD_S = 0.2  # examples are stamped this far ahead of the clock, so they are the newest (the real
 # stream on the key is refused as out of order meanwhile: two publishers on one key are a fault too)
 RATE_KEEP = 0.7  # after fuzzing, each declared rate at least this share of its target
+RECOVERED_PERIODS = 2  # diagnostics periods in a row at their rates: the services are back
+RECOVER_WITHIN_S = 30.0  # after the last payload; longer, and they did not keep up
 
 
 class Diag:
@@ -261,6 +264,30 @@ def rates_ok(diag: Diag) -> dict[str, dict]:
     return out
 
 
+def recovery(diag: Diag, after: dict[str, dict]) -> tuple[Optional[float], dict[str, dict]]:
+    """Seconds past the first look (`after`) until every service is at its rates, held over
+    RECOVERED_PERIODS diagnostics periods in a row (0 when it already was), and the rates then; None
+    if not within RECOVER_WITHIN_S. The last payloads leave backlogs on two shared cores (the sim
+    catching its clock up, the gateway's websocket queue): a robot that survives a flood is one that
+    is back at its rates soon after, which one look cannot tell."""
+    t0 = time.monotonic()
+    seen, rates = dict(diag.received), after
+    back_since: Optional[float] = t0 if all(v["ok"] for v in after.values()) else None
+    kept = 1 if back_since is not None else 0
+    while kept < RECOVERED_PERIODS and time.monotonic() - t0 < RECOVER_WITHIN_S:
+        time.sleep(0.2)
+        if any(diag.received.get(s, 0.0) <= t for s, t in seen.items()):
+            continue  # a service has not published its next period yet
+        seen, rates = dict(diag.received), rates_ok(diag)
+        if all(v["ok"] for v in rates.values()):
+            back_since, kept = back_since if kept else time.monotonic(), kept + 1
+        else:
+            back_since, kept = None, 0
+    if kept < RECOVERED_PERIODS:
+        return None, rates
+    return round(back_since - t0, 1), rates
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -335,13 +362,15 @@ def fuzz_stack(args, launcher: Launcher, session, keys: Keys, diag: Diag, base: 
     time.sleep(4.0)  # rates over a diagnostics period after the last payload
     launcher.poll()
     after = rates_ok(diag)
+    recovered_s, recovered = recovery(diag, after)
     every = [*results.values(), *ros2_results.values()]
     crashes = sum(len(r["crashed"]) for r in every) + sum(c.restarts > restarts0[c.name] for c in launcher.children)
     return {"per_key": args.per_key, "seed": args.seed, "keys": results, "ros2_topics": ros2_results,
             "skipped": skipped, "http": http, "websocket": websocket, "rates_before": before, "rates_after": after,
             "crashes": crashes, "hangs": sum(bool(r.get("hang")) for r in results.values()),
             "errors": sum(sum(r["errors"].values()) for r in every) + http["server_error_count"],
-            "services_keep_up": all(v["ok"] for v in after.values()),
+            "rates_recovered": recovered, "recovered_s": recovered_s,
+            "services_keep_up": recovered_s is not None,
             "payloads": sum(r["sent"] for r in every) + http["sent"] + websocket["sent"]}
 
 
@@ -379,8 +408,12 @@ def print_report(r: dict) -> None:
               f"{','.join(k['receivers'])} / {','.join(k['crashed']) or '-'} / -")
     for key, why in r["skipped"].items():
         print(f"{key:<28} skipped: {why}")
-    print(f"crashes {r['crashes']}, hangs {r['hangs']}, unhandled errors {r['errors']}; services keep up afterwards: "
-          f"{r['services_keep_up']} ({', '.join(s for s, v in r['rates_after'].items() if not v['ok']) or 'all'})")
+    behind = ', '.join(s for s, v in r['rates_after'].items() if not v['ok']) or 'none'
+    back = (f"back at their rates {r['recovered_s']:.1f} s later" if r["recovered_s"] is not None else
+            f"not back at their rates within {RECOVER_WITHIN_S:g} s "
+            f"({', '.join(s for s, v in r['rates_recovered'].items() if not v['ok'])})")
+    print(f"crashes {r['crashes']}, hangs {r['hangs']}, unhandled errors {r['errors']}; behind their rates right "
+          f"after the last payload: {behind}; {back}")
 
 
 def register(benches) -> None:
