@@ -44,6 +44,8 @@ class EstimatorApp:
         node.thread(self._solve_loop, name="nmhe")
         node.every(1.0 / settings.publish_hz, self._publish, name="publish")
         node.rate_target(f"pub/{K.STATE}", settings.publish_hz)
+        # A window solved slower than its nodes come (one per fix at the nominal rate) falls behind the fixes.
+        node.latency_target("nmhe/solve", 1e3 / settings.nmhe.rate_hz)
 
     def _on_cmd(self, msg: CmdVel) -> None:
         reason = self.core.add_command(msg.stamp, *commanded(msg), msg.header.seq)

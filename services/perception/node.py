@@ -140,6 +140,8 @@ class PerceptionApp:
         node.set_status("ok", model=self.active.name, device=self.device)
         node.thread(self._run, name="inference")
         node.rate_target(f"pub/{K.TRAVERSABILITY}", settings.target_hz)
+        # A frame must be mapped within the period the maps are due at, or the maps fall behind.
+        node.latency_target("inference", 1e3 / settings.target_hz)
 
     def _initial_model(self, name: str) -> Model:
         try:

@@ -141,6 +141,9 @@ def test_bad_inputs_are_counted_and_state_stays_finite():
         assert counters.get("rejected/sensors/imu", 0) == sent["nan"] + sent["dup"] and sent["nan"] >= 5
         assert counters.get("rejected/sensors/gnss", 0) == sent["ooo"] + sent["schema"] and sent["ooo"] >= 2
         assert "nmhe" in diag.detail["estimator"]
+        # the solve time against its budget, one node period of the window (the operator's page and `wayfast status`)
+        assert diag.detail["latency_targets_ms"] == {"nmhe/solve": 1e3 / app.core.settings.nmhe.rate_hz}
+        assert any("nmhe/solve" in d.latencies_ms for d in recorder.diagnostics)
         assert app.core.horizon.estimate.m[0] == held_mu[1] and set(held_mu[1:]) == {held_mu[1]}, held_mu
         assert recorder.all_finite()
         statuses = [s.status for s in recorder.states]

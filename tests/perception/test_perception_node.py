@@ -8,7 +8,7 @@ from perception_scenes import CAMERA, T_BASE_CAMERA, render_box_scene
 
 from common import keys as K
 from common.config import ServiceSettings
-from common.messages import CameraInfo, ModelReply, ModelRequest, Pose3, RgbdFrame, State, TraversabilityMap
+from common.messages import CameraInfo, Diagnostics, ModelReply, ModelRequest, Pose3, RgbdFrame, State, TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from services.perception import checkpoint as ckpt
@@ -85,6 +85,8 @@ def publish_states(client, start, until, origin):
 
 def test_frames_in_maps_out_with_stamp_pose_and_model(stack):
     app, server, client, maps = stack
+    diagnostics = []
+    client.subscribe(K.diagnostics("perception"), Diagnostics, diagnostics.append)
     frames = Camera(client)
     frame, on_box = make_frame()
     t0 = time.time()
@@ -105,6 +107,10 @@ def test_frames_in_maps_out_with_stamp_pose_and_model(stack):
     np.testing.assert_allclose(m.T_base_camera, T_BASE_CAMERA)
     assert m.inference_ms > 0 and m.header.stamp >= stamp
     assert m.mu[on_box].mean() < 0.6 and m.mu[200:, :].mean() > 0.9
+    # inference time against its budget, the period maps are due at (the operator's page and `wayfast status`)
+    assert wait_for(lambda: any("inference" in d.latencies_ms for d in diagnostics))
+    d = next(d for d in diagnostics if "inference" in d.latencies_ms)
+    assert d.detail["latency_targets_ms"] == {"inference": 1e3 / app.settings.target_hz}
 
 
 def test_stale_frames_are_dropped_and_frames_without_pose_are_skipped(stack):
