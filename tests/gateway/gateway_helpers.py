@@ -38,7 +38,7 @@ class FakeRobot:
 
     It serves `goal` (set/cancel/get, goals farther than 1 km rejected), publishes `goal/status`
     on change, keeps the e-stops it hears and latches them as the controller does (`estop/state` at
-    2 Hz and on change), and serves `perception/model` (list/swap, checkpoints kept).
+    2 Hz while `estop_state_on` is set, and on change), and serves `perception/model` (list/swap, checkpoints kept).
     """
 
     def __init__(self, zenoh: dict):
@@ -56,8 +56,14 @@ class FakeRobot:
         self.node.queryable(K.PERCEPTION_MODEL, ModelRequest, self._model)
         self.latched = Estop(engaged=False, source="controller")
         self.estop_state_pub = self.node.publisher(K.ESTOP_STATE, Estop)
+        self.estop_state_on = threading.Event()  # cleared: the periodic report stops, as from a silent controller
+        self.estop_state_on.set()
         self.node.subscribe(K.ESTOP, Estop, self._estop)
-        self.node.every(0.5, lambda: self.estop_state_pub.put(self.latched.model_copy()), name="estop_state", wall=True)
+        self.node.every(0.5, self._report_estop, name="estop_state", wall=True)
+
+    def _report_estop(self) -> None:
+        if self.estop_state_on.is_set():
+            self.estop_state_pub.put(self.latched.model_copy())
 
     def _estop(self, msg: Estop) -> None:
         self.estops.append(msg)

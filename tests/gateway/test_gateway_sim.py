@@ -138,7 +138,7 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                 page.wait_for_selector("#goal-status[data-status=reached]", timeout=120_000)
                 page.screenshot(path=str(tmp_path / "sim_operator.png"))
 
-                # The ground the controller saw lies under the path it drove: drawn, not background.
+                # The ground the controller saw lies under the path it drove: drawn, not the hatching of unseen ground.
                 trail = page.evaluate("window.wayfast.trailPoints()")
                 assert len(trail) > 10, trail
                 for box in ("#show-trail", "#show-rollouts", "#show-route"):
@@ -148,7 +148,8 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                 drawn = page.evaluate("""(pts) => { const c = document.getElementById('map').getContext('2d');
                     return pts.map(([x, y]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
                       const d = c.getImageData(Math.round(px), Math.round(py), 1, 1).data;
-                      return Math.abs(d[0] - 0x1b) + Math.abs(d[1] - 0x1f) + Math.abs(d[2] - 0x24) > 12; }); }""",
+                      return window.wayfast.unseenRgb.every((u) => Math.abs(d[0] - u[0]) + Math.abs(d[1] - u[1])
+                                                                   + Math.abs(d[2] - u[2]) > 12); }); }""",
                                       # past the first 1.5 m: the camera's view starts 0.55 m ahead of the robot,
                                       # and the route memory's first map may come once it has driven a little
                                       [p for p in trail if math.hypot(p[0] - trail[0][0], p[1] - trail[0][1]) > 1.5])

@@ -34,13 +34,29 @@ def publish_slow_controller(robot: FakeRobot):
         detail={"cpu_percent": 40.0, "rate_targets_hz": {"pub/cmd_vel": 10.0}}))
 
 
+def publish_service_latencies(robot: FakeRobot):
+    """Diagnostics of a perception over its inference budget, with a latency it declared no budget for and
+    one of the transport's own (not shown)."""
+    from common import keys as K
+    from common.messages import Diagnostics
+
+    robot.node.publisher(K.diagnostics("perception"), Diagnostics).put(Diagnostics(
+        service="perception", rates_hz={"pub/traversability": 4.5},
+        latencies_ms={"inference": 260.0, "decode": 3.0, "sub/sensors/rgbd": 1.0},
+        detail={"rate_targets_hz": {"pub/traversability": 5.0}, "latency_targets_ms": {"inference": 200.0}}))
+
+
+CAMERA = dict(fx=200, fy=200, cx=211.5, cy=119.5, width=424, height=240)
+
+
 def publish_views(robot: FakeRobot):
+    """A plan with rollouts, a camera frame and a BEV traversability map."""
     import numpy as np
 
     from common import keys as K
     from common.messages import CameraInfo, Plan, RgbdFrame, TraversabilityMap
 
-    cam = CameraInfo(fx=200, fy=200, cx=211.5, cy=119.5, width=424, height=240)
+    cam = CameraInfo(**CAMERA)
     t = np.linspace(0, 2, 20, dtype=np.float32)
     trajectory = np.stack([t, 0.5 + 0.2 * t, np.zeros_like(t)], axis=1)
     rollouts = np.stack([np.stack([t, 0.5 + k * 0.1 * t, np.zeros_like(t)], axis=1) for k in range(-5, 6)])
@@ -50,11 +66,21 @@ def publish_views(robot: FakeRobot):
     robot.node.publisher(K.RGBD, RgbdFrame).put(RgbdFrame(
         rgb=np.full((240, 424, 3), 128, np.uint8), depth=np.full((240, 424), 2000, np.uint16), camera=cam,
         T_base_camera=np.eye(4)))
-    trav = robot.node.publisher(K.TRAVERSABILITY, TraversabilityMap)
-    trav.put(TraversabilityMap(kind="bev", mu=np.linspace(0, 1, 400, dtype=np.float32).reshape(20, 20),
-                               origin_x=0.0, origin_y=-1.0, resolution=0.1, model_id="bev"))
-    time.sleep(0.3)  # one push period apart: the page sees both maps
-    trav.put(TraversabilityMap(kind="image", mu=np.full((60, 106), 0.2, np.float32), camera=cam, model_id="img"))
+    robot.node.publisher(K.TRAVERSABILITY, TraversabilityMap).put(TraversabilityMap(
+        kind="bev", mu=np.linspace(0, 1, 400, dtype=np.float32).reshape(20, 20),
+        origin_x=0.0, origin_y=-1.0, resolution=0.1, model_id="bev"))
+
+
+def publish_image_map(robot: FakeRobot):
+    """An image-space traversability map of mu 0.2 (the camera overlay). The gateway keeps only the newest
+    map, so it is put once the page has the BEV one."""
+    import numpy as np
+
+    from common import keys as K
+    from common.messages import CameraInfo, TraversabilityMap
+
+    robot.node.publisher(K.TRAVERSABILITY, TraversabilityMap).put(TraversabilityMap(
+        kind="image", mu=np.full((60, 106), 0.2, np.float32), camera=CameraInfo(**CAMERA), model_id="img"))
 
 
 class Driver:
@@ -119,9 +145,10 @@ def test_operator_page(browser, driving, connect, tmp_path):
         page.wait_for_selector("#robot-online:text('robot online')")
         page.wait_for_function("document.querySelector('#health tr[data-service=robot]')?.dataset.alive === 'true'")
 
-        # The robot stops publishing: offline; it comes back: online again.
+        # The robot stops publishing: offline, saying for how long; it comes back: online again.
         driver.moving.clear()
-        page.wait_for_selector("#robot-online:text('robot offline')", timeout=5_000)
+        page.wait_for_function(r"/^robot offline \(last state \d+ s ago\)$/.test(document.getElementById('robot-online').textContent)",
+                               timeout=5_000)
         assert page.is_visible("#map-offline")
         driver.moving.set()
         page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
@@ -142,6 +169,9 @@ def test_operator_page(browser, driving, connect, tmp_path):
         assert sent.x == pytest.approx(expected[0], abs=2 * pixel) and sent.y == pytest.approx(expected[1], abs=2 * pixel)
         assert "browser" in sent.client
         page.wait_for_selector("#goal-status[data-status=active]", timeout=10_000)
+        # drawn on the map in its status' colour
+        page.wait_for_function("window.wayfast.goal && window.wayfast.goal.status === 'active' && !window.wayfast.pendingGoal")
+        assert goal_pixel(page) == css_rgb(page.evaluate("window.wayfast.goalColour('active')"))
 
         # E-stop and release from the page reach the robot.
         page.click("#estop")
@@ -154,11 +184,16 @@ def test_operator_page(browser, driving, connect, tmp_path):
         page.click("#cancel")
         page.wait_for_selector("#goal-status[data-status=canceled]", timeout=10_000)
         page.wait_for_selector("#commands li:has-text('goal/cancel')", timeout=5_000)
+        page.wait_for_timeout(100)  # a frame drawn
+        assert goal_pixel(page) == css_rgb(page.evaluate("window.wayfast.goalColour('canceled')"))
+        assert page.evaluate("window.wayfast.goalColour('canceled') !== window.wayfast.goalColour('active')")
 
         # Plan with rollouts, camera image and both kinds of traversability map reach the page.
         publish_views(robot)
-        page.wait_for_function("['plan', 'camera', 'traversability'].every(k => window.wayfast.counts[k] > 0)"
-                               " && window.wayfast.bev !== null && window.wayfast.overlayBitmap !== null", timeout=10_000)
+        page.wait_for_function("['plan', 'camera'].every(k => window.wayfast.counts[k] > 0)"
+                               " && window.wayfast.bev !== null", timeout=10_000)
+        publish_image_map(robot)
+        page.wait_for_function("window.wayfast.overlayBitmap !== null", timeout=10_000)
         # The camera canvas shows the (mid-grey) image under the red-ish overlay of mu = 0.2.
         r, g, b, _ = page.evaluate("Array.from(document.getElementById('camera').getContext('2d')"
                                    ".getImageData(200, 120, 1, 1).data)")
@@ -168,6 +203,14 @@ def test_operator_page(browser, driving, connect, tmp_path):
         publish_slow_controller(robot)
         page.wait_for_selector("#health tr[data-service=controller] .low:text('cmd_vel 6/10 Hz')", timeout=10_000)
         page.wait_for_selector("#latency-info:text('180 ms p50')", timeout=5_000)
+        # Every service's latencies against the budgets it declared, flagged over; the transport's left out.
+        publish_service_latencies(robot)
+        row = "#health tr[data-service=perception]"
+        page.wait_for_selector(f"{row} .low[data-latency=inference]:text('inference 260/200 ms')", timeout=10_000)
+        assert page.text_content(f"{row} [data-latency=decode]") == ", decode 3 ms"
+        assert page.get_attribute(f"{row} [data-latency=decode]", "class") in (None, "")
+        assert page.locator(f"{row} [data-latency^='sub/']").count() == 0
+        assert page.locator(f"{row} .low:text('traversability 4.5/5.0 Hz')").count() == 0  # 90 %: keeps up
 
         # The model list came from perception/model.
         page.wait_for_function("document.getElementById('models').options.length === 2")
@@ -184,6 +227,23 @@ def test_operator_page(browser, driving, connect, tmp_path):
         page.wait_for_function(f"(window.wayfast.counts.state || 0) > {count + 3}", timeout=10_000)
         page.wait_for_selector("#robot-online:text('robot online')", timeout=5_000)
     assert errors == []
+
+
+def css_rgb(colour):
+    """'#rrggbb' -> [r, g, b]."""
+    return [int(colour[i:i + 2], 16) for i in (1, 3, 5)]
+
+
+def css_rgb_of(colour):
+    """'rgb(r,g,b)' (muColour's form) -> [r, g, b]."""
+    return [int(c) for c in colour[4:-1].split(",")]
+
+
+def goal_pixel(page):
+    """The top-down canvas's colour at the centre of the goal's cross (a pixel both of its lines cover whole)."""
+    return page.evaluate("""() => { const g = window.wayfast.goal, [px, py] = window.wayfast.worldToCanvas(g.x, g.y);
+        return Array.from(document.getElementById('map').getContext('2d')
+                          .getImageData(Math.floor(px), Math.floor(py), 1, 1).data).slice(0, 3); }""")
 
 
 def publish_ground(robot: FakeRobot, route):
@@ -207,6 +267,13 @@ def canvas_rgb(page, x, y):
     return page.evaluate("""([x, y]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
         return Array.from(document.getElementById('map').getContext('2d')
                           .getImageData(Math.round(px), Math.round(py), 1, 1).data).slice(0, 3); }""", [x, y])
+
+
+def canvas_run(page, x, y, n):
+    """The top-down canvas's colours along n device pixels rightwards from world (x, y)."""
+    return page.evaluate("""([x, y, n]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
+        const d = document.getElementById('map').getContext('2d').getImageData(Math.round(px), Math.round(py), n, 1).data;
+        return Array.from({length: n}, (_, i) => Array.from(d.slice(4 * i, 4 * i + 3))); }""", [x, y, n])
 
 
 def only_ground(page):
@@ -241,14 +308,18 @@ def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, 
         assert canvas_rgb(page, 1.0, 0.5) == [int(c) for c in trail_colour[4:-1].split(",")]
 
         # Under the robot's path the canvas holds the ground map in the mu colour, not the background;
-        # unseen ground is the background, not mu 0.
+        # unseen ground, inside a map as outside, is hatched in two greys, neither of them mu 0's colour.
         only_ground(page)
         ground = page.evaluate("window.wayfast.muColour(0.2)")
         want = [int(c) for c in ground[4:-1].split(",")]
         for x in (0.0, 1.0, 2.0):
             assert max(abs(a - b) for a, b in zip(canvas_rgb(page, x + 0.1, 0.6), want)) <= 3, x
-        background = canvas_rgb(page, 1.3, -1.3)  # off the grid lines
-        assert background == [0x1b, 0x1f, 0x24]
+        unseen = page.evaluate("window.wayfast.unseenRgb")
+        mu0 = css_rgb_of(page.evaluate("window.wayfast.muColour(0)"))
+        assert mu0 not in unseen
+        for x, y in ((1.3, -1.3), (1.3, -4.3)):  # unseen cells of the map; beyond it (off the grid lines)
+            run = canvas_run(page, x, y, 10)  # one hatch period
+            assert {tuple(c) for c in run} == {tuple(c) for c in unseen}, run  # both greys, nothing else
 
         # A reload, and a second operator, see the same trail and ground.
         page.reload()
@@ -263,6 +334,12 @@ def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, 
         only_ground(other)
         assert max(abs(a - b) for a, b in zip(canvas_rgb(other, 1.1, 0.6), want)) <= 3
         other.close()
+
+        # The controller goes quiet: the badge keeps its last word and says how old it is.
+        robot.estop_state_on.clear()
+        page.wait_for_function(r"/^e-stop released \(as of \d+ s ago\)$/.test(document.getElementById('estop-state').textContent)",
+                               timeout=10_000)
+        assert page.get_attribute("#estop-state", "class") == "badge warn"
     assert errors == []
 
 

@@ -81,6 +81,21 @@ function polyline(points, style, width, dash) {
   mapCtx.stroke(); mapCtx.setLineDash([]);
 }
 
+// The goal in the colour of its status, so the operator sees at a glance whether it was reached.
+const GOAL_COLOURS = { active: "#ff6b5e", reached: "#5fd18b", failed: "#ffb347", canceled: "#9aa6b2", idle: "#9aa6b2" };
+const PENDING_GOAL_COLOUR = "#ffd27a";  // sent, not yet confirmed by the controller
+function goalColour(status) { return GOAL_COLOURS[status] || GOAL_COLOURS.idle; }
+ui.goalColour = goalColour;
+
+function drawGoalStatus(g) {
+  const [px, py] = worldToCanvas(g.x, g.y), dpr = window.devicePixelRatio || 1;
+  mapCtx.font = `bold ${Math.round(12 * dpr)}px sans-serif`;
+  const text = g.status + (g.status === "active" && g.distance !== null && g.distance !== undefined ? ` ${fmt(g.distance, 1)} m` : "");
+  mapCtx.lineWidth = 3 * dpr; mapCtx.strokeStyle = "#0d0f12"; mapCtx.fillStyle = goalColour(g.status);
+  mapCtx.strokeText(text, px + 16 * dpr, py - 8 * dpr);  // a dark edge: readable over any ground
+  mapCtx.fillText(text, px + 16 * dpr, py - 8 * dpr);
+}
+
 function drawGoal(g, style, dashed) {
   const [px, py] = worldToCanvas(g.x, g.y);
   mapCtx.strokeStyle = style; mapCtx.lineWidth = 2; mapCtx.setLineDash(dashed ? [4, 3] : []);
@@ -88,6 +103,26 @@ function drawGoal(g, style, dashed) {
   mapCtx.beginPath(); mapCtx.moveTo(px - 13, py); mapCtx.lineTo(px + 13, py); mapCtx.moveTo(px, py - 13); mapCtx.lineTo(px, py + 13); mapCtx.stroke();
   mapCtx.setLineDash([]);
 }
+
+// Unseen ground: a grey hatching on the background, drawn pixel by pixel (no antialiasing) so every
+// pixel of it is one of two greys, neither of which is on the mu scale (mu 0 is deep blue, not dark grey).
+const UNSEEN_RGB = [[0x1b, 0x1f, 0x24], [0x3a, 0x42, 0x4c]];  // background, hatch line
+const HATCH_PX = 10;  // device pixels between hatch lines
+function unseenPattern() {
+  const tile = document.createElement("canvas");
+  tile.width = tile.height = HATCH_PX;
+  const ctx = tile.getContext("2d"), img = ctx.createImageData(HATCH_PX, HATCH_PX);
+  for (let y = 0; y < HATCH_PX; y++) {
+    for (let x = 0; x < HATCH_PX; x++) {
+      const rgb = UNSEEN_RGB[(x + y) % HATCH_PX < 2 ? 1 : 0], i = 4 * (y * HATCH_PX + x);
+      img.data.set([...rgb, 255], i);
+    }
+  }
+  ctx.putImageData(img, 0, 0);
+  return mapCtx.createPattern(tile, "repeat");
+}
+const unseenFill = unseenPattern();
+ui.unseenRgb = UNSEEN_RGB;
 
 // mu -> the operator's colour scale (the gateway's stops, linearly between them)
 function hexRgb(h) { return [1, 3, 5].map((i) => parseInt(h.slice(i, i + 2), 16)); }
@@ -134,7 +169,7 @@ function drawGround() {
 }
 
 function drawMap() {
-  mapCtx.fillStyle = "#1b1f24"; mapCtx.fillRect(0, 0, map.width, map.height);
+  mapCtx.fillStyle = unseenFill; mapCtx.fillRect(0, 0, map.width, map.height);  // ground not seen shows through
   if ($("show-ground").checked) drawGround();
   if (ui.bev && $("show-ground").checked) {
     const h = ui.bev.header, res = h.resolution;
@@ -159,9 +194,10 @@ function drawMap() {
     polyline(ui.plan.trajectory, "#4be08a", 3);
   }
   if (ui.goal && ui.goal.x !== null && ui.goal.x !== undefined) {
-    drawGoal(ui.goal, ui.goal.status === "active" ? "#ff6b5e" : "#a88", false);
+    drawGoal(ui.goal, goalColour(ui.goal.status), false);
+    drawGoalStatus(ui.goal);
   }
-  if (ui.pendingGoal) drawGoal(ui.pendingGoal, "#ffd27a", true);
+  if (ui.pendingGoal) drawGoal(ui.pendingGoal, PENDING_GOAL_COLOUR, true);
   const s = ui.state;
   if (s) {
     const [px, py] = worldToCanvas(s.x, s.y);
@@ -287,7 +323,7 @@ function showState(s) {
 }
 
 function showGoal(g) {
-  ui.goal = { x: g.goal_x, y: g.goal_y, status: g.status };
+  ui.goal = { x: g.goal_x, y: g.goal_y, status: g.status, distance: g.distance };
   if (g.status === "active" || g.status === "idle" || g.status === "canceled") ui.pendingGoal = null;
   const where = g.goal_x !== null && g.goal_x !== undefined ? ` → (${fmt(g.goal_x)}, ${fmt(g.goal_y)})` : "";
   const dist = g.distance !== null && g.distance !== undefined ? `, ${fmt(g.distance)} m to go` : "";
@@ -331,7 +367,8 @@ function showMeta(m) {
 }
 
 // A service's published rates; one with a declared target reads "rate/target Hz", flagged below 80 % of it.
-// Latencies with a declared budget read "p50/budget ms", flagged over it.
+// Its latencies (p50) read "p50/budget ms" where it declared a budget, flagged over it; as `wayfast status`,
+// the transport's own (sub/...) are left out.
 function serviceRates(h) {
   const targets = h.rate_targets_hz || {};
   const rates = { ...Object.fromEntries(Object.keys(targets).map((k) => [k, 0])), ...h.rates_hz };  // a silent target shows as 0
@@ -343,13 +380,12 @@ function serviceRates(h) {
     return span;
   });
   const budgets = h.latency_targets_ms || {};
-  for (const [k, budget] of Object.entries(budgets)) {
-    const v = (h.latencies_ms || {})[k];
-    if (v === undefined) continue;
-    const span = document.createElement("span");
-    span.textContent = `${k} ${fmt(v, 0)}/${fmt(budget, 0)} ms`;
+  for (const [k, v] of Object.entries(h.latencies_ms || {}).sort(([a], [b]) => a.localeCompare(b))) {
+    if (k.startsWith("sub/")) continue;
+    const span = document.createElement("span"), budget = budgets[k];
+    span.textContent = `${k} ${fmt(v, 0)}${budget === undefined ? "" : "/" + fmt(budget, 0)} ms`;
     span.dataset.latency = k;
-    if (v > budget) span.className = "low";
+    if (budget !== undefined && v > budget) span.className = "low";
     spans.push(span);
   }
   spans.forEach((span, i) => { if (i) span.textContent = ", " + span.textContent; });
