@@ -220,6 +220,11 @@ def test_operator_page(browser, driving, connect, tmp_path):
     # The gateway goes away and comes back on the same port: the page reconnects by itself,
     # and its cookie still holds (signed with the same token).
     page.wait_for_selector("#link:text('reconnecting')", timeout=5_000)
+    # Meanwhile the page says how old what it last heard is, the e-stop as the controller latched it included.
+    assert page.evaluate(r"/^gateway disconnected, reconnecting… \(last word \d+ s ago\)$/"
+                         ".test(document.getElementById('link').textContent)")
+    page.wait_for_function(r"/^e-stop released \(as of \d+ s ago\)$/.test(document.getElementById('estop-state').textContent)",
+                           timeout=10_000)
     with running_gateway(connect, tmp_path, port=port, offline_after_s=1.0):
         page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=15_000)
         count = page.evaluate("window.wayfast.counts.state || 0")
@@ -343,12 +348,13 @@ def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, 
     assert errors == []
 
 
-@pytest.mark.parametrize("size", [(1280, 800), (800, 1280), (390, 844)], ids=["tablet", "tablet-upright", "phone"])
+@pytest.mark.parametrize("size", [(1280, 800), (800, 1280), (390, 844), (844, 390)],
+                         ids=["tablet", "tablet-upright", "phone", "phone-landscape"])
 def test_layouts_keep_the_estop_on_screen_and_a_tap_sets_a_goal(browser, driving, connect, tmp_path, size):
     robot, driver = driving
     with running_gateway(connect, tmp_path) as gw:
         context = browser.new_context(viewport={"width": size[0], "height": size[1]}, has_touch=True,
-                                      is_mobile=size[0] < 500, device_scale_factor=2)
+                                      is_mobile=min(size) < 500, device_scale_factor=2)
         page = context.new_page()
         page.goto(f"http://127.0.0.1:{gw.port}/?token={TOKEN}")
         driver.moving.set()

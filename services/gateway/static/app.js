@@ -15,8 +15,8 @@ const ui = {
   tiles: new Map(),        // "col:row" -> {bitmap, x, y, resolution, size}: the ground the controller saw
   route: [],
   muColours: ["#0d0887", "#f0f921"],  // replaced by the gateway's scale (common/colours.py) on hello
-  estop: null,         // the controller's latched e-stop, and its age from meta
-  estopAgeS: null,
+  estop: null,         // the controller's latched e-stop
+  estopAt: null,       // when the controller reported it (this browser's clock, from the gateway's age of it)
   stateAgeS: null,
   budgets: {},         // the controller's latency budgets (ms)
   plan: null,
@@ -333,8 +333,8 @@ function showGoal(g) {
 
 function showMeta(m) {
   $("robot-name").textContent = m.robot;
-  ui.stateAgeS = m.state_age_s; ui.estopAgeS = m.estop_age_s;
-  showEstop();
+  ui.stateAgeS = m.state_age_s;
+  if (m.estop_age_s !== null && m.estop_age_s !== undefined) ui.estopAt = Date.now() - 1000 * m.estop_age_s;
   const rec = m.recording;
   $("record-state").textContent = rec.recording ? `recording ${rec.messages} msgs, ${rec.seconds} s` : "not recording";
   $("record-state").className = "badge" + (rec.recording ? " bad" : "");
@@ -392,7 +392,9 @@ function serviceRates(h) {
   return spans;
 }
 
-// The e-stop as the controller latched it; a report older than 3 s says how old it is.
+// The e-stop as the controller latched it; a report older than 3 s says how old it is. The age is
+// counted here, so it keeps growing while the link to the gateway is down.
+const ESTOP_STALE_S = 3;
 function showEstop() {
   const e = ui.estop, badge = $("estop-state");
   if (!e) {
@@ -400,7 +402,8 @@ function showEstop() {
     badge.className = "badge warn"; delete badge.dataset.engaged;
     return;
   }
-  const old = ui.estopAgeS !== null && ui.estopAgeS > 3 ? ` (as of ${fmt(ui.estopAgeS, 0)} s ago)` : "";
+  const age = ui.estopAt === null ? null : (Date.now() - ui.estopAt) / 1000;
+  const old = age !== null && age > ESTOP_STALE_S ? ` (as of ${fmt(age, 0)} s ago)` : "";
   badge.textContent = (e.engaged ? `E-STOP engaged (${e.source})` : "e-stop released") + old;
   badge.className = "badge " + (old ? "warn" : e.engaged ? "bad" : "ok");
   badge.dataset.engaged = e.engaged;
@@ -408,7 +411,9 @@ function showEstop() {
 
 function showLink() {
   const quiet = (Date.now() - ui.lastMessageAt) / 1000;
-  $("link").textContent = !ui.linkUp ? "gateway disconnected, reconnecting…" : quiet > 2 ? `connected, quiet ${fmt(quiet, 0)} s` : "connected";
+  const lastWord = ui.lastMessageAt ? ` (last word ${fmt(quiet, 0)} s ago)` : "";
+  $("link").textContent = !ui.linkUp ? `gateway disconnected, reconnecting…${lastWord}`
+    : quiet > 2 ? `connected, quiet ${fmt(quiet, 0)} s` : "connected";
   $("link").className = "badge " + (!ui.linkUp ? "bad" : quiet > 2 ? "warn" : "ok");
   const online = robotOnline();
   const since = ui.lastStateAt ? (Date.now() - ui.lastStateAt) / 1000 : ui.stateAgeS;
@@ -466,7 +471,7 @@ function onText(text) {
     case "state": showState(m); break;
     case "plan": showPlan(m); break;
     case "goal_status": showGoal(m); break;
-    case "estop": ui.estop = m; ui.estopAgeS = 0; showEstop(); break;
+    case "estop": ui.estop = m; ui.estopAt = Date.now() - 1000 * (m.age_s || 0); break;
     case "trail":
       for (const k of [...ui.trailChunks.keys()]) if (k < m.first) ui.trailChunks.delete(k);
       ui.trailChunks.set(m.chunk, m.points);
@@ -493,14 +498,14 @@ let retryMs = 500;
 function connect() {
   const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { ui.linkUp = true; ui.lastMessageAt = Date.now(); retryMs = 500; showLink(); showEstop(); };
+  ws.onopen = () => { ui.linkUp = true; ui.lastMessageAt = Date.now(); retryMs = 500; showLink(); };
   ws.onmessage = (ev) => {
     ui.lastMessageAt = Date.now();
     if (typeof ev.data === "string") onText(ev.data);
     else onBinary(ev.data).catch((e) => console.warn("bad image frame", e));
   };
   ws.onclose = async () => {
-    ui.linkUp = false; showLink(); showEstop();
+    ui.linkUp = false; showLink();
     try {
       const r = await fetch("/api/status");
       if (r.status === 401) { say("session expired: open this page again with ?token=…"); }
@@ -563,7 +568,7 @@ $("upload-form").onsubmit = async (ev) => {
 
 // ------------------------------------------------------------------ render loop
 function frameLoop() {
-  drawMap(); drawCamera(); showLink();
+  drawMap(); drawCamera(); showLink(); showEstop();
   requestAnimationFrame(frameLoop);
 }
 connect();
