@@ -1,11 +1,18 @@
 """Screenshots of the operator page as a desktop, a 10-inch tablet and a phone show it (Chromium, headless).
 
 `make demo` takes them after its mission, so they show a real run: the ground the controller saw,
-the trail coloured by the estimated mu, the route and the goal.
+the trail coloured by the estimated mu, the route and the goal. Of any running gateway (a `wayfast up
+--profile sim` driven somewhere with `wayfast goal X Y`, say), once it holds ground and a trail:
+
+    python -m deploy.ui_shots "http://127.0.0.1:8080/?token=TOKEN" --out docs/ui
+
+Each PNG is kept small: its colours reduced to a palette of 256 (the page is mostly flat colour).
 """
 from __future__ import annotations
 
+import argparse
 import os
+import sys
 from pathlib import Path
 
 CHROMIUM = "/usr/bin/chromium"
@@ -13,6 +20,17 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 # name: (CSS width, height, device pixels per CSS pixel, a touch screen)
 SIZES = {"desktop": (1400, 900, 1, False), "tablet": (1280, 800, 1.5, True), "phone": (390, 844, 2, True)}
+PALETTE_COLOURS = 256
+
+
+def shrink_png(path: Path) -> None:
+    """Rewrite the PNG at `path` with a palette of PALETTE_COLOURS colours (a third to a quarter of the bytes)."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        small = image.convert("RGB").quantize(colors=PALETTE_COLOURS, method=Image.Quantize.FASTOCTREE,
+                                              dither=Image.Dither.NONE)
+    small.save(path, optimize=True)
 
 
 def operator_screenshots(url: str, out: Path, timeout_s: float = 30.0) -> list[Path]:
@@ -38,8 +56,26 @@ def operator_screenshots(url: str, out: Path, timeout_s: float = 30.0) -> list[P
                 page.wait_for_timeout(300)  # a few frames drawn
                 path = out / f"operator-{name}.png"
                 page.screenshot(path=str(path))
+                shrink_png(path)
                 paths.append(path)
                 context.close()
         finally:
             browser.close()
     return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.ui_shots", description=__doc__.split("\n\n")[0])
+    parser.add_argument("url", help="the operator page with its token: http://HOST:8080/?token=TOKEN")
+    parser.add_argument("--out", type=Path, default=Path("docs/ui"), help="folder for operator-<size>.png")
+    parser.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for ground, trail and camera")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    paths = operator_screenshots(args.url, args.out, args.timeout)
+    for path in paths:
+        print(path)
+    return 0 if paths else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -384,3 +384,24 @@ def test_layouts_keep_the_estop_on_screen_and_a_tap_sets_a_goal(browser, driving
         assert wait_until(lambda: [e.engaged for e in robot.estops] == [True])
         page.wait_for_selector("#estop-state[data-engaged=true]", timeout=5_000)
         context.close()
+
+
+def test_screenshots_of_each_size_are_taken_once_the_page_holds_ground_and_trail(driving, connect, tmp_path):
+    """deploy.ui_shots, the command behind the README's screenshots, against a gateway fed by real Zenoh nodes."""
+    from PIL import Image
+
+    from deploy.ui_shots import SIZES, main
+
+    robot, driver = driving
+    with running_gateway(connect, tmp_path) as gw:
+        driver.moving.set()
+        assert wait_until(lambda: len(gw.trail.chunks()) > 0 and len(gw.trail.chunks()[-1]) > 5, timeout=10)
+        driver.moving.clear()
+        publish_ground(robot, route=[[2.0, 0.5], [4.0, 1.0]])
+        publish_views(robot)  # the camera frame
+        out = tmp_path / "shots"
+        assert main([f"http://127.0.0.1:{gw.port}/?token={TOKEN}", "--out", str(out)]) == 0
+    for name, (width, height, scale, _) in SIZES.items():
+        with Image.open(out / f"operator-{name}.png") as image:
+            assert image.size == (round(width * scale), round(height * scale)), name
+            assert image.mode == "P" and len(image.getcolors(256) or []) > 16, name  # a palette, and a page on it
