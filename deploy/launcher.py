@@ -71,7 +71,10 @@ class Launcher:
         self.run_dir = self.log_dir / "run"
         self._stop = threading.Event()
         self._print_lock = threading.Lock()
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        # PYTHONFAULTHANDLER: a service that dies of a signal (a segfault in a C library) leaves every
+        # thread's Python stack in its log, where the restart would otherwise leave only its exit code.
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1",
+                    "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
                     "WAYFAST_SUPERVISOR_PID": str(os.getpid()), "WAYFAST_RUN_DIR": str(self.run_dir.resolve()),
                     **(env or {})}
         per_service: dict[str, list[str]] = {}

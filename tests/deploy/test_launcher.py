@@ -54,7 +54,7 @@ def test_up_restarts_a_killed_service_and_stops_everything(tmp_path):
         report = json.loads((tmp_path / "s.json").read_text())
         assert report["router"]["up"] and report["router"]["status"] == "ok", status.stdout + status.stderr
         victim = kids[0]
-        victim.kill()
+        victim.send_signal(signal.SIGSEGV)  # as a C library's fault would: its threads' stacks are logged
         restarted = _wait(lambda: [p for p in _children(up) if p.pid not in {k.pid for k in kids}
                                    and "deploy.router" in " ".join(p.cmdline())], 30)
         assert restarted, "the killed service was not restarted"
@@ -67,7 +67,8 @@ def test_up_restarts_a_killed_service_and_stops_everything(tmp_path):
         assert not [p for p in everything if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
         out = up.stdout.read()
         assert "restarting in" in out and "[    router]" in out
-        assert (tmp_path / "logs" / "router.log").read_text()
+        log = (tmp_path / "logs" / "router.log").read_text()
+        assert "Fatal Python error: Segmentation fault" in log and "most recent call first" in log, log[-2000:]
     finally:
         if up.poll() is None:
             up.kill()
