@@ -267,9 +267,9 @@ def rates_ok(diag: Diag) -> dict[str, dict]:
 def recovery(diag: Diag, after: dict[str, dict]) -> tuple[Optional[float], dict[str, dict]]:
     """Seconds past the first look (`after`) until every service is at its rates, held over
     RECOVERED_PERIODS diagnostics periods in a row (0 when it already was), and the rates then; None
-    if not within RECOVER_WITHIN_S. The last payloads leave backlogs on two shared cores (the sim
-    catching its clock up, the gateway's websocket queue): a robot that survives a flood is one that
-    is back at its rates soon after, which one look cannot tell."""
+    if not within RECOVER_WITHIN_S. On two shared cores a service may still be working off the flood
+    right after it: a robot that survives a flood is one that is back at its rates soon after, which
+    one look cannot tell."""
     t0 = time.monotonic()
     seen, rates = dict(diag.received), after
     back_since: Optional[float] = t0 if all(v["ok"] for v in after.values()) else None

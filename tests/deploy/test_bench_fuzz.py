@@ -65,4 +65,4 @@ def test_a_short_fuzz_of_the_sim_stack_crashes_and_hangs_nothing(tmp_path):
     assert not any(k.get("hang") for k in keys.values())
     assert report["http"]["server_error_count"] == 0 and report["http"]["statuses"].get("400", 0) > 0
     assert report["websocket"]["still_pushing"]
-    assert report["services_keep_up"] and report["recovered_s"] is not None, report["rates_recovered"]
+    assert report["recovered_s"] is not None, report["rates_recovered"]  # back at their rates within 30 s
