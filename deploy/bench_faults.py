@@ -37,7 +37,7 @@ from typing import Optional
 import numpy as np
 
 from common import keys as K
-from common.messages import (GoalStatus, ModelReply, ModelRequest, SimFault, SimFaultReply, State, TruthPose,
+from common.messages import (Clock, GoalStatus, ModelReply, ModelRequest, SimFault, SimFaultReply, State, TruthPose,
                              TruthTraction)
 from common.node import query
 from deploy.bench_fuzz import Diag
@@ -163,7 +163,9 @@ class Observer:
         self.ended = True  # no goal active (none yet, or reached, failed, canceled): a stop then is no fault's
         self.goal: Optional[tuple[float, float]] = None
         self._truth: Optional[TruthPose] = None
-        self._subs = [session.declare_subscriber(keys(K.TRUTH_TRACTION), decoding(TruthTraction, self._on_traction)),
+        self._now = 0.0  # sim time, from the clock (100 Hz): the fault's time, not the newest truth's (50 Hz)
+        self._subs = [session.declare_subscriber(keys(K.CLOCK), decoding(Clock, self._on_clock)),
+                      session.declare_subscriber(keys(K.TRUTH_TRACTION), decoding(TruthTraction, self._on_traction)),
                       session.declare_subscriber(keys(K.TRUTH_POSE), decoding(TruthPose, self._on_truth)),
                       session.declare_subscriber(keys(K.STATE), decoding(State, self._on_state)),
                       session.declare_subscriber(keys(K.GOAL_STATUS), decoding(GoalStatus, self._on_status))]
@@ -177,6 +179,9 @@ class Observer:
             return  # standing still at the goal is arriving, not a fault's stop
         with self.lock:
             self.applied.append((m.header.stamp, m.commanded_v, m.commanded_omega))
+
+    def _on_clock(self, m: Clock) -> None:
+        self._now = m.time
 
     def _on_truth(self, m: TruthPose) -> None:
         self._truth = m
@@ -194,9 +199,9 @@ class Observer:
             self.errors.clear()
 
     def mark(self) -> tuple[int, float]:
-        """Where the samples stand now: their count and the newest stamp."""
+        """Where the samples stand now: their count and the sim time."""
         with self.lock:
-            return len(self.applied), self.applied[-1][0] if self.applied else 0.0
+            return len(self.applied), max(self._now, self.applied[-1][0] if self.applied else 0.0)
 
     def first_stop_after(self, index: int) -> Optional[float]:
         """The stamp of the first zero command among the samples after the first `index`."""

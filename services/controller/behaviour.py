@@ -21,6 +21,32 @@ from services.controller.maps import VALID, MuMap
 from services.controller.optimizer import MppiOptimizer, PlanResult
 from services.controller.settings import ControllerSettings
 
+STALE_STATE_REASON = "state stale or missing"
+STALE_MAP_REASON = "traversability map stale or missing"
+
+
+def fresh(age: float, limit: float) -> bool:
+    """Whether an input this old (seconds, node clock) may be driven on. An age below -limit is a stamp
+    from before the clock went back (a sim reset), another episode's; a slightly negative one is only
+    the node's clock trailing the stamps."""
+    return -limit <= age <= limit
+
+
+def stale_input(s: ControllerSettings, now: float, state_stamp: Optional[float], map_stamp: Optional[float]) -> str:
+    """Why a robot may not move at `now` on a state and a map with these stamps ("" if it may)."""
+    if state_stamp is None or not fresh(now - state_stamp, s.stale_after_s):
+        return STALE_STATE_REASON
+    if map_stamp is None or not fresh(now - map_stamp, s.map_stale_after_s):
+        return STALE_MAP_REASON
+    return ""
+
+
+def stale_at(s: ControllerSettings, state_stamp: Optional[float], map_stamp: Optional[float]) -> float:
+    """When the first of the two goes stale (node clock); -inf if either is missing."""
+    if state_stamp is None or map_stamp is None:
+        return -math.inf
+    return min(state_stamp + s.stale_after_s, map_stamp + s.map_stale_after_s)
+
 
 @dataclass
 class Goal:
@@ -163,10 +189,8 @@ class Navigator:
             return self._stop("estop engaged")
         if self.status != "active" or self.goal is None:
             return self._stop(f"no active goal ({self.status})")
-        # An age below -stale_after_s is a stamp from before the clock went back (a sim reset), another
-        # episode's; a slightly negative one is only the node's clock trailing the stamps.
-        if state is None or not -s.stale_after_s <= state_age <= s.stale_after_s:
-            return self._stop("state stale or missing")
+        if state is None or not fresh(state_age, s.stale_after_s):
+            return self._stop(STALE_STATE_REASON)
         if state.status == "initializing" or (state.status == "degraded" and not s.drive_when_degraded):
             return self._stop(f"estimator {state.status}")
         g, p = self.goal, state.pose
@@ -174,8 +198,8 @@ class Navigator:
         if self.distance <= g.tolerance:
             self._set_status("reached", f"within {g.tolerance:.2f} m")
             return self._stop("goal reached")
-        if mu_map is None or not -s.map_stale_after_s <= map_age <= s.map_stale_after_s:
-            return self._stop("traversability map stale or missing")
+        if mu_map is None or not fresh(map_age, s.map_stale_after_s):
+            return self._stop(STALE_MAP_REASON)
         # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
         aim = self.optimizer.aim((g.x, g.y), (p.x, p.y), g.tolerance)
         route = self._route_distance((p.x, p.y))

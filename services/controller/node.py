@@ -5,6 +5,12 @@ A command planned on a map carries that map's camera-frame stamp (CmdVel.source_
 node's diagnostics report the frame-to-command latency (`latencies_ms.frame_to_cmd`, node clock at
 publish minus that stamp) and count the stops for a stale map (`stops/stale_map`) and the stalls MPPI
 reported (`stalls`, each time the navigator begins acting on one; the goal status says why).
+
+A moving robot stops the moment its state or map goes stale, not at the next control tick: a watch
+thread sleeps until the first input's staleness limit and sends the zero command then
+(`stops/stale_between_ticks`), and a command planned on inputs that went stale during its solve is
+sent as a zero command instead (`stops/stale_while_planning`). Waiting for the tick would add up to a
+control period and a solve to every stale-input stop.
 """
 from __future__ import annotations
 
@@ -22,14 +28,15 @@ from common import keys
 from common.messages import (CmdVel, Estop, GoalReply, GoalRequest, GoalStatus, OperatorMap, Plan, State,
                              TraversabilityMap)
 from common.node import Node
-from services.controller.behaviour import Navigator
+from services.controller.behaviour import STALE_MAP_REASON, Navigator, stale_at, stale_input
 from services.controller.maps import MuMap
 from services.controller.optimizer import MppiOptimizer, PlanResult
 from services.controller.settings import ControllerSettings
 
-
-# The navigator's reason for stopping on a map too old (or none) while a goal is active (behaviour.py).
-STALE_MAP_REASON = "traversability map stale or missing"
+# How long the stale-input watch sleeps while an input is already stale (the robot stopped) or missing;
+# and how far past an input's limit it wakes, so that the input is past it (not at it) when checked.
+WATCH_IDLE_S = 0.1
+WATCH_PAST_LIMIT_S = 1e-3
 
 
 class MapInUse(NamedTuple):
@@ -142,6 +149,8 @@ class ControllerApp:
             node.log.warning("goal (%.2f, %.2f) lost: the controller restarted while driving to it", x, y)
 
         self.cmd = node.publisher(keys.CMD_VEL, CmdVel, express=True)
+        self._cmd_lock = threading.Lock()  # a command's staleness check and its put are one step
+        self._moving = False  # the last command sent was not zero
         # What the operator watches across the field link is dropped, never waited for, when that link
         # backs up; the plan (large, for display) gives way first, the goal status goes first.
         self.plan = node.publisher(keys.PLAN, Plan, drop_when_congested=True, priority=zenoh.Priority.DATA_LOW)
@@ -158,6 +167,7 @@ class ControllerApp:
         node.watch_health(s.operator_service, self._on_operator)
         node.thread(self._prepare_maps, name="maps")
         node.every(1.0 / s.control_rate_hz, self._control, name="control")
+        node.thread(self._watch_inputs, name="stale_watch")
         node.rate_target(f"pub/{keys.CMD_VEL}", s.control_rate_hz)
         node.latency_target("solve", 1e3 / s.control_rate_hz)
         node.latency_target("frame_to_cmd", s.frame_to_cmd_budget_ms)
@@ -193,7 +203,7 @@ class ControllerApp:
                         self.node.stats.count("errors/estop_latch_file")
                         self.node.log.error("could not keep the e-stop latch in %s: %s", self._latch_file, exc)
         if msg.engaged:
-            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+            self._send(CmdVel(v=0.0, omega=0.0, mode="stopped"))
         if changed:
             self.node.log.warning("estop %s by %s: %s", "ENGAGED" if msg.engaged else "released",
                                   msg.source or "?", msg.reason)
@@ -243,11 +253,12 @@ class ControllerApp:
             d = self.navigator.tick(now, self.state.get(), self.state.age(), in_use and in_use.lookup,
                                     now - in_use.stamp if in_use else float("inf"), estop)
         except Exception:
-            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))  # never leave the last command standing
+            self._send(CmdVel(v=0.0, omega=0.0, mode="stopped"))  # never leave the last command standing
             raise
         planned_on = in_use.source_stamp if d.plan is not None else None
-        self.cmd.put(CmdVel(v=d.v, omega=d.omega, mode=d.mode, source_stamp=planned_on))
-        if planned_on is not None:
+        if not self._send(CmdVel(v=d.v, omega=d.omega, mode=d.mode, source_stamp=planned_on)):
+            self.node.stats.count("stops/stale_while_planning")
+        elif planned_on is not None:
             self.node.stats.event("frame_to_cmd", latency_ms=1e3 * (self.node.clock.now() - planned_on))
         stale_map = d.reason == STALE_MAP_REASON
         if stale_map and not self._stopped_for_stale_map:
@@ -266,6 +277,35 @@ class ControllerApp:
             self.node.set_status("ok", reason=d.reason)
         if d.status_changed:
             self._publish_status(changed=True)
+
+    def _input_stamps(self) -> tuple[Optional[float], Optional[float]]:
+        state, in_use = self.state.get(), self._map
+        return state and state.header.stamp, in_use and in_use.stamp
+
+    def _send(self, cmd: CmdVel) -> bool:
+        """Put `cmd`, or a zero command if it moves the robot on inputs that are stale by now; False then."""
+        with self._cmd_lock:
+            moves = cmd.v != 0.0 or cmd.omega != 0.0
+            sent = not moves or not stale_input(self.settings, self.node.clock.now(), *self._input_stamps())
+            self.cmd.put(cmd if sent else CmdVel(v=0.0, omega=0.0, mode="stopped"))
+            self._moving = moves and sent
+        return sent
+
+    def _watch_inputs(self) -> None:
+        """Sleep until the first input's staleness limit; a robot still moving then gets a zero command."""
+        clock, s = self.node.clock, self.settings
+        while not self.node.stopping.is_set():
+            with self._cmd_lock:
+                reason = self._moving and stale_input(s, clock.now(), *self._input_stamps())
+                if reason:
+                    self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+                    self._moving = False
+            if reason:
+                self.node.stats.count("stops/stale_between_ticks")
+            now, limit = clock.now(), stale_at(s, *self._input_stamps())
+            wake = limit + WATCH_PAST_LIMIT_S if limit > now else now + WATCH_IDLE_S
+            if not clock.sleep_until(wake, self.node.stopping):
+                return
 
     def _publish_status(self, changed: bool = False) -> None:
         """Put the goal status; a change (tracking, turning, recovering, failed and why) also goes to the log,
@@ -286,7 +326,7 @@ class ControllerApp:
     def close(self) -> None:
         """Leave the robot with a zero command when the service goes down."""
         try:
-            self.cmd.put(CmdVel(v=0.0, omega=0.0, mode="stopped"))
+            self._send(CmdVel(v=0.0, omega=0.0, mode="stopped"))
         except Exception:  # the session may already be closed
             pass
 

@@ -9,13 +9,22 @@ import pytest
 
 from common import keys
 from common.config import ServiceSettings, ZenohSettings
-from common.messages import CmdVel, Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, Plan, Pose3, State
+from common.messages import Clock, CmdVel, Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, Plan, Pose3, State
 from common.messages import OperatorMap, TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from controller_sim import bev_message, image_message
 from services.controller.node import build, keep, load_latch
 from services.controller.settings import ControllerSettings
+
+
+def wait_until(predicate, timeout: float = 5.0) -> bool:
+    end = time.time() + timeout
+    while time.time() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
 
 
 class Peer:
@@ -60,12 +69,7 @@ class Peer:
         return self.node.query(keys.GOAL, GoalRequest(**kw), GoalReply, timeout=3.0)
 
     def wait_for(self, predicate, timeout=5.0):
-        end = time.time() + timeout
-        while time.time() < end:
-            if predicate():
-                return True
-            time.sleep(0.02)
-        return False
+        return wait_until(predicate, timeout)
 
     def close(self):
         self.node.close()
@@ -138,6 +142,67 @@ def test_tracks_then_stops_within_a_period_of_stale_state(stack, caplog):
     assert peer.cmds[-1][1].mode == "stopped"
     peer.feeding.set()
     assert peer.wait_for(lambda: moving(peer))  # fresh inputs again: drives again
+
+
+def test_a_moving_robot_stops_when_its_state_goes_stale_not_at_the_next_control_tick():
+    """On the sim clock, stepped by the test: the last control tick (at 0.45 s of state age) drives on
+    a fresh state, the next is at 0.55 s; at 0.51 s the robot is already commanded to stop."""
+    port = free_port()
+    settings = ControllerSettings(zenoh=ZenohSettings(**listen_zenoh(port)), clock="sim", samples=256, device="cpu",
+                                  control_rate_hz=10.0, max_goal_distance=50.0)
+    node = Node("controller", settings)
+    app = build(node)
+    peer = Node("testpeer", ServiceSettings(zenoh=ZenohSettings(**connect_zenoh(port))))
+    clock, state, trav = (peer.publisher(keys.CLOCK, Clock), peer.publisher(keys.STATE, State),
+                          peer.publisher(keys.TRAVERSABILITY, TraversabilityMap))
+    cmds: list[CmdVel] = []
+    diagnostics: list[Diagnostics] = []
+    peer.subscribe(keys.CMD_VEL, CmdVel, cmds.append)
+    peer.subscribe(keys.diagnostics("controller"), Diagnostics, diagnostics.append)
+    ground = bev_message(lambda x, y: np.ones_like(x, np.float32))
+
+    def at(t: float, fresh_state: bool = True) -> None:
+        clock.put(Clock(time=t), stamp=t)
+        if fresh_state:
+            state.put(State(pose=Pose3(), covariance=np.eye(6)), stamp=t)
+            trav.put(ground, stamp=t)
+        time.sleep(0.3)  # the ticks of this step are done before the next
+
+    try:
+        t = 10.0
+        for _ in range(30):  # until the routes are up and the controller holds both inputs
+            at(t)
+            if app.state.get() is not None and app._map is not None:
+                break
+        assert node.query(keys.GOAL, GoalRequest(action="set", x=5.0, y=0.0), GoalReply, timeout=3.0).accepted
+        for _ in range(30):
+            t += 0.1
+            at(t)
+            if cmds and cmds[-1].mode == "tracking" and cmds[-1].v > 0.05:
+                break
+        assert cmds[-1].mode == "tracking", cmds[-1]
+        last_state = t
+        # Behind by more than a period, the control timer ticks at once and then a period later.
+        t += 0.25
+        at(t, fresh_state=False)
+        t += 0.1
+        at(t, fresh_state=False)
+        t += 0.1  # state 0.45 s old: a control tick drives on it; the next is 0.1 s later
+        at(t, fresh_state=False)
+        assert cmds[-1].mode == "tracking" and cmds[-1].header.stamp == t, cmds[-1]
+        at(last_state + 0.51, fresh_state=False)
+        assert cmds[-1].v == 0.0 and cmds[-1].omega == 0.0 and cmds[-1].mode == "stopped", cmds[-1]
+        assert cmds[-1].header.stamp == last_state + 0.51
+        # A command a solve begun on the fresh state would send now goes out as a zero command.
+        sent = len(cmds)
+        assert not app._send(CmdVel(v=0.5, omega=0.0, mode="tracking"))
+        assert wait_until(lambda: len(cmds) > sent) and cmds[-1].v == 0.0 and cmds[-1].mode == "stopped"
+        at(last_state + 0.51, fresh_state=False)
+        assert wait_until(lambda: diagnostics and diagnostics[-1].counters.get("stops/stale_between_ticks") == 1)
+    finally:
+        peer.close()
+        app.close()
+        node.close()
 
 
 def test_tracks_on_image_space_maps(stack):
