@@ -52,6 +52,12 @@ class ZenohSettings(BaseModel):
     password: Optional[str] = None
     password_file: Optional[str] = None  # a user:password file; this side's password is read from it
     dictionary_file: Optional[str] = None
+    # Zenoh's shared-memory transport (samples over 3 kB through a 16 MB pool per process on one host).
+    # Off by default: with it, a receiver keeps a dead peer's pool mapped for good (eclipse-zenoh/zenoh#2787;
+    # 16 MB more in every subscriber of the sim each time it restarted in `bench soak`), and one past its
+    # RLIMIT_MEMLOCK drops shared-memory samples without a word (#2788). Over loopback TCP a 0.5 MB camera
+    # frame costs about 0.3 ms more CPU (`wayfast bench transport`, frame_shm / frame).
+    shared_memory: bool = False
     extra: dict[str, Any] = Field(default_factory=dict)  # raw zenoh config paths -> values
 
 

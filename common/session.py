@@ -30,6 +30,7 @@ def zenoh_config(s: ZenohSettings) -> zenoh.Config:
         put("connect/timeout_ms", int(s.client_connect_timeout_s * 1000))
     put("scouting/multicast/enabled", s.multicast_scouting)
     put("scouting/gossip/enabled", s.gossip_scouting)
+    put("transport/shared_memory/enabled", s.shared_memory)
     if s.tls_root_ca:
         put("transport/link/tls/root_ca_certificate", str(s.tls_root_ca))
     if s.tls_cert and s.tls_key:

@@ -8,6 +8,10 @@ Messages are paced so the figures are latency, not queueing; throughput is measu
 separately by sending back to back. Each side also times its own work per message (the sender's
 encode or byte concatenation, the receiver's decode and validation or frombuffer), which splits
 the codec's cost from the transfer's.
+
+Camera frames (an RgbdFrame of 424x240, 0.5 MB) are also sent at the camera's 15 Hz through TCP on
+loopback (`frame`, the default: ZenohSettings.shared_memory off) and through Zenoh's shared memory
+(`frame_shm`), with each side's CPU time per frame (process time, every thread of the process).
 """
 from __future__ import annotations
 
@@ -23,14 +27,16 @@ import numpy as np
 import zenoh
 
 from common.codec import decode, encode, encoding_for
-from common.messages import CameraInfo, CmdVel, Pose3, State, TraversabilityMap
+from common.messages import CameraInfo, CmdVel, Pose3, RgbdFrame, State, TraversabilityMap
 from common.session import open_session
 from common.config import ZenohSettings
 from common.testing import connect_zenoh, free_port, listen_zenoh
 
 KEY = "wayfast/bench/transport"
 DONE_KEY = KEY + "/done"  # carries the sender's own timings
-KINDS = ("map", "raw_map", "state", "cmd_vel")
+KINDS = ("map", "raw_map", "state", "cmd_vel", "frame")
+FRAME_HZ = 15.0
+FRAMES = 150  # at most, per run: 10 s of camera
 
 
 def make_message(kind: str, rng: np.random.Generator):
@@ -38,14 +44,19 @@ def make_message(kind: str, rng: np.random.Generator):
         return TraversabilityMap(kind="image", mu=rng.random((240, 424), dtype=np.float32),
                                  camera=CameraInfo(fx=308.0, fy=308.0, cx=211.5, cy=119.5, width=424, height=240),
                                  T_base_camera=np.eye(4), pose=Pose3(x=1.0, y=2.0, yaw=0.3), model_id="bench")
+    if kind == "frame":
+        return RgbdFrame(rgb=rng.integers(0, 256, (240, 424, 3), dtype=np.uint8),
+                         depth=rng.integers(0, 8000, (240, 424), dtype=np.uint16),
+                         camera=CameraInfo(fx=308.0, fy=308.0, cx=211.5, cy=119.5, width=424, height=240),
+                         T_base_camera=np.eye(4))
     if kind == "state":
         return State(pose=Pose3(x=1.0, y=2.0, yaw=0.3), v=0.8, mu=0.7, nu=0.9, covariance=np.eye(6) * 0.01)
     return CmdVel(v=0.8, omega=0.1)
 
 
-def publisher(port: int, kind: str, count: int, period: float) -> None:
+def publisher(port: int, kind: str, count: int, period: float, shared_memory: bool) -> None:
     """Child process: publish `count` messages of `kind`, every `period` s (0: back to back)."""
-    session = open_session(ZenohSettings(**connect_zenoh(port)))
+    session = open_session(ZenohSettings(**connect_zenoh(port), shared_memory=shared_memory))
     try:
         rng = np.random.default_rng(0)
         msg = make_message(kind, rng)
@@ -55,7 +66,7 @@ def publisher(port: int, kind: str, count: int, period: float) -> None:
         raw = msg.mu.tobytes() if kind == "raw_map" else b""
         time.sleep(1.0)  # let the subscription propagate
         encode_us = []
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         for i in range(count):
             began = time.perf_counter()
             if kind == "raw_map":
@@ -69,22 +80,22 @@ def publisher(port: int, kind: str, count: int, period: float) -> None:
                 target = start + (i + 1) * period
                 while time.perf_counter() < target:
                     time.sleep(max(0.0, min(0.001, target - time.perf_counter())))
-        session.put(DONE_KEY, json.dumps({"encode_us": encode_us}))
+        session.put(DONE_KEY, json.dumps({"encode_us": encode_us, "cpu_s": time.process_time() - cpu_start}))
         time.sleep(0.5)
     finally:
         session.close()
 
 
-def measure(kind: str, count: int, period: float) -> dict:
+def measure(kind: str, count: int, period: float, shared_memory: bool = False) -> dict:
     port = free_port()
-    session = open_session(ZenohSettings(**listen_zenoh(port)))
+    session = open_session(ZenohSettings(**listen_zenoh(port), shared_memory=shared_memory))
     latencies: list[float] = []
     decode_us: list[float] = []
     sender: dict = {}
     nbytes = [0]
     done = threading.Event()
     cls = type(make_message(kind, np.random.default_rng(0)))
-    first = [None]
+    first, cpu_first = [None], [0.0]
 
     def on_done(sample: zenoh.Sample) -> None:
         sender.update(json.loads(sample.payload.to_bytes()))
@@ -93,7 +104,7 @@ def measure(kind: str, count: int, period: float) -> dict:
     def on_sample(sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         if first[0] is None:
-            first[0] = time.perf_counter()
+            first[0], cpu_first[0] = time.perf_counter(), time.process_time()
         began = time.perf_counter()
         if kind == "raw_map":
             (sent,) = struct.unpack_from("<d", payload)
@@ -108,10 +119,10 @@ def measure(kind: str, count: int, period: float) -> dict:
     sub = session.declare_subscriber(KEY, on_sample)
     done_sub = session.declare_subscriber(DONE_KEY, on_done)
     child = subprocess.Popen([sys.executable, "-m", "deploy.bench_transport", "--child", str(port), kind,
-                              str(count), str(period)])
+                              str(count), str(period), str(int(shared_memory))])
     try:
         done.wait(60 + count * max(period, 0.01))
-        last = time.perf_counter()
+        last, cpu_last = time.perf_counter(), time.process_time()
     finally:
         child.wait(timeout=30)
         sub.undeclare()
@@ -123,7 +134,9 @@ def measure(kind: str, count: int, period: float) -> dict:
             "p99_us": float(np.percentile(lat_us, 99)) if len(lat_us) else None,
             "msgs_per_s": len(latencies) / elapsed, "mb_per_s": nbytes[0] / elapsed / 1e6,
             "encode_p50_us": float(np.median(sender["encode_us"])) if sender.get("encode_us") else None,
-            "decode_p50_us": float(np.median(decode_us)) if decode_us else None}
+            "decode_p50_us": float(np.median(decode_us)) if decode_us else None,
+            "sender_cpu_ms_per_msg": 1e3 * sender["cpu_s"] / count if "cpu_s" in sender else None,
+            "receiver_cpu_ms_per_msg": 1e3 * (cpu_last - cpu_first[0]) / len(latencies) if latencies else None}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -133,6 +146,11 @@ def run(args: argparse.Namespace) -> int:
     for kind, period in plan:
         print(f"latency {kind:8s} ({count} msgs, one every {period * 1e3:.0f} ms) ...", flush=True)
         results[kind] = measure(kind, count, period)
+    frames = min(count, FRAMES)
+    for name, shared_memory in (("frame", False), ("frame_shm", True)):
+        print(f"latency {name:9s} ({frames} camera frames at {FRAME_HZ:.0f} Hz, shared memory "
+              f"{'on' if shared_memory else 'off'}) ...", flush=True)
+        results[name] = measure("frame", frames, 1.0 / FRAME_HZ, shared_memory)
     for kind in ("map", "raw_map", "state"):
         print(f"throughput {kind:8s} (back to back) ...", flush=True)
         results[kind]["throughput"] = measure(kind, count, 0.0)
@@ -148,6 +166,10 @@ def run(args: argparse.Namespace) -> int:
               f" {r['decode_p50_us']:7.0f} {t.get('encode_p50_us', nan):8.0f} {t.get('decode_p50_us', nan):8.0f}")
     codec, raw = results["map"], results["raw_map"]
     work = codec["encode_p50_us"] + codec["decode_p50_us"] - raw["encode_p50_us"] - raw["decode_p50_us"]
+    for name in ("frame", "frame_shm"):
+        r = results[name]
+        print(f"{name:10} CPU per frame: sender {r['sender_cpu_ms_per_msg']:.2f} ms, "
+              f"receiver {r['receiver_cpu_ms_per_msg']:.2f} ms")
     print(f"\nmap codec over raw bytes: ratio {ratio:.2f} (target <= 1.2); "
           f"of the {codec['p50_us'] - raw['p50_us']:.0f} us difference, {work:.0f} us is encode + decode work "
           f"(enc/dec: per message when paced; b2b: back to back, with warm caches)")
@@ -155,6 +177,9 @@ def run(args: argparse.Namespace) -> int:
         "map": {"codec_p50_us": results["map"]["p50_us"], "raw_p50_us": results["raw_map"]["p50_us"], "ratio": ratio},
         "state": {"p50_us": results["state"]["p50_us"], "p99_us": results["state"]["p99_us"]},
         "cmd_vel": {"p50_us": results["cmd_vel"]["p50_us"], "p99_us": results["cmd_vel"]["p99_us"]},
+        **{name: {"p50_us": results[name]["p50_us"], "p99_us": results[name]["p99_us"],
+                  "cpu_ms_per_frame": results[name]["sender_cpu_ms_per_msg"] + results[name]["receiver_cpu_ms_per_msg"]}
+           for name in ("frame", "frame_shm")},
         "details": results,
     }
     if args.json_path:
@@ -164,5 +189,5 @@ def run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 6 and sys.argv[1] == "--child":
-        publisher(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]), float(sys.argv[5]))
+    if len(sys.argv) == 7 and sys.argv[1] == "--child":
+        publisher(int(sys.argv[2]), sys.argv[3], int(sys.argv[4]), float(sys.argv[5]), sys.argv[6] == "1")

@@ -41,7 +41,8 @@ def register(commands, benches) -> None:
     fuzz_coverage.register(benches)
     bench_soak.register(benches)
 
-    transport = benches.add_parser("transport", help="codec vs raw Zenoh latency and throughput between processes")
+    transport = benches.add_parser("transport", help="codec vs raw Zenoh latency and throughput between "
+                                   "processes; camera frames through TCP and through shared memory")
     transport.add_argument("--count", type=int, default=400, help="messages per latency run")
     transport.add_argument("--json", dest="json_path")
     transport.set_defaults(func=lambda a: __import__("deploy.bench_transport").bench_transport.run(a))

@@ -202,3 +202,33 @@ def test_timers_on_the_sim_clock_survive_a_reset_to_an_earlier_time():
     finally:
         svc.close()
         sim.close()
+
+
+def test_a_restarted_publisher_of_frames_leaves_no_shared_memory_behind_in_its_subscriber():
+    """Zenoh's shared-memory transport is off by default: a subscriber of frame-sized samples from a peer
+    process that dies and comes back (a service the launcher restarts) maps none of the peers' pools, which
+    Zenoh 1.10 would keep mapped after the peer died (eclipse-zenoh/zenoh#2787)."""
+    port = free_port()
+    session = open_session(ZenohSettings(**listen_zenoh(port)))
+    frames = queue.Queue()
+    sub = session.declare_subscriber("wayfast/test/frame", lambda s: frames.put(len(s.payload.to_bytes())))
+    before = rss_shmem_kb()
+    try:
+        for _ in range(2):
+            peer = subprocess.Popen([sys.executable, "-m", "tests.common.frame_peer", str(port)])
+            try:
+                assert frames.get(timeout=30) == 700_000
+                for _ in range(30):  # 21 MB: more than a 16 MB pool, so each of its pages is read once
+                    assert frames.get(timeout=10) == 700_000
+            finally:
+                peer.kill()
+                peer.wait(timeout=10)
+        assert rss_shmem_kb() - before < 1024
+    finally:
+        sub.undeclare()
+        session.close()
+
+
+def rss_shmem_kb() -> int:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("RssShmem"))
