@@ -252,3 +252,17 @@ def test_after_a_turn_in_place_with_a_little_reverse_the_drive_ahead_shows_the_h
     assert err[column(rows, "t", 1.0) >= 6.5].max() < 0.05
     assert column(rows, "mu", 6.5).min() > 0.7  # the ground's 0.9
     assert rows[-1]["status"] == "ok" and est.horizon.dtheta_sigma < 0.1
+
+
+def test_mu_goes_to_zero_while_the_wheels_spin_in_place_and_recovers_once_the_robot_moves():
+    """Entrapment (sunk, high-centred): the commands go on, the robot stays where it is (mu = nu = 0 from
+    15 to 25 s); the estimate says so within 1.5 s, keeps the position, and has the ground's traction back
+    within 2 s of the robot moving again."""
+    streams = drive(40.0, [Patch(0.0, 0.8, 0.8, "firm"), Patch(15.0, 0.0, 0.0, "entrapped"),
+                           Patch(25.0, 0.8, 0.8, "firm")], dtheta=0.4, seed=2)
+    _, rows = run_core(streams)
+    trapped = [r for r in rows if 16.5 <= r["t"] < 25.0]
+    assert max(r["mu"] for r in trapped) < 0.1 and max(r["nu"] for r in trapped) < 0.1
+    assert max(math.hypot(r["x"] - r["tx"], r["y"] - r["ty"]) for r in trapped) < 0.2
+    moving = [r for r in rows if 27.0 <= r["t"]]
+    assert max(abs(r["mu"] - 0.8) for r in moving) < 0.15 and max(abs(r["nu"] - 0.8) for r in moving) < 0.2
