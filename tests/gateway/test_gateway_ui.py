@@ -373,13 +373,17 @@ def test_layouts_keep_the_estop_on_screen_and_a_tap_sets_a_goal(browser, driving
         page.wait_for_timeout(100)
         estop_on_screen()
         page.evaluate("window.scrollTo(0, 0)")
-        # a finger's tap on the map sends a goal there
+        # a finger's tap on the map sends a goal there; near the map's edge, its status is still written on it
         driver.moving.clear()
         box = page.locator("#map").bounding_box()
-        tap = (box["x"] + box["width"] * 0.7, box["y"] + box["height"] * 0.3)
+        tap = (box["x"] + box["width"] * 0.96, box["y"] + box["height"] * 0.04)
         page.touchscreen.tap(*tap)
         assert wait_until(lambda: any(q.action == "set" for q in robot.requests), timeout=10)
         page.wait_for_selector("#goal-status[data-status=active]", timeout=10_000)
+        page.wait_for_function("window.wayfast.goalLabel !== null", timeout=5_000)
+        label = page.evaluate("window.wayfast.goalLabel")
+        assert 0 <= label["x"] and label["x"] + label["width"] <= label["canvasWidth"], label
+        assert label["height"] <= label["y"] <= label["canvasHeight"], label
         page.tap("#estop")
         assert wait_until(lambda: [e.engaged for e in robot.estops] == [True])
         page.wait_for_selector("#estop-state[data-engaged=true]", timeout=5_000)

@@ -28,6 +28,7 @@ const ui = {
   overlayHeader: null,
   view: { cx: 0, cy: 0, scale: 40, placed: false, follow: true },  // world point at the canvas centre, px per metre
   marker: null,        // the robot marker in canvas pixels (tests read it)
+  goalLabel: null,     // where the goal's status was written, canvas pixels (tests read it)
   counts: {},
 };
 window.wayfast = ui;
@@ -92,8 +93,13 @@ function drawGoalStatus(g) {
   mapCtx.font = `bold ${Math.round(12 * dpr)}px sans-serif`;
   const text = g.status + (g.status === "active" && g.distance !== null && g.distance !== undefined ? ` ${fmt(g.distance, 1)} m` : "");
   mapCtx.lineWidth = 3 * dpr; mapCtx.strokeStyle = "#0d0f12"; mapCtx.fillStyle = goalColour(g.status);
-  mapCtx.strokeText(text, px + 16 * dpr, py - 8 * dpr);  // a dark edge: readable over any ground
-  mapCtx.fillText(text, px + 16 * dpr, py - 8 * dpr);
+  // Beside the goal, on whichever side keeps it on the canvas (a goal at the view's edge is common).
+  const width = mapCtx.measureText(text).width, gap = 16 * dpr, line = 12 * dpr;
+  const x = px + gap + width <= map.width - 4 * dpr ? px + gap : Math.max(4 * dpr, px - gap - width);
+  const y = py - 8 * dpr >= line + 4 * dpr ? py - 8 * dpr : Math.min(map.height - 4 * dpr, py + gap + line);
+  mapCtx.strokeText(text, x, y);  // a dark edge: readable over any ground
+  mapCtx.fillText(text, x, y);
+  ui.goalLabel = { x, y, width, height: line, canvasWidth: map.width, canvasHeight: map.height };  // tests read it
 }
 
 function drawGoal(g, style, dashed) {
