@@ -10,12 +10,18 @@ History every page gets on connecting (services.gateway.history): the trail, kep
 and the ground the controller saw, each `operator/map` pasted on world tiles. Both travel in slots
 of their own ("trail:<chunk>", "tile:<col>:<row>"), so a page is sent only the chunk or tiles that
 changed. A sim clock that jumps back (a new episode) starts both over.
+
+A page that reconnects (the field link dropped) is not sent that history again: after each push that
+carried history the gateway tells the page how far it holds it (`synced`: this gateway run's instance and
+version), the page reconnects with both (`/ws?instance=...&version=...`) and is sent only the trail
+chunks and tiles that changed since. A new page, or one of another gateway run, gets all of it.
 """
 from __future__ import annotations
 
 import asyncio
 import json
 import logging
+import secrets
 import struct
 import threading
 import time
@@ -42,6 +48,7 @@ from services.gateway.settings import GatewaySettings
 STATIC = Path(__file__).resolve().parent / "static"
 IMAGES = ("camera", "traversability", "operator_image")
 PUSH_JITTER = 0.25  # fraction of the push period a topic may come early and still be sent at once
+HISTORY = ("trail:", "tile:")  # the slots a reconnecting page already holds
 CLOCK_JUMP_S = 1.0  # a state stamp this far behind the last one: a new sim episode, another history
 log = logging.getLogger("wayfast.gateway")
 
@@ -305,6 +312,7 @@ class Gateway:
             return
         self._latest: dict[str, tuple[int, Any]] = {}
         self._version = 0
+        self._instance = secrets.token_hex(8)  # this run's versions mean nothing to another's pages
         self._changed = asyncio.Condition()
         self._wake_event = asyncio.Event()
         self._wake_pending = False
@@ -571,7 +579,7 @@ class Gateway:
     def _prune(self) -> None:
         """Forget the slots of tiles the mosaic dropped and of trail chunks the trail dropped."""
         tiles, first = {f"tile:{i}:{j}" for i, j in self.mosaic.tiles}, self.trail.first
-        for slot in [k for k in self._latest if k.startswith(("tile:", "trail:"))]:
+        for slot in [k for k in self._latest if k.startswith(HISTORY)]:
             if (slot.startswith("tile:") and slot not in tiles) or (slot.startswith("trail:") and int(slot[6:]) < first):
                 del self._latest[slot]
 
@@ -588,10 +596,12 @@ class Gateway:
         self._sockets.add(ws)
         client = request[CLIENT]
         log.info("websocket from %s", client)
+        resume = self._resume_point(request.query)
         await ws.send_str(json.dumps({"type": "hello", "robot": self.settings.robot,
                                       "offline_after_s": self.settings.offline_after_s,
-                                      "push_rate_hz": self.settings.push_rate_hz, "mu_colours": mu_stops(11)}))
-        sender = asyncio.get_running_loop().create_task(self._send_updates(ws))
+                                      "push_rate_hz": self.settings.push_rate_hz, "mu_colours": mu_stops(11),
+                                      "instance": self._instance, "resumed": resume is not None}))
+        sender = asyncio.get_running_loop().create_task(self._send_updates(ws, resume))
         try:
             async for msg in ws:
                 if msg.type == WSMsgType.ERROR:
@@ -601,17 +611,32 @@ class Gateway:
             self._sockets.discard(ws)
         return ws
 
-    async def _send_updates(self, ws: web.WebSocketResponse) -> None:
-        sent: dict[str, int] = {}
+    def _resume_point(self, query) -> Optional[int]:
+        """The version up to which a reconnecting page holds this run's history; None for a new page,
+        another run's, or a query that makes no sense."""
+        if query.get("instance") != self._instance:
+            return None
+        try:
+            version = int(query.get("version", ""))
+        except ValueError:
+            return None
+        return version if 0 <= version <= self._version else None
+
+    async def _send_updates(self, ws: web.WebSocketResponse, resume: Optional[int] = None) -> None:
+        sent: dict[str, int] = {} if resume is None else {
+            name: version for name, (version, _) in self._latest.items() if name.startswith(HISTORY) and version <= resume}
         while not ws.closed:
-            seen = self._version
+            seen, history = self._version, False
             for name, (version, payload) in list(self._latest.items()):
                 if sent.get(name, 0) < version:
                     sent[name] = version
+                    history = history or name.startswith(HISTORY)
                     if isinstance(payload, bytes):
                         await ws.send_bytes(payload)
                     else:
                         await ws.send_str(payload)
+            if history:  # every history slot up to `seen` is the page's now
+                await ws.send_str(json.dumps({"type": "synced", "instance": self._instance, "version": seen}))
             async with self._changed:
                 await self._changed.wait_for(lambda: self._version > seen)
 

@@ -393,3 +393,52 @@ def test_ground_history_survives_bad_maps_and_starts_over_on_a_new_episode(gatew
 
     run(go())
     assert wait_until(lambda: gateway.node.stats.snapshot()[2].get(f"rejected/{K.OPERATOR_MAP}", 0) >= 1)
+
+
+def test_a_reconnecting_page_is_sent_only_the_history_that_changed(robot, connect, tmp_path):
+    """After a push with history, the page is told how far it holds it (`synced`); reconnecting with that,
+    it is sent only the trail chunks added since, and a page of another gateway run, or with a query that
+    makes no sense, is sent all of it."""
+    async def trail_chunks(ws, seconds=1.5):
+        """The hello, the trail chunks sent and the last `synced`, over `seconds`."""
+        hello, chunks, synced = None, [], None
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            m = await next_message(ws)
+            if m is None:
+                continue
+            kind, body = m
+            if kind == "hello":
+                hello = body
+            elif kind == "trail":
+                chunks.append(body["chunk"])
+            elif kind == "synced":
+                synced = body
+        return hello, chunks, synced
+
+    with running_gateway(connect, tmp_path, trail_chunk=8) as gateway:
+        async def go():
+            async with aiohttp.ClientSession(headers=BEARER) as http:
+                for i in range(30):
+                    robot.state_pub.put(make_state(x=0.2 * i), stamp=100.0 + 0.1 * i)
+                assert await asyncio.to_thread(wait_until, lambda: len(gateway.trail.chunks()) == 5, 10.0)
+                async with http.ws_connect(base(gateway) + "/ws") as ws:
+                    hello, chunks, synced = await trail_chunks(ws)
+                assert not hello["resumed"] and sorted(set(chunks)) == [0, 1, 2, 3, 4]
+                assert synced["instance"] == hello["instance"]
+                last = len(gateway.trail.chunks()[-1])
+                for i in range(30, 34):  # the robot drives on while the page is away: the last chunk grows
+                    robot.state_pub.put(make_state(x=0.2 * i), stamp=100.0 + 0.1 * i)
+                assert await asyncio.to_thread(wait_until, lambda: len(gateway.trail.chunks()[-1]) == last + 4, 10.0)
+                resume = f"/ws?instance={synced['instance']}&version={synced['version']}"
+                async with http.ws_connect(base(gateway) + resume) as ws:
+                    hello, chunks, _ = await trail_chunks(ws)
+                assert hello["resumed"] and set(chunks) == {4}  # once, or again as it was still growing
+                for query in (f"?instance=another&version={synced['version']}",
+                              f"?instance={synced['instance']}&version=nonsense",
+                              f"?instance={synced['instance']}&version=99999999"):
+                    async with http.ws_connect(base(gateway) + "/ws" + query) as ws:
+                        hello, chunks, _ = await trail_chunks(ws)
+                    assert not hello["resumed"] and sorted(set(chunks)) == [0, 1, 2, 3, 4], query
+
+        run(go())

@@ -340,6 +340,17 @@ def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, 
         assert max(abs(a - b) for a, b in zip(canvas_rgb(other, 1.1, 0.6), want)) <= 3
         other.close()
 
+        # The link drops and comes back: the page keeps what it holds and is sent only what changed
+        # (nothing here: the robot stands still), not the whole trail again.
+        trail_messages = page.evaluate("window.wayfast.counts.trail")
+        assert trail_messages >= len(trail) // 8
+        page.evaluate("window.wayfast.socket.close()")
+        page.wait_for_function("window.wayfast.linkUp === false", timeout=5_000)
+        page.wait_for_function("window.wayfast.linkUp && window.wayfast.resumed === true", timeout=10_000)
+        page.wait_for_timeout(500)
+        assert page.evaluate("window.wayfast.trailPoints()") == trail
+        assert page.evaluate("window.wayfast.counts.trail") == trail_messages
+
         # The controller goes quiet: the badge keeps its last word and says how old it is.
         robot.estop_state_on.clear()
         page.wait_for_function(r"/^e-stop released \(as of \d+ s ago\)$/.test(document.getElementById('estop-state').textContent)",

@@ -12,6 +12,9 @@ const ui = {
   linkUp: false,
   state: null,
   trailChunks: new Map(),  // chunk number -> [[x, y, mu], ...], kept by the gateway (a reload gets them all)
+  synced: null,            // {instance, version}: how far this page holds the gateway's history (a reconnect resumes there)
+  resumed: false,          // the last connection resumed that history instead of being sent all of it
+  socket: null,
   tiles: new Map(),        // "col:row" -> {bitmap, x, y, resolution, size}: the ground the controller saw
   route: [],
   muColours: ["#0d0887", "#f0f921"],  // replaced by the gateway's scale (common/colours.py) on hello
@@ -472,8 +475,10 @@ function onText(text) {
       ui.offlineAfterMs = 1000 * m.offline_after_s; $("robot-name").textContent = m.robot;
       if (m.mu_colours) ui.muColours = m.mu_colours;
       $("legend-scale").style.background = `linear-gradient(to right, ${ui.muColours.join(", ")})`;
-      ui.trailChunks.clear(); ui.tiles.clear();  // all of it comes again from the gateway
+      if (!m.resumed) { ui.trailChunks.clear(); ui.tiles.clear(); ui.synced = null; }  // all of it comes again
+      ui.resumed = m.resumed;
       break;
+    case "synced": ui.synced = { instance: m.instance, version: m.version }; break;
     case "state": showState(m); break;
     case "plan": showPlan(m); break;
     case "goal_status": showGoal(m); break;
@@ -502,7 +507,9 @@ function showPlan(m) {
 
 let retryMs = 500;
 function connect() {
-  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  const resume = ui.synced ? `?instance=${encodeURIComponent(ui.synced.instance)}&version=${ui.synced.version}` : "";
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws${resume}`);
+  ui.socket = ws;
   ws.binaryType = "arraybuffer";
   ws.onopen = () => { ui.linkUp = true; ui.lastMessageAt = Date.now(); retryMs = 500; showLink(); };
   ws.onmessage = (ev) => {
