@@ -161,12 +161,17 @@ def test_a_moving_robot_stops_when_its_state_goes_stale_not_at_the_next_control_
     peer.subscribe(keys.diagnostics("controller"), Diagnostics, diagnostics.append)
     ground = bev_message(lambda x, y: np.ones_like(x, np.float32))
 
-    def at(t: float, fresh_state: bool = True) -> None:
+    def at(t: float, fresh_state: bool = True, command: bool = False) -> None:
+        """Publish the clock at t (and a state and map stamped t); with `command`, wait for the command
+        stamped t, else a while for the ticks of this step to be done before the next."""
         clock.put(Clock(time=t), stamp=t)
         if fresh_state:
             state.put(State(pose=Pose3(), covariance=np.eye(6)), stamp=t)
             trav.put(ground, stamp=t)
-        time.sleep(0.3)  # the ticks of this step are done before the next
+        if command:
+            assert wait_until(lambda: cmds and cmds[-1].header.stamp == t, timeout=10.0), (t, cmds[-1:])
+        else:
+            time.sleep(0.3)
 
     try:
         t = 10.0
@@ -184,15 +189,14 @@ def test_a_moving_robot_stops_when_its_state_goes_stale_not_at_the_next_control_
         last_state = t
         # Behind by more than a period, the control timer ticks at once and then a period later.
         t += 0.25
-        at(t, fresh_state=False)
+        at(t, fresh_state=False, command=True)
         t += 0.1
-        at(t, fresh_state=False)
+        at(t, fresh_state=False, command=True)
         t += 0.1  # state 0.45 s old: a control tick drives on it; the next is 0.1 s later
-        at(t, fresh_state=False)
-        assert cmds[-1].mode == "tracking" and cmds[-1].header.stamp == t, cmds[-1]
-        at(last_state + 0.51, fresh_state=False)
+        at(t, fresh_state=False, command=True)
+        assert cmds[-1].mode == "tracking", cmds[-1]
+        at(last_state + 0.51, fresh_state=False, command=True)
         assert cmds[-1].v == 0.0 and cmds[-1].omega == 0.0 and cmds[-1].mode == "stopped", cmds[-1]
-        assert cmds[-1].header.stamp == last_state + 0.51
         # A command a solve begun on the fresh state would send now goes out as a zero command.
         sent = len(cmds)
         assert not app._send(CmdVel(v=0.5, omega=0.0, mode="tracking"))

@@ -399,10 +399,11 @@ def test_a_reconnecting_page_is_sent_only_the_history_that_changed(robot, connec
     """After a push with history, the page is told how far it holds it (`synced`); reconnecting with that,
     it is sent only the trail chunks added since, and a page of another gateway run, or with a query that
     makes no sense, is sent all of it."""
-    async def trail_chunks(ws, seconds=1.5):
-        """The hello, the trail chunks sent and the last `synced`, over `seconds`."""
+    async def trail_chunks(ws, want: set[int]):
+        """The hello, the trail chunks sent and the last `synced`: until the chunks in `want` came and a
+        `synced` after them (the end of that push), and 0.3 s more for anything else."""
         hello, chunks, synced = None, [], None
-        deadline = time.monotonic() + seconds
+        deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline:
             m = await next_message(ws)
             if m is None:
@@ -414,6 +415,8 @@ def test_a_reconnecting_page_is_sent_only_the_history_that_changed(robot, connec
                 chunks.append(body["chunk"])
             elif kind == "synced":
                 synced = body
+                if want <= set(chunks):
+                    deadline = min(deadline, time.monotonic() + 0.3)
         return hello, chunks, synced
 
     with running_gateway(connect, tmp_path, trail_chunk=8) as gateway:
@@ -423,7 +426,7 @@ def test_a_reconnecting_page_is_sent_only_the_history_that_changed(robot, connec
                     robot.state_pub.put(make_state(x=0.2 * i), stamp=100.0 + 0.1 * i)
                 assert await asyncio.to_thread(wait_until, lambda: len(gateway.trail.chunks()) == 5, 10.0)
                 async with http.ws_connect(base(gateway) + "/ws") as ws:
-                    hello, chunks, synced = await trail_chunks(ws)
+                    hello, chunks, synced = await trail_chunks(ws, {0, 1, 2, 3, 4})
                 assert not hello["resumed"] and sorted(set(chunks)) == [0, 1, 2, 3, 4]
                 assert synced["instance"] == hello["instance"]
                 last = len(gateway.trail.chunks()[-1])
@@ -432,13 +435,13 @@ def test_a_reconnecting_page_is_sent_only_the_history_that_changed(robot, connec
                 assert await asyncio.to_thread(wait_until, lambda: len(gateway.trail.chunks()[-1]) == last + 4, 10.0)
                 resume = f"/ws?instance={synced['instance']}&version={synced['version']}"
                 async with http.ws_connect(base(gateway) + resume) as ws:
-                    hello, chunks, _ = await trail_chunks(ws)
+                    hello, chunks, _ = await trail_chunks(ws, {4})
                 assert hello["resumed"] and set(chunks) == {4}  # once, or again as it was still growing
                 for query in (f"?instance=another&version={synced['version']}",
                               f"?instance={synced['instance']}&version=nonsense",
                               f"?instance={synced['instance']}&version=99999999"):
                     async with http.ws_connect(base(gateway) + "/ws" + query) as ws:
-                        hello, chunks, _ = await trail_chunks(ws)
+                        hello, chunks, _ = await trail_chunks(ws, {0, 1, 2, 3, 4})
                     assert not hello["resumed"] and sorted(set(chunks)) == [0, 1, 2, 3, 4], query
 
         run(go())
