@@ -35,7 +35,7 @@ from common.ros2.types import TYPESTORE, ConvertError, deserialize
 from services.estimator.estimator import TractionEstimator
 from services.estimator.node import commanded, state_message
 from services.estimator.settings import EstimatorSettings
-from services.perception.training import recording
+from services.learner import recording
 
 FRAME_SIZE = (424, 240)  # TravNet's input, which our own recordings' frames have
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
@@ -299,7 +299,7 @@ def load_any(path: str | os.PathLike, topics: Ros2Topics = Ros2Topics(), setting
 
 
 def register(commands, benches) -> None:
-    """ROS bags in `wayfast dataset build`, whose parser services/perception/training/cli.py makes (a
+    """ROS bags in `wayfast dataset build`, whose parser services/learner/cli.py makes (a
     service package cannot reach deploy/, so deploy extends its command)."""
     build = _subcommand(commands.choices["dataset"], "build")
     build.add_argument("--topics", metavar="PROFILE_OR_FILE",
@@ -315,7 +315,7 @@ def _subcommand(parser: argparse.ArgumentParser, name: str) -> argparse.Argument
 
 
 def cmd_dataset_build(args) -> int:
-    from services.perception.training import cli as training_cli
+    from services.learner import cli as training_cli
 
     try:
         topics = Ros2Topics.resolve(args.topics)

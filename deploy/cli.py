@@ -16,7 +16,7 @@ COMMAND_MODULES = [
     "services.perception.cli",
     "services.controller.cli",
     "services.gateway.cli",
-    "services.perception.training.cli",
+    "services.learner.cli",
     "deploy.learn",
     "deploy.bags",  # after the training commands: it adds ROS bags to their `dataset build`
     "deploy.export",

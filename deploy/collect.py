@@ -39,8 +39,8 @@ from common.robot_model import wrap_angle
 from common.node import query
 from common.session import open_session
 from deploy.launcher import Launcher
-from services.perception.training.recording import RecordingWriter
-from services.perception.training.settings import CollectSettings
+from services.learner.recording import RecordingWriter
+from services.learner.settings import CollectSettings
 from services.sim.terrain import GROUND_CLASSES, make_scenario
 
 HARD_GROUND = ("snow", "mud", "sand", "tallgrass")

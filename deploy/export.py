@@ -30,7 +30,7 @@ from common.messages import Clock, CmdVel, GnssFix, GoalStatus, Imu, Message, Pl
 from common.ros2 import convert
 from common.ros2.topics import IMAGE, TWIST_STAMPED, Ros2Topics
 from common.ros2.types import TYPESTORE, ConvertError, serialize
-from services.perception.training import recording
+from services.learner import recording
 
 # A fixed datum (near Champaign, Illinois, where the WayFAST paper's robot drove), so that exports of
 # recordings without one of their own still place every drive of a sim world at the same lat/lon.

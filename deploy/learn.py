@@ -1,7 +1,7 @@
 """`wayfast collect | eval | learn`: what drives the sim for learning, and the whole pipeline
 (collect -> dataset -> train -> evaluate -> push) in one command.
 
-The learning library (services/perception/training: recordings, labels, dataset, train, evaluate)
+The learning library (services/learner: recordings, labels, dataset, train, evaluate)
 knows nothing of the sim; collect's missions (deploy/collect.py) and the sim worlds that `eval`
 renders frames of are here, with what drives the whole stack.
 
@@ -33,9 +33,9 @@ from typing import Optional
 
 import numpy as np
 
-from services.perception.training.cli import _json_safe, checkpoint_path, print_summary
-from services.perception.training.evaluate import SimFrames
-from services.perception.training.settings import CollectSettings, DatasetSettings, TrainSettings
+from services.learner.cli import _json_safe, checkpoint_path, print_summary
+from services.learner.evaluate import SimFrames
+from services.learner.settings import CollectSettings, DatasetSettings, TrainSettings
 
 
 @dataclass(frozen=True)
@@ -108,9 +108,9 @@ def learn(preset: str = "quick", work: str | Path = "learn", minutes: Optional[f
           lr: Optional[float] = None) -> int:
     """The whole pipeline in `work`; `start` resumes a run at a stage, reusing what the earlier ones left."""
     from deploy.collect import collect
-    from services.perception.training.dataset import build
-    from services.perception.training.evaluate import DEFAULT_CHECKPOINT, evaluate
-    from services.perception.training.train import train
+    from services.learner.dataset import build
+    from services.learner.evaluate import DEFAULT_CHECKPOINT, evaluate
+    from services.learner.train import train
 
     p = PRESETS[preset]
     work = Path(work)
@@ -263,8 +263,8 @@ def cmd_collect(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from services.perception.checkpoint import CheckpointError
-    from services.perception.training.evaluate import evaluate
+    from common.traversability.checkpoint import CheckpointError
+    from services.learner.evaluate import evaluate
 
     if not args.data and not args.scenario:
         print("give --data and/or --scenario")

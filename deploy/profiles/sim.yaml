@@ -15,7 +15,7 @@ gateway:
   host: 127.0.0.1
   port: 8080
 perception:
-  model: default  # the shipped TravNet (services/perception/weights); geometric if it is missing
+  model: default  # the shipped TravNet (common/traversability/weights); geometric if it is missing
   device: auto
 # Threads, cores and nice level of each service come from common.cpu.DEFAULTS by this machine's core
 # count; a section's `cpu: {threads: 2, cores: [1], nice: 5}` overrides them.

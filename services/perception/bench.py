@@ -4,7 +4,7 @@ Every figure is the median of timed runs after warm-up. The baseline, measured i
 is the bare ResNet-18 encoder (eager, float32, no BN folding): ratios to it stay meaningful when
 the CPU is shared with other work and absolute times are not. `travnet_rgbd` is torch eager,
 `travnet_rgbd_runtime` the same network as the service serves it where `runtime: auto` picks
-ONNX Runtime (services/perception/runtime.py), timed in the same round-robin, and, where the
+ONNX Runtime (common/traversability/runtime.py), timed in the same round-robin, and, where the
 shipped checkpoint carries one (`wayfast quantize`), `travnet_rgbd_int8` its int8 model, with
 `int8_mae_delta` the masked-MAE difference to float32 its card records.
 """
@@ -24,10 +24,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from services.perception import checkpoint as ckpt
-from services.perception.models import DEFAULT_CHECKPOINT, GeometricModel, TravNetModel, probe_frame
-from services.perception.runtime import int8_forward, onnx_forward, resolve_runtime, torch_reference
-from services.perception.travnet import TravNet
+from common.traversability import checkpoint as ckpt
+from common.traversability.models import DEFAULT_CHECKPOINT, GeometricModel, TravNetModel, probe_frame
+from common.traversability.runtime import int8_forward, onnx_forward, resolve_runtime, torch_reference
+from common.traversability.travnet import TravNet
 
 
 def interleaved_ms(runs: dict[str, Callable[[], object]], iterations: int, warmup: int = 2,

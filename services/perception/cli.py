@@ -58,7 +58,7 @@ def cmd_model(args: argparse.Namespace) -> int:
 
     client = f"{getpass.getuser()}@{socket.gethostname()}"
     if args.model_action == "push":
-        from services.perception.checkpoint import CheckpointError, load_bytes
+        from common.traversability.checkpoint import CheckpointError, load_bytes
 
         try:
             data = args.file.read_bytes()

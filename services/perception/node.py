@@ -28,12 +28,12 @@ from common.geometry import PinholeCamera
 from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
                              TraversabilityMap)
 from common.node import Node
-from services.perception import checkpoint as ckpt
+from common.traversability import checkpoint as ckpt
+from common.traversability.geometric import GeometricParams
+from common.traversability.models import BUILTINS, DEFAULT_CHECKPOINT, Model, ModelCheckError, builtin, check_model
+from common.traversability.runtime import travnet_model
 from services.perception.camera_health import CameraHealth
-from services.perception.geometric import GeometricParams
-from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, ModelCheckError, builtin, check_model
 from services.perception.pose_history import PoseHistory
-from services.perception.runtime import travnet_model
 from services.perception.settings import PerceptionSettings
 
 

@@ -14,7 +14,7 @@ class PerceptionSettings(ServiceSettings):
     model_dir: Optional[str] = None  # more checkpoints (*.pt), offered under their file stem
     device: Literal["auto", "cpu", "cuda"] = "auto"
     torch_threads: int = Field(2, ge=1)  # also ONNX Runtime's intra-op threads
-    # What runs TravNet (services/perception/runtime.py): auto = ONNX Runtime on CPU and where it
+    # What runs TravNet (common/traversability/runtime.py): auto = ONNX Runtime on CPU and where it
     # has TensorRT (a Jetson), torch on other CUDA machines.
     runtime: Literal["auto", "torch", "onnxruntime"] = "auto"
     int8: bool = True  # serve the checkpoint's int8 model (`wayfast quantize`) where it has one, on CPU ONNX Runtime

@@ -8,7 +8,7 @@ import numpy as np
 from common.messages import CameraInfo, Clock, CmdVel, GnssFix, Imu, RgbdFrame, TraversabilityMap
 from deploy.cli import main
 from deploy.fuzz_coverage import seeds_from, summarize
-from services.perception.training.recording import RecordingWriter
+from services.learner.recording import RecordingWriter
 
 T0 = 1_700_000_000.0
 

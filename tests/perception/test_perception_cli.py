@@ -19,8 +19,8 @@ from common.node import Node
 from common.testing import connect_zenoh
 
 from common.testing import endpoint, free_port
-from services.perception import checkpoint as ckpt
-from services.perception.travnet import TravNet
+from common.traversability import checkpoint as ckpt
+from common.traversability.travnet import TravNet
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -1,20 +1,24 @@
 """The perception node over real Zenoh (loopback): frames in, maps out; live model swap via the queryable."""
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from perception_scenes import CAMERA, T_BASE_CAMERA, render_box_scene
 
 from common import keys as K
 from common.config import ServiceSettings
 from common.messages import CameraInfo, Diagnostics, ModelReply, ModelRequest, Pose3, RgbdFrame, State, TraversabilityMap
 from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
-from services.perception import checkpoint as ckpt
+from common.traversability import checkpoint as ckpt
+from common.traversability.travnet import TravNet
 from services.perception.node import build
 from services.perception.settings import PerceptionSettings
-from services.perception.travnet import TravNet
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "common"))  # the camera scenes the model tests share
+from perception_scenes import CAMERA, T_BASE_CAMERA, render_box_scene  # noqa: E402
 
 
 def make_frame():
@@ -199,7 +203,7 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     maps.clear()
     assert wait_for(lambda: one_map() and maps[-1].model_id == "blind")
     names = {m.name for m in query_model(client, action="list").models}
-    from services.perception.models import DEFAULT_CHECKPOINT
+    from common.traversability.models import DEFAULT_CHECKPOINT
 
     assert names == {"geometric", "blind", "tiny"} | ({"default"} if DEFAULT_CHECKPOINT.is_file() else set())
     running = app.active
@@ -292,7 +296,7 @@ def test_operator_view_is_small_rate_limited_and_only_made_when_wanted(stack):
 
 
 def test_a_checkpoint_file_is_hashed_again_only_when_it_changed(tmp_path, monkeypatch):
-    from services.perception.geometric import GeometricParams
+    from common.traversability.geometric import GeometricParams
     from services.perception.node import ModelCatalog
 
     path = tmp_path / "field.pt"

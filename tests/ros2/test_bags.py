@@ -4,7 +4,7 @@ give one is reported, never a traceback.
 
 The drive (made once per session, no sim: about 2 s) is the estimator's synthetic streams (services/
 estimator/synthetic.py: GNSS 10 Hz, IMU 100 Hz, commands 20 Hz, a traction patch of mu 0.4) with
-camera frames ray-cast over flat ground (tests/training/training_synthetic.py) at the true poses, and
+camera frames ray-cast over flat ground (tests/learner/training_synthetic.py) at the true poses, and
 the estimator's state as its node publishes it, all in the recorder's MCAP layout.
 """
 import sys
@@ -32,11 +32,11 @@ from services.estimator.estimator import TractionEstimator
 from services.estimator.node import state_message
 from services.estimator.settings import EstimatorSettings
 from services.estimator.synthetic import Patch, drive
-from services.perception.training import dataset
-from services.perception.training.recording import RecordingWriter
-from services.perception.training.settings import DatasetSettings, LabelSettings
+from services.learner import dataset
+from services.learner.recording import RecordingWriter
+from services.learner.settings import DatasetSettings, LabelSettings
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))  # the labels' synthetic scenes
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "learner"))  # the labels' synthetic scenes
 from training_synthetic import Scene, render  # noqa: E402
 
 T0 = 1000.0  # stamps of a sim that has run a while (a zero stamp reads as "none" in ROS tools)
@@ -326,7 +326,7 @@ def test_a_sim_drive_as_a_rosbag2_gives_its_recordings_dataset(tmp_path):
     from common.testing import free_port
     from deploy.launcher import profile_on_port
     from deploy.collect import collect
-    from services.perception.training.settings import CollectSettings
+    from services.learner.settings import CollectSettings
 
     profile = profile_on_port("sim", free_port(), tmp_path / "sim.yaml", perception={"model": "geometric"})
     recordings = collect(CollectSettings(minutes=0.4, seeds=[1], driver="teleop", episode_s=24.0),

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.perception.resnet import STAGE_CHANNELS, ResNet18, fold_bn
+from common.traversability.resnet import STAGE_CHANNELS, ResNet18, fold_bn
 
 INPUT_WIDTH, INPUT_HEIGHT = 424, 240
 DECODER_CHANNELS = (128, 64, 32, 16)

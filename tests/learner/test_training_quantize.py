@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from services.perception import checkpoint as ckpt
-from services.perception.checkpoint import CheckpointError
-from services.perception.models import DEFAULT_CHECKPOINT
-from services.perception.runtime import travnet_model
-from services.perception.training import dataset
-from services.perception.training.quantize import quantize
-from services.perception.training.settings import DatasetSettings
+from common.traversability import checkpoint as ckpt
+from common.traversability.checkpoint import CheckpointError
+from common.traversability.models import DEFAULT_CHECKPOINT
+from common.traversability.runtime import travnet_model
+from services.learner import dataset
+from services.learner.quantize import quantize
+from services.learner.settings import DatasetSettings
 
 from training_synthetic import Box, Scene, write_recording
 

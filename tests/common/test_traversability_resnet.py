@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from services.perception.resnet import ResNet18, load_imagenet_file
+from common.traversability.resnet import ResNet18, load_imagenet_file
 
 # torchvision.models.resnet18().state_dict(): every key and shape, written out.
 TORCHVISION_RESNET18_KEYS = [
@@ -190,7 +190,7 @@ def test_stage_shapes_and_bn_fusion_preserve_the_output():
 
 
 def test_travnet_encoder_takes_imagenet_weights(tmp_path):
-    from services.perception.travnet import TravNet
+    from common.traversability.travnet import TravNet
 
     state = torchvision_state_dict(seed=3)
     torch.save(state, tmp_path / "imagenet.pth")

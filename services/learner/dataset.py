@@ -20,9 +20,9 @@ from tqdm import tqdm
 
 from common.geometry import PinholeCamera
 from common.messages import CameraInfo, RgbdFrame, State
-from services.perception.training import recording
-from services.perception.training.labels import FrameLabel, Track, camera_of, label_frame, split_tracks
-from services.perception.training.settings import DatasetSettings
+from services.learner import recording
+from services.learner.labels import FrameLabel, Track, camera_of, label_frame, split_tracks
+from services.learner.settings import DatasetSettings
 
 MANIFEST = "manifest.json"
 FORMAT = "wayfast.dataset"

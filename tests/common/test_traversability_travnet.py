@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from services.perception import checkpoint as ckpt
-from services.perception.checkpoint import CheckpointError
-from services.perception.models import TravNetModel, check_model, probe_frame
-from services.perception.travnet import Normalization, TravNet, inference_copy
+from common.traversability import checkpoint as ckpt
+from common.traversability.checkpoint import CheckpointError
+from common.traversability.models import TravNetModel, check_model, probe_frame
+from common.traversability.travnet import Normalization, TravNet, inference_copy
 
 
 def inputs(seed=0, size=(240, 424), n=1):

@@ -1,7 +1,7 @@
 """`wayfast quantize`: TravNet in int8, calibrated on training frames, shipped only where it keeps its accuracy.
 
 Static quantization with ONNX Runtime's own tooling (onnxruntime.quantization): the float32 export
-(services.perception.runtime, BN folded) is pre-processed, its activation ranges calibrated on
+(common.traversability.runtime, BN folded) is pre-processed, its activation ranges calibrated on
 frames of the training data, and every convolution quantized (QDQ; weights int8 per output
 channel, activations uint8; the u8s8 kernels ORT runs fastest on x86 without VNNI: 102 ms against
 123 ms for QOperator and 171 ms for u8u8 on this machine's 2 threads, float32 143 ms).
@@ -9,7 +9,7 @@ channel, activations uint8; the u8s8 kernels ORT runs fastest on x86 without VNN
 The int8 model is then run beside the float32 one on held-out frames (the validation dataset's
 recordings the checkpoint never trained on), masked MAE against their labels as `wayfast eval`
 computes it. Only when int8 loses at most `max_delta` (0.01) does it go into the checkpoint
-(services.perception.checkpoint.with_int8), with both figures and the frames it saw in the card;
+(common.traversability.checkpoint.with_int8), with both figures and the frames it saw in the card;
 otherwise the command fails and writes nothing.
 """
 from __future__ import annotations
@@ -26,11 +26,11 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from onnxruntime.quantization.shape_inference import quant_pre_process
 from tqdm import tqdm
 
-from services.perception import checkpoint as ckpt
-from services.perception.models import TravNetModel, to_network_size
-from services.perception.runtime import CPU, OnnxForward, export_onnx, probe_difference, session_options, torch_reference
-from services.perception.training.dataset import frame_camera, load_manifest, read_frame
-from services.perception.training.evaluate import evaluate_dataset
+from common.traversability import checkpoint as ckpt
+from common.traversability.models import TravNetModel, to_network_size
+from common.traversability.runtime import CPU, OnnxForward, export_onnx, probe_difference, session_options, torch_reference
+from services.learner.dataset import frame_camera, load_manifest, read_frame
+from services.learner.evaluate import evaluate_dataset
 
 QUANTIZATION = "onnxruntime static QDQ, weights int8 per channel, activations uint8, MinMax calibration"
 MAX_DELTA = 0.01

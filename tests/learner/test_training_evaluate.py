@@ -4,10 +4,10 @@ import json
 import numpy as np
 import pytest
 
-from services.perception.models import builtin
-from services.perception.training import dataset
-from services.perception.training.evaluate import Accumulator, auroc, evaluate_dataset, evaluate_sim
-from services.perception.training.settings import DatasetSettings
+from common.traversability.models import builtin
+from services.learner import dataset
+from services.learner.evaluate import Accumulator, auroc, evaluate_dataset, evaluate_sim
+from services.learner.settings import DatasetSettings
 
 from training_synthetic import Box, Scene, write_recording
 

@@ -26,7 +26,7 @@ from typing import Any, Optional
 
 import torch
 
-from services.perception.travnet import INPUT_HEIGHT, INPUT_WIDTH, Normalization, TravNet
+from common.traversability.travnet import INPUT_HEIGHT, INPUT_WIDTH, Normalization, TravNet
 
 FORMAT = "wayfast.travnet"
 FORMAT_VERSION = 1

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from services.perception import checkpoint as ckpt
-from services.perception.training import dataset
-from services.perception.training.settings import DatasetSettings, TrainSettings
-from services.perception.training.train import (FrameDataset, lds_weights, masked_l1, split_by_recording, train)
+from common.traversability import checkpoint as ckpt
+from services.learner import dataset
+from services.learner.settings import DatasetSettings, TrainSettings
+from services.learner.train import (FrameDataset, lds_weights, masked_l1, split_by_recording, train)
 
 from training_synthetic import Box, Scene, write_recording
 

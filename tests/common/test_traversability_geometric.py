@@ -4,8 +4,8 @@ import pytest
 from perception_scenes import CAMERA, ORFD, T_BASE_CAMERA, load_orfd, orfd_stamps, render_box_scene
 
 from common.geometry import PinholeCamera, camera_mount, rot_x, se3, transform_points
-from services.perception.geometric import GeometricParams, blind_mu, geometric_mu
-from services.perception.models import BlindModel, GeometricModel, check_model, to_network_size
+from common.traversability.geometric import GeometricParams, blind_mu, geometric_mu
+from common.traversability.models import BlindModel, GeometricModel, check_model, to_network_size
 
 PARAMS = GeometricParams()
 
@@ -102,9 +102,9 @@ def test_geometric_rates_trunks_low_and_road_high_on_orfd(stamp):
 
 @needs_orfd
 def test_every_model_gives_finite_maps_on_all_orfd_frames():
-    from services.perception import checkpoint as ckpt
-    from services.perception.models import TravNetModel
-    from services.perception.travnet import TravNet
+    from common.traversability import checkpoint as ckpt
+    from common.traversability.models import TravNetModel
+    from common.traversability.travnet import TravNet
     import torch
     torch.manual_seed(0)
     models = [GeometricModel(), BlindModel(), TravNetModel.from_bytes(ckpt.to_bytes(TravNet("rgbd")))]

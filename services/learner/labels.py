@@ -22,7 +22,7 @@ import numpy as np
 from common.geometry import PinholeCamera, pixels_to_ground, pose_to_matrix, transform_points
 from common.messages import CameraInfo, RgbdFrame, State
 from common.robot_model import wrap_angle
-from services.perception.training.settings import LabelSettings
+from services.learner.settings import LabelSettings
 
 STUCK_MU = 0.2  # a pose with less traction than this is pushing against something
 

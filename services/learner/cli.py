@@ -70,9 +70,9 @@ def expand(patterns: list[str]) -> list[str]:
 
 
 def cmd_dataset_build(args) -> int:
-    from services.perception.training import recording
-    from services.perception.training.dataset import build
-    from services.perception.training.settings import DatasetSettings, LabelSettings
+    from services.learner import recording
+    from services.learner.dataset import build
+    from services.learner.settings import DatasetSettings, LabelSettings
 
     paths = expand(args.recordings)
     missing = [p for p in paths if not Path(p).exists()]
@@ -94,7 +94,7 @@ def cmd_dataset_build(args) -> int:
 
 
 def train_settings(args):
-    from services.perception.training.settings import TrainSettings
+    from services.learner.settings import TrainSettings
 
     return TrainSettings(epochs=args.epochs, batch_size=args.batch_size, width=args.width, height=args.height,
                          lr=args.lr, workers=args.workers, variant=args.variant, outputs=args.outputs,
@@ -103,13 +103,13 @@ def train_settings(args):
 
 
 def checkpoint_path(name: str | None) -> str | None:
-    from services.perception.models import checkpoint_path
+    from common.traversability.models import checkpoint_path
 
     return str(checkpoint_path(name)) if name else None
 
 
 def cmd_train(args) -> int:
-    from services.perception.training.train import curves_path, train
+    from services.learner.train import curves_path, train
 
     try:
         result = train(args.data, args.out, train_settings(args), resume=args.resume, device=args.device,
@@ -145,7 +145,7 @@ def print_summary(result: dict) -> None:
 
 
 def cmd_quantize(args) -> int:
-    from services.perception.training.quantize import quantize
+    from services.learner.quantize import quantize
 
     try:
         record = quantize(checkpoint_path(args.model), args.calibration, args.validation, args.out, args.frames,

@@ -42,9 +42,9 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from services.perception import checkpoint as ckpt
-from services.perception.models import TravNetModel, probe_frame, to_network_size
-from services.perception.travnet import INPUT_HEIGHT, INPUT_WIDTH, TravNet, inference_copy
+from common.traversability import checkpoint as ckpt
+from common.traversability.models import TravNetModel, probe_frame, to_network_size
+from common.traversability.travnet import INPUT_HEIGHT, INPUT_WIDTH, TravNet, inference_copy
 
 log = logging.getLogger("wayfast.perception")
 
@@ -102,7 +102,7 @@ def session_options(threads: int) -> ort.SessionOptions:
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     # ORT's idle threads spin by default; on a CPU shared with the estimator and MPPI that steals
-    # their cores, as OpenMP's did before OMP_WAIT_POLICY=PASSIVE (services/perception/__main__.py).
+    # their cores, as OpenMP's did before OMP_WAIT_POLICY=PASSIVE (perception sets it before torch loads).
     # One knob for both: they spin only where OpenMP's threads are told to.
     spin = os.environ.get("OMP_WAIT_POLICY", "PASSIVE").upper() == "ACTIVE"
     options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")

@@ -9,7 +9,7 @@ import numpy as np
 
 from common.geometry import PinholeCamera, camera_mount, pose_to_matrix, transform_points
 from common.messages import CameraInfo, Header, Pose3, RgbdFrame, State
-from services.perception.training.recording import RecordingWriter
+from services.learner.recording import RecordingWriter
 
 MAX_DEPTH = 5.0
 

@@ -1,4 +1,5 @@
-"""Perception models behind one interface, at the network resolution (424x240).
+"""Traversability models behind one interface (what perception serves and the learner evaluates), at the
+network resolution (424x240).
 
     prediction = model.predict(rgb uint8 [H, W, 3], depth_m float32 [H, W], camera, T_base_camera)
     prediction.mu float32 [240, 424] in [0, 1], prediction.nu (or None), prediction.camera
@@ -19,9 +20,9 @@ import numpy as np
 import torch
 
 from common.geometry import PinholeCamera, camera_mount
-from services.perception import checkpoint as ckpt
-from services.perception.geometric import GeometricParams, blind_mu, geometric_mu
-from services.perception.travnet import INPUT_HEIGHT, INPUT_WIDTH, TravNet, inference_copy
+from common.traversability import checkpoint as ckpt
+from common.traversability.geometric import GeometricParams, blind_mu, geometric_mu
+from common.traversability.travnet import INPUT_HEIGHT, INPUT_WIDTH, TravNet, inference_copy
 
 BUILTINS = ("geometric", "blind")
 
@@ -119,7 +120,7 @@ class TorchForward:
 
 
 class TravNetModel:
-    """TravNet behind the Model interface; torch eager unless given another forward pass (services.perception.runtime)."""
+    """TravNet behind the Model interface; torch eager unless given another forward pass (common.traversability.runtime)."""
     kind = "checkpoint"
 
     def __init__(self, net: TravNet, card: dict, name: str = "travnet", device: str = "cpu",

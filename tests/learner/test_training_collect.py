@@ -12,7 +12,7 @@ from common.config import ServiceSettings
 from common.messages import Header, Pose3, TruthPose
 from common.node import Node
 from common.testing import connect_zenoh, free_port, listen_zenoh
-from services.perception.training import recording
+from services.learner import recording
 from collections import Counter
 
 from deploy.collect import (EXPLORE_SHARE, HARD_GROUND, SOLID, EpisodeRecorder, header_stamp,
@@ -158,11 +158,11 @@ def test_header_stamp_reads_only_the_header():
 
 
 def test_push_swaps_a_running_perception_node(tmp_path):
-    from services.perception import checkpoint as ckpt
+    from common.traversability import checkpoint as ckpt
     from services.perception.node import build
     from services.perception.settings import PerceptionSettings
     from deploy.learn import push_bytes
-    from services.perception.travnet import TravNet
+    from common.traversability.travnet import TravNet
 
     port = free_port()
     server = Node("perception", PerceptionSettings(zenoh=listen_zenoh(port), model="geometric", device="cpu"))
@@ -178,8 +178,8 @@ def test_push_swaps_a_running_perception_node(tmp_path):
 
 
 def test_learn_glues_build_train_eval_and_ship(tmp_path, monkeypatch):
-    from services.perception import checkpoint as ckpt
-    from services.perception.training import evaluate as ev
+    from common.traversability import checkpoint as ckpt
+    from services.learner import evaluate as ev
     from deploy import learn as ln
 
     from training_synthetic import write_recording

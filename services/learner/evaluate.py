@@ -19,11 +19,11 @@ from typing import Iterable, Optional
 import numpy as np
 from tqdm import tqdm
 
-from services.perception import checkpoint as ckpt
-from services.perception.models import BUILTINS, DEFAULT_CHECKPOINT, Model, TravNetModel, builtin, checkpoint_path
-from services.perception.training.dataset import frame_camera, load_manifest, overlay, read_frame
-from services.perception.training.labels import camera_of
-from services.perception.training.train import split_by_recording
+from common.traversability import checkpoint as ckpt
+from common.traversability.models import BUILTINS, DEFAULT_CHECKPOINT, Model, TravNetModel, builtin, checkpoint_path
+from services.learner.dataset import frame_camera, load_manifest, overlay, read_frame
+from services.learner.labels import camera_of
+from services.learner.train import split_by_recording
 
 TERRAINS = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "tree", "rock", "wall", "building")
 N_BINS = 5

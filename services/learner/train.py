@@ -7,7 +7,7 @@
 - Adam (lr 1e-4, weight decay 1e-5), batch 16, horizontal flips (image, depth, label, mask) and
   colour jitter; 80/20 split by recording, so validation frames come from drives never trained on.
 - Each epoch writes a resume state (model, optimizer, epoch, history) next to the output; the output
-  is a checkpoint with its model card (services.perception.checkpoint). Learning curves go to a PNG.
+  is a checkpoint with its model card (common.traversability.checkpoint). Learning curves go to a PNG.
 - CPU or CUDA; several GPUs with `torchrun --nproc-per-node N -m deploy.cli train ...` (DDP, one
   DistributedSampler per split; the process group starts only when WORLD_SIZE > 1).
 Training may run at a reduced resolution (the quick preset); the network is fully convolutional
@@ -29,11 +29,11 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
-from services.perception import checkpoint as ckpt
-from services.perception.resnet import load_imagenet_file
-from services.perception.training.dataset import load_manifest, read_frame
-from services.perception.training.settings import TrainSettings
-from services.perception.travnet import TravNet
+from common.traversability import checkpoint as ckpt
+from common.traversability.resnet import load_imagenet_file
+from common.traversability.travnet import TravNet
+from services.learner.dataset import load_manifest, read_frame
+from services.learner.settings import TrainSettings
 
 
 def lds_weights(histogram, n_bins: int) -> np.ndarray:

@@ -7,12 +7,12 @@ import pytest
 import torch
 from perception_scenes import CAMERA, T_BASE_CAMERA, load_orfd, orfd_stamps, render_box_scene
 
-from services.perception import checkpoint as ckpt
-from services.perception import runtime
-from services.perception.checkpoint import CheckpointError
-from services.perception.models import DEFAULT_CHECKPOINT, TorchForward, TravNetModel, check_model
-from services.perception.runtime import CPU, CUDA, TENSORRT, cache_file, travnet_model
-from services.perception.travnet import TravNet
+from common.traversability import checkpoint as ckpt
+from common.traversability import runtime
+from common.traversability.checkpoint import CheckpointError
+from common.traversability.models import DEFAULT_CHECKPOINT, TorchForward, TravNetModel, check_model
+from common.traversability.runtime import CPU, CUDA, TENSORRT, cache_file, travnet_model
+from common.traversability.travnet import TravNet
 
 
 def box_frame():
@@ -29,7 +29,7 @@ def scenes():
 
 
 def served(data, name, cache_dir, int8=False):
-    """float32 unless asked: these tests hold the export to torch's outputs (int8: tests/training/test_training_quantize.py)."""
+    """float32 unless asked: these tests hold the export to torch's outputs (int8: tests/learner/test_training_quantize.py)."""
     return travnet_model(data, name, "cpu", "auto", cache_dir, 2, int8=int8)
 
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from common.geometry import pixels_to_ground, pose_to_matrix
-from services.perception.training import dataset, recording
-from services.perception.training.labels import Track, label_frame, split_tracks
-from services.perception.training.settings import DatasetSettings, LabelSettings
+from services.learner import dataset, recording
+from services.learner.labels import Track, label_frame, split_tracks
+from services.learner.settings import DatasetSettings, LabelSettings
 
 from training_synthetic import Box, Scene, frame, ground_pixels, state, straight_run, write_recording
 

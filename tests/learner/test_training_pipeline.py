@@ -7,11 +7,11 @@ import pytest
 from common.testing import free_port
 from deploy.collect import collect
 from deploy.learn import sim_frames
-from services.perception.training import dataset
-from services.perception.training.evaluate import evaluate
-from services.perception.training.settings import CollectSettings, DatasetSettings, TrainSettings
-from services.perception.training.train import train
-from services.perception.training import recording
+from services.learner import dataset
+from services.learner.evaluate import evaluate
+from services.learner.settings import CollectSettings, DatasetSettings, TrainSettings
+from services.learner.train import train
+from services.learner import recording
 
 pytestmark = pytest.mark.slow
 

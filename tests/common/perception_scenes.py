@@ -1,4 +1,5 @@
-"""Test scenes for perception: analytic ray casting of a flat ground with a box, and the ORFD real frames."""
+"""Camera test scenes for the traversability models and perception: analytic ray casting of a flat
+ground with a box, and the ORFD real frames."""
 from __future__ import annotations
 
 import os
