@@ -56,7 +56,8 @@ class ZenohSettings(BaseModel):
     # Off by default: with it, a receiver keeps a dead peer's pool mapped for good (eclipse-zenoh/zenoh#2787;
     # 16 MB more in every subscriber of the sim each time it restarted in `bench soak`), and one past its
     # RLIMIT_MEMLOCK drops shared-memory samples without a word (#2788). Over loopback TCP a 0.5 MB camera
-    # frame costs about 0.3 ms more CPU (`wayfast bench transport`, frame_shm / frame).
+    # frame costs 0.7 ms more CPU, sender and receiver together, and arrives 1.8 ms later (`wayfast bench
+    # transport`, frame against frame_shm): 2 % of a core for the camera's 15 Hz to two subscribers.
     shared_memory: bool = False
     extra: dict[str, Any] = Field(default_factory=dict)  # raw zenoh config paths -> values
 
