@@ -37,6 +37,7 @@ from aiohttp import WSMsgType, web
 
 from common import keys as K
 from common.colours import mu_rgb, mu_stops
+from common.memory import trim_heap
 from common.messages import (Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, ModelReply, ModelRequest,
                              OperatorImage, OperatorMap, Plan, RgbdFrame, State, TraversabilityMap)
 from common.node import Node, QueryError
@@ -127,6 +128,7 @@ class Gateway:
         self.topics = {name: Topic() for name in ("state", "plan", "goal_status", "traversability", "camera",
                                                   "operator_image", "estop", "trail", "ground")}
         t = self.topics
+        node.every(settings.trim_heap_period_s, trim_heap, name="trim_heap", wall=True)
         self.trail = Trail(settings.trail_spacing, settings.trail_chunk, settings.trail_max_points)
         self.mosaic = GroundMosaic(settings.ground_tile, settings.ground_max_tiles)
         self._route: list = []

@@ -36,6 +36,8 @@ class GatewaySettings(ServiceSettings):
     model_timeout_s: float = Field(30.0, gt=0)  # model list/swap (loading a checkpoint takes a while)
     max_upload_mb: float = Field(200.0, gt=0)  # checkpoint uploads
     command_history: int = Field(50, ge=1)  # recent operator commands shown in the UI
+    # memory: free heap pages given back every this many wall seconds (common/memory.py says why)
+    trim_heap_period_s: float = Field(60.0, gt=0)
     # Recorder (the UI's record button): keys relative to wayfast/<robot>/, truth excluded.
     record_dir: str = "recordings"
     record_keys: list[str] = Field(default_factory=lambda: ["**"])
