@@ -125,6 +125,9 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                 page.wait_for_selector("#robot-online:text('robot online')", timeout=30_000)
                 # the controller's latch, known before anyone pressed anything
                 page.wait_for_selector("#estop-state:text('e-stop released')", timeout=5_000)
+                # The controller has seen the ground ahead (its first operator/map), as an operator would wait
+                # for: on a loaded machine perception's first maps can come after a goal sent at once.
+                page.wait_for_function("window.wayfast.tiles.size > 0", timeout=60_000)
                 start = page.evaluate("({...window.wayfast.marker})")
                 # A goal 3 m ahead of the robot, clicked on the top-down view.
                 px, py = page.evaluate(
