@@ -15,7 +15,9 @@ Per fault: `stop_ms`, sim milliseconds from the fault to the base standing still
 the sim applies it: truth/traction's commanded speeds, so a dead controller counts once the base's own
 cmd_vel timeout stops it); null if the robot never stood still before the mission ended. For faults
 that make an input go stale, `stop_limit_ms` is that input's staleness limit plus one control period,
-and `stopped_in_time` says whether the robot stood still within it. `completed`: the goal was reached.
+and `stopped_in_time` says whether the robot stood still within it. A map goes stale counting from its
+own stamp, so where the last map made from a frame before the fault was published after it (perception's
+latency, `map_latency_ms`), the limit starts there. `completed`: the goal was reached.
 `crashed`: services the launcher had to restart, the killed one excepted. `status`: the last goal
 status and its detail. GNSS faults add the estimate's position error before and during the fault.
 """
@@ -37,8 +39,8 @@ from typing import Optional
 import numpy as np
 
 from common import keys as K
-from common.messages import (Clock, GoalStatus, ModelReply, ModelRequest, SimFault, SimFaultReply, State, TruthPose,
-                             TruthTraction)
+from common.messages import (Clock, GoalStatus, ModelReply, ModelRequest, SimFault, SimFaultReply, State,
+                             TraversabilityMap, TruthPose, TruthTraction)
 from common.node import query
 from deploy.bench_fuzz import Diag
 from deploy.launcher import Launcher
@@ -160,6 +162,7 @@ class Observer:
         self.lock = threading.Lock()
         self.applied: list[tuple[float, float, float]] = []  # (stamp, v, omega) as the base applies them, off the goal
         self.errors: list[tuple[float, float]] = []  # (stamp, |estimate - truth| in xy)
+        self.maps: list[tuple[float, float]] = []  # (stamp, source_stamp) of each traversability map
         self.ended = True  # no goal active (none yet, or reached, failed, canceled): a stop then is no fault's
         self.goal: Optional[tuple[float, float]] = None
         self._truth: Optional[TruthPose] = None
@@ -168,6 +171,7 @@ class Observer:
                       session.declare_subscriber(keys(K.TRUTH_TRACTION), decoding(TruthTraction, self._on_traction)),
                       session.declare_subscriber(keys(K.TRUTH_POSE), decoding(TruthPose, self._on_truth)),
                       session.declare_subscriber(keys(K.STATE), decoding(State, self._on_state)),
+                      session.declare_subscriber(keys(K.TRAVERSABILITY), decoding(TraversabilityMap, self._on_map)),
                       session.declare_subscriber(keys(K.GOAL_STATUS), decoding(GoalStatus, self._on_status))]
 
     def _on_status(self, m: GoalStatus) -> None:
@@ -183,6 +187,10 @@ class Observer:
     def _on_clock(self, m: Clock) -> None:
         self._now = m.time
 
+    def _on_map(self, m: TraversabilityMap) -> None:
+        with self.lock:
+            self.maps.append((m.header.stamp, m.source_stamp))
+
     def _on_truth(self, m: TruthPose) -> None:
         self._truth = m
 
@@ -197,6 +205,7 @@ class Observer:
         with self.lock:
             self.applied.clear()
             self.errors.clear()
+            self.maps.clear()
 
     def mark(self) -> tuple[int, float]:
         """Where the samples stand now: their count and the sim time."""
@@ -207,6 +216,12 @@ class Observer:
         """The stamp of the first zero command among the samples after the first `index`."""
         with self.lock:
             return next((s for s, v, w in self.applied[index:] if abs(v) < STILL and abs(w) < STILL), None)
+
+    def map_latency(self, t_fault: float) -> float:
+        """Seconds after the fault that the last map made from a frame before it was published (0 if before)."""
+        with self.lock:
+            published = [stamp for stamp, source in self.maps if source <= t_fault]
+        return max(0.0, max(published) - t_fault) if published else 0.0
 
     def error_figures(self, t0: float, t1: float) -> dict:
         with self.lock:
@@ -315,6 +330,9 @@ def run_fault(fault: Fault, args, launcher: Launcher, session, keys: K.Keys, obs
     if stop is not None and fault.name == "clock_back":
         stop += DEFAULT_CLOCK_STEP_S  # stamps after the step are that much behind the physics
     limit = stop_limit_ms(fault, limits)
+    latency = observer.map_latency(t_fault) if limit is not None and fault.stale == "map" and t_fault else None
+    if latency is not None:
+        limit = round(limit + 1e3 * latency, 1)
     out = {
         "at_s": round(at_s, 2),
         "injected": t_fault is not None,
@@ -326,6 +344,8 @@ def run_fault(fault: Fault, args, launcher: Launcher, session, keys: K.Keys, obs
         "crashed": [c.name for c in launcher.children if c.restarts > restarts0[c.name] and c.name != fault.target],
         "status": last_status(result),
     }
+    if latency is not None:
+        out["map_latency_ms"] = round(1e3 * latency, 1)
     if limit is not None:
         out["stopped_in_time"] = out["stop_ms"] is not None and out["stop_ms"] <= limit
     if fault.name.startswith("gnss") and t_fault is not None:

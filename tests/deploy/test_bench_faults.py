@@ -86,3 +86,8 @@ def test_a_killed_estimator_and_a_frozen_camera_stop_the_robot_in_time(tmp_path)
         assert r["stopped_in_time"], (name, r)
         assert r["completed"] and not r["crashed"], (name, r)
     assert report["worst_stop_ms"] <= max(r["stop_limit_ms"] for r in report["faults"].values())
+    # The frozen camera's map goes stale from the last map made before the fault, published after it.
+    frozen, limits = report["faults"]["camera_frozen"], staleness_limits()
+    assert frozen["map_latency_ms"] >= 0 and "map_latency_ms" not in report["faults"]["kill_estimator"]
+    camera = next(f for f in FAULTS if f.name == "camera_frozen")
+    assert frozen["stop_limit_ms"] == pytest.approx(stop_limit_ms(camera, limits) + frozen["map_latency_ms"], abs=0.2)
