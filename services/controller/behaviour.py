@@ -2,14 +2,22 @@
 
 Modes (CmdVel.mode): `tracking` (MPPI drives), `recovery` (rotating in place: toward a goal the
 camera cannot see, toward the route when MPPI has stalled, or looking around when no rollout is
-feasible), `stopped` (zero command: no
-goal, goal reached, estop, stale or lost inputs). Goal statuses: idle, active, reached, failed,
-canceled. Plain Python: the node feeds it inputs and the clock; tests drive it directly.
+feasible; or backing out of ground that entrapped the robot, along the way it came), `stopped`
+(zero command: no goal, goal reached, estop, stale or lost inputs). Goal statuses: idle, active,
+reached, failed, canceled. Plain Python: the node feeds it inputs and the clock; tests drive it directly.
+
+Entrapment (settings `entrapped_*`, `backout_*`): the estimator's mu near 0 while the robot is driven
+forward and does not move is wheels spinning in ground that holds the robot (sinkage, a high-centred
+chassis). Driving on digs it deeper; turning in place on it does no better. The one way out a
+robot has is back along its own ruts, the ground it came over, so the navigator reverses along its
+pose trail (pure pursuit with the rear as the front), then blocks where it got stuck for the rest
+of the goal so that the route goes round.
 """
 from __future__ import annotations
 
 import math
 import threading
+from collections import deque
 from dataclasses import dataclass
 from typing import Optional
 
@@ -71,6 +79,20 @@ class _Recovery:
 
 
 @dataclass
+class _BackOut:
+    """Reversing out of where the robot got entrapped, along `path` (the trail back from there)."""
+
+    stuck: tuple[float, float]
+    front: tuple[float, float]  # of the footprint there: the ground that held it lies under and ahead of it
+    path: np.ndarray  # [N, 2], from the robot backward
+    since: float
+
+
+TRAIL_STEP = 0.1  # m between the poses the trail keeps
+BACKOUT_LOOKAHEAD = 0.5  # m down the trail the rear steers for
+
+
+@dataclass
 class _Progress:
     """The watchdog's references: straight-line and route distance to the goal at their last
     improvement by `step`, and when either improved. Around a building the route shortens while the
@@ -102,6 +124,11 @@ class Navigator:
         self._stopped = True
         self._progress: Optional[_Progress] = None
         self._stalled_since: Optional[float] = None
+        self._trail: deque = deque(maxlen=int(math.ceil(2 * settings.backout_distance / TRAIL_STEP)) + 1)
+        self._sinking: Optional[tuple[float, float, float]] = None  # (since, x, y) while it looks entrapped
+        self._backout: Optional[_BackOut] = None
+        self.backouts = 0  # for this goal
+        self._last_v = 0.0
 
     # ------------------------------------------------------------------ goals
     def request(self, req: GoalRequest, state: Optional[State]) -> GoalReply:
@@ -121,6 +148,9 @@ class Navigator:
             self.goal = Goal(float(req.x), float(req.y), float(tolerance))
             self.distance = math.hypot(req.x - state.pose.x, req.y - state.pose.y)
             self._turning, self._recovery, self._progress, self._stalled_since = 0.0, None, None, None
+            self._trail.clear()
+            self._sinking, self._backout, self.backouts = None, None, 0
+            self.optimizer.forget_avoided()
             self.optimizer.reset(self._last_command())
             self._set_status("active", f"goal from {req.client or 'a client'}")
             return GoalReply(accepted=True, status=self.goal_status())
@@ -179,6 +209,7 @@ class Navigator:
         with self._lock:
             decision = self._decide(now, state, state_age, mu_map, map_age, estop, s)
             self._stopped = decision.mode == "stopped"
+            self._last_v = decision.v
             if decision.mode != "tracking":
                 self.optimizer.set_last_command(decision.v, decision.omega)
             decision.status_changed, self._changed = self._changed, False
@@ -200,6 +231,13 @@ class Navigator:
             return self._stop("goal reached")
         if mu_map is None or not fresh(map_age, s.map_stale_after_s):
             return self._stop(STALE_MAP_REASON)
+        self._leave_trail(p)
+        if self._backout is not None:
+            decision = self._back_out(now, state, s)
+            if decision is not None:
+                return decision
+        elif self._entrapped(now, state, s):
+            return self._on_entrapped(now, state, s)
         # Progress watchdog: stuck, oscillating or recovering without getting closer -> failed.
         aim = self.optimizer.aim((g.x, g.y), (p.x, p.y), g.tolerance)
         route = self._route_distance((p.x, p.y))
@@ -266,6 +304,83 @@ class Navigator:
         self.optimizer.reset(self._last_command())
         self._set_status("active", f"stalled: {plan.stalled}")
         return Decision(v, omega, "tracking", plan, "stalled")
+
+    def _leave_trail(self, pose) -> None:
+        if not self._trail or math.hypot(pose.x - self._trail[-1][0], pose.y - self._trail[-1][1]) >= TRAIL_STEP:
+            self._trail.append((pose.x, pose.y))
+
+    def _entrapped(self, now: float, state: State, s: ControllerSettings) -> bool:
+        """Whether the robot has been driven forward on ground that holds it for entrapped_after_s."""
+        p = state.pose
+        if not (state.mu < s.entrapped_mu and self._last_v >= s.entrapped_command_v):
+            self._sinking = None
+            return False
+        if self._sinking is None or math.hypot(p.x - self._sinking[1], p.y - self._sinking[2]) >= s.entrapped_distance:
+            self._sinking = (now, p.x, p.y)
+        return now - self._sinking[0] >= s.entrapped_after_s
+
+    def _on_entrapped(self, now: float, state: State, s: ControllerSettings) -> Decision:
+        p = state.pose
+        self._sinking = None
+        if self.backouts >= s.backout_tries:
+            tried = f"after {self.backouts} back-out{'s' if self.backouts != 1 else ''}" if s.backout_tries else "no back-out tried"
+            self._set_status("failed", f"stuck: entrapped at ({p.x:.1f}, {p.y:.1f}), mu {state.mu:.2f}, {tried}")
+            return self._stop("entrapped")
+        self.backouts += 1
+        front = (p.x + s.footprint_radius * math.cos(p.yaw), p.y + s.footprint_radius * math.sin(p.yaw))
+        self._backout = _BackOut((p.x, p.y), front, self._way_back(p, s.backout_distance), now)
+        self.optimizer.reset()
+        self._set_status("active", f"entrapped (mu {state.mu:.2f}): backing out the way it came, "
+                                   f"try {self.backouts} of {s.backout_tries}")
+        return self._back_out(now, state, s)
+
+    def _way_back(self, pose, length: float) -> np.ndarray:
+        """The trail from the robot back `length` metres, on straight back where it is shorter (the
+        robot got entrapped soon after the goal began)."""
+        trail = np.concatenate([[[pose.x, pose.y]], np.array(self._trail, float).reshape(-1, 2)[::-1]])
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trail, axis=0), axis=1))])
+        trail, arc = trail[arc <= length], arc[arc <= length]
+        if arc[-1] < length:
+            heading = trail[-1] - trail[-2] if len(trail) > 1 else np.zeros(2)
+            if np.linalg.norm(heading) < 1e-6:
+                heading = -np.array([math.cos(pose.yaw), math.sin(pose.yaw)])
+            on = np.linspace(TRAIL_STEP, length - arc[-1], max(1, int((length - arc[-1]) / TRAIL_STEP)))
+            trail = np.concatenate([trail, trail[-1] + np.outer(on, heading / np.linalg.norm(heading))])
+        return trail
+
+    def _back_out(self, now: float, state: State, s: ControllerSettings) -> Optional[Decision]:
+        """The reversing command, or None once backed out (the stuck place is then avoided)."""
+        b, p = self._backout, state.pose
+        moved = math.hypot(p.x - b.stuck[0], p.y - b.stuck[1])
+        end = b.path[-1]
+        done = moved >= s.backout_distance or math.hypot(p.x - end[0], p.y - end[1]) < BACKOUT_LOOKAHEAD / 2
+        if not done and now - b.since > s.backout_timeout_s:
+            if moved < s.backout_min_distance:
+                self._backout = None
+                self._set_status("failed", f"stuck: entrapped at ({b.stuck[0]:.1f}, {b.stuck[1]:.1f}) and backing "
+                                           f"out moved it {moved:.2f} m in {s.backout_timeout_s:.0f} s")
+                return self._stop("entrapped")
+            done = True
+        if done:
+            self._backout, self._sinking, self._progress = None, None, None
+            self._trail.clear()  # the way it came is now from here
+            radius = min(s.stuck_radius, math.hypot(p.x - b.front[0], p.y - b.front[1]) - s.footprint_radius)
+            if radius > 0:
+                self.optimizer.avoid(*b.front, radius)
+            self.optimizer.reset()
+            return None
+        ahead = np.linalg.norm(b.path - np.array([p.x, p.y]), axis=1)
+        nearest = int(np.argmin(ahead))
+        beyond = np.flatnonzero(ahead[nearest:] >= BACKOUT_LOOKAHEAD)
+        target = b.path[nearest + beyond[0]] if beyond.size else end
+        # The rear leads: steer it for the target as pure pursuit would the front.
+        alpha = float(wrap_angle(math.atan2(target[1] - p.y, target[0] - p.x) - p.yaw - math.pi))
+        distance = max(math.hypot(target[0] - p.x, target[1] - p.y), 1e-3)
+        v = -s.backout_speed
+        if s.accel_max is not None:
+            v = max(v, self._last_v - s.accel_max / s.control_rate_hz)
+        omega = min(max(2.0 * s.backout_speed * math.sin(alpha) / distance, -s.omega_max), s.omega_max)
+        return Decision(v, omega, "recovery", reason="entrapped: backing out")
 
     def _seen_toward(self, aim, mu_map: MuMap, pose) -> bool:
         """Whether the map saw the ground 1 to 2 m from the robot toward `aim`."""

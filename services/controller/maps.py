@@ -42,6 +42,22 @@ def _normalizer(width: int, height: int) -> np.ndarray:
     return np.array([[2.0 / (width - 1), 0.0, -1.0], [0.0, 2.0 / (height - 1), -1.0], [0.0, 0.0, 1.0]])
 
 
+def paint_avoided(mu: np.ndarray, valid: np.ndarray | None, origin, resolution: float, discs):
+    """Copies of mu [rows, cols] and valid (None: all valid) with every cell whose centre lies in one of
+    `discs` (world x, y, radius) seen at mu 0: ground where the robot got entrapped, which no map
+    from the camera shows (deep snow looks like the shallow snow beside it)."""
+    rows, cols = mu.shape
+    mu = np.array(mu, np.float32)
+    valid = np.ones(mu.shape, bool) if valid is None else np.array(valid)
+    xs = origin[0] + resolution * np.arange(cols)
+    ys = origin[1] + resolution * np.arange(rows)
+    for x, y, radius in discs:
+        inside = (xs[None, :] - x) ** 2 + (ys[:, None] - y) ** 2 <= radius ** 2
+        mu[inside] = 0.0
+        valid[inside] = True
+    return mu, valid
+
+
 def footprint_ring(radius: float, points: int) -> np.ndarray:
     """Offsets [points, 2] evenly spaced on a circle (the footprint's centre is sampled separately)."""
     a = np.arange(points) * (2 * math.pi / max(points, 1))
@@ -173,23 +189,30 @@ class ImageMuMap(MuMap):
 
 
 class GridMuMap(MuMap):
-    """mu[row, col] on a world-frame grid: row along +y, col along +x, cell (0, 0) centred at (origin_x, origin_y)."""
+    """mu[row, col] on a world-frame grid: row along +y, col along +x, cell (0, 0) centred at (origin_x, origin_y).
+
+    `avoid`: discs (world x, y, radius) the texture shows at mu 0 (`paint_avoided`); `plain` is the
+    same map without them."""
 
     kind = "bev"
 
     def __init__(self, mu: np.ndarray, origin_x: float, origin_y: float, resolution: float, stamp: float = 0.0,
                  footprint=np.zeros((0, 2)), clearance_mu: float = 0.0, device: str | torch.device = "cpu",
-                 valid: np.ndarray | None = None, nu: np.ndarray | None = None, nu_valid: np.ndarray | None = None):
+                 valid: np.ndarray | None = None, nu: np.ndarray | None = None, nu_valid: np.ndarray | None = None,
+                 avoid: tuple = ()):
         h, w = mu.shape
         world_to_cell = np.array([[1.0 / resolution, 0.0, -origin_x / resolution],
                                   [0.0, 1.0 / resolution, -origin_y / resolution], [0.0, 0.0, 1.0]])
         cols, rows = np.meshgrid(np.arange(w), np.arange(h))
         centres = np.stack([origin_x + cols * resolution, origin_y + rows * resolution], -1)
+        # Copies, for `retextured`: MapMemory goes on writing the arrays it passes.
+        self._arrays = tuple(None if a is None else np.array(a) for a in (mu, valid, nu, nu_valid))
+        self.avoid = tuple(avoid)
+        if self.avoid:
+            mu, valid = paint_avoided(mu, valid, (origin_x, origin_y), resolution, self.avoid)
         super().__init__(mu, np.ones(mu.shape, bool) if valid is None else valid, centres,
                          _normalizer(w, h) @ world_to_cell, stamp, footprint, clearance_mu, device, nu, nu_valid)
         self.origin_x, self.origin_y, self.resolution = origin_x, origin_y, resolution
-        # Copies, for `retextured`: MapMemory goes on writing the arrays it passes.
-        self._arrays = tuple(None if a is None else np.array(a) for a in (mu, valid, nu, nu_valid))
 
     @property
     def centre(self) -> tuple[float, float]:
@@ -198,11 +221,16 @@ class GridMuMap(MuMap):
         return self.origin_x + self.resolution * (w - 1) / 2, self.origin_y + self.resolution * (h - 1) / 2
 
     def retextured(self, footprint, clearance_mu: float, device: str | torch.device = "cpu",
-                   keep_nu: bool = True) -> "GridMuMap":
-        """The same cells with another footprint, clearance threshold and device (and without nu unless keep_nu)."""
+                   keep_nu: bool = True, avoid: tuple = ()) -> "GridMuMap":
+        """The same cells with another footprint, clearance threshold, device and discs to avoid (and
+        without nu unless keep_nu)."""
         mu, valid, nu, nu_valid = self._arrays
         return GridMuMap(mu, self.origin_x, self.origin_y, self.resolution, self.stamp, footprint, clearance_mu,
-                         device, valid, nu if keep_nu else None, nu_valid)
+                         device, valid, nu if keep_nu else None, nu_valid, avoid)
+
+    def plain(self) -> "GridMuMap":
+        """This map as the camera saw it: without the discs it avoids (and without a footprint)."""
+        return self if not self.avoid else self.retextured(np.zeros((0, 2)), 0.0, self.device)
 
     @classmethod
     def from_array(cls, mu: np.ndarray, origin, resolution: float, nu: np.ndarray | None = None,
@@ -278,11 +306,12 @@ class MapMemory:
         self.seen_at[fresh] = stamp
         return (stamp - self.seen_at) <= self.keep_s
 
-    def update(self, latest: MuMap, robot_xy, stamp: float) -> "GridMuMap":
-        """Fold `latest` in and return the remembered map as a BEV lookup."""
+    def update(self, latest: MuMap, robot_xy, stamp: float, avoid: tuple = ()) -> "GridMuMap":
+        """Fold `latest` in and return the remembered map as a BEV lookup (showing `avoid`'s discs)."""
         remembered = self.fold(latest, robot_xy, stamp)
         return GridMuMap(self.mu, self.origin[0], self.origin[1], self.resolution, stamp, self.footprint,
-                         self.clearance_mu, self.device, valid=remembered, nu=self.nu, nu_valid=self.nu_known)
+                         self.clearance_mu, self.device, valid=remembered, nu=self.nu, nu_valid=self.nu_known,
+                         avoid=avoid)
 
 
 def map_from_message(msg: TraversabilityMap, footprint=np.zeros((0, 2)), clearance_mu: float = 0.0,

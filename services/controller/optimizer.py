@@ -25,7 +25,7 @@ from scipy.signal import savgol_filter
 
 from services.controller.cost_to_go import CostToGo, along, time_to_goal
 from services.controller.critics import CostToGo as CostToGoCritic, CriticInput, Reference, build_critics
-from services.controller.maps import GridMuMap, MapMemory, MuMap, footprint_ring, map_from_message
+from services.controller.maps import GridMuMap, MapMemory, MuMap, footprint_ring, map_from_message, paint_avoided
 from services.controller.motion import Rollouts, limit_controls, rollout
 from services.controller.rollout_cost import available as fused_available, fused_weights, rollout_cost
 from services.controller.settings import ControllerSettings
@@ -114,6 +114,8 @@ class MppiOptimizer:
         self._route_fold_xy = np.zeros(2)  # where the robot was (or the grid's centre) at the last fold
         self.route: Optional[CostToGo] = None
         self._route_for: Optional[tuple] = None  # (goal x, goal y, tolerance, map stamp)
+        self.avoided: tuple = ()  # discs (x, y, radius) where the robot got entrapped, for this goal
+        self._painted: Optional[tuple] = None  # (a map from elsewhere, the discs, it painted with them)
         self._prepared: "weakref.WeakSet[MuMap]" = weakref.WeakSet()
         self._history: deque[_Sample] = deque()
         self._steps = 0
@@ -126,11 +128,13 @@ class MppiOptimizer:
         `source`: a received common.messages.TraversabilityMap, or a GridMuMap (e.g. built from numpy
         with `GridMuMap.from_array`). Image-space maps are folded into the map memory (when memory_s
         > 0) and the memory is returned; every map is also folded into the route's memory (when route
-        is on). `step` prepares a GridMuMap it is given that did not come from here."""
+        is on). `step` prepares a GridMuMap it is given that did not come from here. The maps MPPI
+        samples show the `avoided` discs; the route's memory keeps what the camera saw."""
         s = self.settings
         if isinstance(source, GridMuMap):
             grid = source.retextured(self.footprint, s.clearance_mu, self.device, keep_nu=s.map_nu)
             self._fold_route(grid, grid.centre, grid.stamp)
+            grid = self._avoiding(grid)
             self._prepared.add(grid)
             return grid
         prepared = self._prepare_message(source)
@@ -154,11 +158,36 @@ class MppiOptimizer:
                 if self.memory is None:
                     self.memory = MapMemory(s.memory_size, s.memory_resolution, s.memory_s, self.footprint,
                                             s.clearance_mu, self.device)
-                return self.memory.update(latest, at, stamp)
+                return self.memory.update(latest, at, stamp, self.avoided)
+            # each map alone: an image-space map cannot show the avoided discs (the route still does)
             return map_from_message(msg, self.footprint, s.clearance_mu, self.device)
         grid = map_from_message(msg, self.footprint, s.clearance_mu, self.device)
         self._fold_route(grid, at, stamp)
-        return grid
+        return self._avoiding(grid)
+
+    def avoid(self, x: float, y: float, radius: float) -> None:
+        """Treat the disc as blocked until `forget_avoided`: in the route (now) and in every map MPPI
+        samples (from the next map; a GridMuMap given to `step`, at once)."""
+        self.avoided = (*self.avoided, (float(x), float(y), float(radius)))
+        self.route = None
+
+    def forget_avoided(self) -> None:
+        """A new goal: where the robot got entrapped on the way to the last one may be crossed again."""
+        if self.avoided:
+            self.avoided, self.route = (), None
+
+    def _avoiding(self, grid: GridMuMap) -> GridMuMap:
+        """`grid` showing the avoided discs (itself when it does already)."""
+        if grid.avoid == self.avoided:
+            return grid
+        cached = self._painted
+        if cached is not None and cached[0] is grid and cached[1] == self.avoided:
+            return cached[2]
+        s = self.settings
+        painted = grid.retextured(self.footprint, s.clearance_mu, self.device, keep_nu=s.map_nu, avoid=self.avoided)
+        self._prepared.add(painted)
+        self._painted = (grid, self.avoided, painted)
+        return painted
 
     def _fold_route(self, latest: MuMap, at, stamp: float) -> None:
         """The route's own memory: wider and longer-lived than MPPI's, so a building the camera saw a
@@ -188,6 +217,8 @@ class MppiOptimizer:
             self.route = None
             return None
         mu, remembered, origin, resolution, stamp = self._route_cells
+        if self.avoided:
+            mu, remembered = paint_avoided(mu, remembered, origin, resolution, self.avoided)
         tolerance = s.goal_tolerance if tolerance is None else float(tolerance)
         key, goal = self._route_for, (float(goal[0]), float(goal[1]), tolerance)
         if self.route is None or key[:3] != goal or not 0 <= stamp - key[3] < s.route_every_s:
@@ -252,13 +283,12 @@ class MppiOptimizer:
         nu = float(min(max(nu, 0.0), 1.0))
         tolerance = s.goal_tolerance if tolerance is None else float(tolerance)
         if isinstance(mu_map, GridMuMap):
-            if mu_map not in self._prepared:
-                mu_map = self.prepare_map(mu_map)
+            mu_map = self._avoiding(mu_map) if mu_map in self._prepared else self.prepare_map(mu_map)
             if self._route_cells is not None and s.route and np.any(
                     np.abs(np.asarray(origin) - self._route_fold_xy) > s.route_memory_size / 4):
                 # a grid larger than the route's memory (a whole field): fold it again round the robot,
                 # and route again on it
-                self._fold_route(mu_map, origin, mu_map.stamp)
+                self._fold_route(mu_map.plain(), origin, mu_map.stamp)
                 if self._route_for is not None:
                     self._route_for = (*self._route_for[:3], -math.inf)
         reference = self._reference(goal, origin, tolerance)

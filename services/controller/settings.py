@@ -95,6 +95,24 @@ class ControllerSettings(ServiceSettings):
     stall_distance: float = Field(0.15, gt=0)  # m
     stall_yaw: float = Field(0.3, gt=0)  # rad
     stall_timeout_s: float = Field(12.0, gt=0)
+    # Entrapped: the estimator's mu below entrapped_mu for entrapped_after_s while the robot is commanded
+    # forward at entrapped_command_v or more and gets less than entrapped_distance from where that began
+    # (wheels spinning in deep snow or mud, high-centred). The navigator then backs out along the trail
+    # of its own poses, backout_distance at backout_speed, for backout_timeout_s at most; where it got
+    # stuck is blocked (a stuck_radius disc round the footprint's front edge there, no nearer than
+    # footprint_radius to where it backed out to) in the route and MPPI's map for the rest of the goal.
+    # Entrapped again after backout_tries back-outs, or a back-out that moved it less than
+    # backout_min_distance: `failed`, "stuck: ...".
+    entrapped_mu: float = Field(0.1, ge=0, le=1)
+    entrapped_after_s: float = Field(2.0, gt=0)
+    entrapped_command_v: float = Field(0.2, gt=0)  # m/s
+    entrapped_distance: float = Field(0.15, gt=0)  # m: slower than mu 0.075 at full speed
+    backout_tries: int = Field(1, ge=0)  # 0: no back-out, an entrapped robot fails at once
+    backout_distance: float = Field(2.0, gt=0)  # m
+    backout_speed: float = Field(0.3, gt=0)  # m/s, reversing
+    backout_timeout_s: float = Field(10.0, gt=0)
+    backout_min_distance: float = Field(0.3, gt=0)  # m
+    stuck_radius: float = Field(1.5, gt=0)  # m
     stale_after_s: float = Field(0.5, gt=0)  # state older than this (node clock) -> stop
     # Map older than this (since it arrived) -> stop. Longer than the state's: the map shows ground
     # 1-6 m ahead, which a robot at 1 m/s reaches a second or more later, while a stale pose is wrong

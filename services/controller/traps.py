@@ -9,13 +9,15 @@ Situations (each seeded, `WORLDS_PER_SITUATION` of each):
   slow_goal        a goal in a patch of slow ground (mu ~0.25)
   dead_end         a pocket of obstacles open toward the robot, the goal behind it
   low_nu_turn      a corridor's closed end ahead, the goal behind, nu ~0.3: turn in place, slowly
+  deep_snow        a patch of deep snow under a crust on the line to the goal, which the map reads as
+                   firm (mu 0.9): driving on in it, the robot sinks until it is entrapped (`Sinkage`)
 
 The robot is common.robot_model's step with the world's mu and nu at its position; its map is the
 whole world (perfect perception), given as a numpy grid through `GridMuMap.from_array`. A mission
 succeeds when the goal is reached within `MISSION_S` without the robot's centre entering an obstacle
 cell. A stall is `STALL_WINDOW_S` without `STALL_DISTANCE` of net motion or `STALL_YAW` of net turn,
-short of the goal; it is reported when the navigator said so (a plan `stalled`, a `stalled` status)
-during it, silent otherwise.
+short of the goal; it is reported when the navigator said so (a plan `stalled`, a `stalled` or
+`entrapped` status) during it, silent otherwise.
 """
 from __future__ import annotations
 
@@ -42,8 +44,9 @@ STALL_YAW = 0.3  # rad
 OBSTACLE_MU = 0.0
 SUBSTEPS = 5
 
-# The controller before it knew these traps: no cost to go, no stall judge, nu one number per call.
-BASELINE = dict(q_cost_to_go=0.0, stall_window_s=0.0, map_nu=False)
+# The controller before it knew these traps: no cost to go, no stall judge, nu one number per call,
+# no back-out from entrapment.
+BASELINE = dict(q_cost_to_go=0.0, stall_window_s=0.0, map_nu=False, backout_tries=0)
 # `--ablate`: today's controller less one of them at a time.
 ABLATIONS = {f"without {name}": {name: BASELINE[name]} for name in BASELINE}
 
@@ -59,6 +62,7 @@ class World:
     start: tuple[float, float, float]
     goal: tuple[float, float]
     tolerance: float = 0.3
+    deep: Optional[np.ndarray] = None  # cells of deep snow, where the robot sinks (`Sinkage`); mu is the crust's
 
     def cell(self, x: float, y: float) -> tuple[int, int]:
         col = int(round((x - self.origin[0]) / self.resolution))
@@ -68,6 +72,29 @@ class World:
     def at(self, x: float, y: float) -> tuple[float, float]:
         r, c = self.cell(x, y)
         return float(self.mu[r, c]), float(1.0 if self.nu is None else self.nu[r, c])
+
+
+class Sinkage:
+    """The harness's stand-in for slip-sinkage (the sim's terramechanics is where the physics lives):
+    driven forward in deep cells the wheels dig in, sinkage z (a fraction of the ground clearance)
+    grows at SINK_RATE per second, and traction falls to mu (1 - z), 0 once the chassis bears (z = 1).
+    Reversing runs in the robot's own ruts: the ground's mu. Out of deep cells z is 0 again."""
+
+    SINK_RATE = 0.5  # of the clearance per second driven forward
+
+    def __init__(self, world: World):
+        self.world, self.z = world, 0.0
+
+    def traction(self, x: float, y: float, v: float, dt: float) -> tuple[float, float]:
+        """(mu, nu) the robot drives at from (x, y) under command v for dt, sinking as it does."""
+        mu, nu = self.world.at(x, y)
+        if self.world.deep is None or not self.world.deep[self.world.cell(x, y)]:
+            self.z = 0.0
+            return mu, nu
+        if v <= 0:
+            return mu, nu
+        self.z = min(1.0, self.z + self.SINK_RATE * dt)
+        return mu * (1.0 - self.z), nu * (1.0 - self.z)
 
 
 def _grid(x0: float, y0: float, x1: float, y1: float, resolution: float):
@@ -137,8 +164,18 @@ def low_nu_turn(rng: np.random.Generator, seed: int) -> World:
     return World("low_nu_turn", seed, mu, nu, (-14.0, -10.0), 0.25, (0.0, 0.0, rng.uniform(-0.3, 0.3)), goal)
 
 
+def deep_snow(rng: np.random.Generator, seed: int) -> World:
+    mu, xs, ys = _grid(-6.0, -12.0, 20.0, 12.0, 0.25)
+    centre = (rng.uniform(4.0, 5.0), rng.uniform(-0.3, 0.3))
+    deep = np.hypot(xs - centre[0], ys - centre[1]) <= rng.uniform(0.9, 1.1)
+    mu[deep] = 0.9
+    goal = (centre[0] + rng.uniform(5.0, 7.0), rng.uniform(-1.0, 1.0))
+    return World("deep_snow", seed, mu, None, (-6.0, -12.0), 0.25, (0.0, 0.0, rng.uniform(-0.1, 0.1)), goal,
+                 deep=deep)
+
+
 SITUATIONS: dict[str, Callable[[np.random.Generator, int], World]] = {
-    f.__name__: f for f in (ridge, obstacle_start, slow_goal, dead_end, low_nu_turn)}
+    f.__name__: f for f in (ridge, obstacle_start, slow_goal, dead_end, low_nu_turn, deep_snow)}
 
 
 def suite(worlds_per_situation: int = WORLDS_PER_SITUATION, seed: int = 0) -> list[World]:
@@ -162,12 +199,14 @@ class Mission:
     detail: str
     stalls_reported: int
     stalls_silent: int
+    backouts: int  # out of entrapment
     ms_per_step: list
     path: np.ndarray  # [N, 3] the robot's poses, one per control period
 
 
-def _state(pose, world: World, stamp: float) -> State:
-    mu, nu = world.at(pose[0], pose[1])
+def _state(pose, world: World, stamp: float, traction: Optional[tuple[float, float]] = None) -> State:
+    """The estimate a perfect estimator would give: the traction the robot last drove at."""
+    mu, nu = traction or world.at(pose[0], pose[1])
     s = State(pose=Pose3(x=float(pose[0]), y=float(pose[1]), yaw=float(pose[2])), mu=max(mu, 0.0), nu=nu,
               covariance=np.eye(6))
     s.header.stamp = stamp
@@ -190,17 +229,19 @@ def run_mission(world: World, settings: ControllerSettings, seconds: float = MIS
     reported = silent = 0
     window = int(round(STALL_WINDOW_S / period))
     collided, k = False, 0
+    sinkage, traction = Sinkage(world), None
     for k in range(int(seconds / period)):
         now = k * period
         t0 = time.perf_counter()
-        d = nav.tick(now, _state(pose, world, now), 0.0, mu_map, 0.0, False)
+        d = nav.tick(now, _state(pose, world, now, traction), 0.0, mu_map, 0.0, False)
         ms.append(1e3 * (time.perf_counter() - t0))
-        said_stalled.append(bool(d.plan is not None and getattr(d.plan, "stalled", None)) or "stalled" in nav.detail)
+        said_stalled.append(bool(d.plan is not None and getattr(d.plan, "stalled", None))
+                            or "stalled" in nav.detail or "entrapped" in nav.detail)
         if nav.status != "active":
             break
         for _ in range(SUBSTEPS):
-            mu, nu_here = world.at(pose[0], pose[1])
-            pose = step_numpy(pose, np.array([d.v, d.omega]), mu, nu_here, period / SUBSTEPS)
+            traction = sinkage.traction(pose[0], pose[1], d.v, period / SUBSTEPS)
+            pose = step_numpy(pose, np.array([d.v, d.omega]), *traction, period / SUBSTEPS)
         poses.append(pose.copy())
         if world.at(pose[0], pose[1])[0] <= OBSTACLE_MU:
             collided = True
@@ -217,7 +258,7 @@ def run_mission(world: World, settings: ControllerSettings, seconds: float = MIS
     end = poses[-1]
     return Mission(world.situation, world.seed, nav.status == "reached" and not collided, collided,
                    (k + 1) * period, math.hypot(world.goal[0] - end[0], world.goal[1] - end[1]), nav.status,
-                   nav.detail, reported, silent, ms, np.array(poses))
+                   nav.detail, reported, silent, nav.backouts, ms, np.array(poses))
 
 
 def _summary(missions: list[Mission]) -> dict:
@@ -248,6 +289,9 @@ def plot(worlds: list[World], results: dict[str, list[Mission]], path: str) -> N
         extent = (world.origin[0] - r / 2, world.origin[0] + (w - 0.5) * r,
                   world.origin[1] - r / 2, world.origin[1] + (h - 0.5) * r)
         ax.imshow(world.mu, origin="lower", extent=extent, cmap="viridis", vmin=0, vmax=1)
+        if world.deep is not None:
+            ax.contourf(world.deep.astype(float), levels=[0.5, 1.5], origin="lower", extent=extent, colors="none",
+                        hatches=["////"])
         for name, missions in results.items():
             m = missions[i]
             ax.plot(m.path[:, 0], m.path[:, 1], color=colours.get(name, "k"), lw=1.2,
@@ -263,7 +307,8 @@ def plot(worlds: list[World], results: dict[str, list[Mission]], path: str) -> N
         ax.tick_params(labelsize=6)
     for j in range(len(worlds), rows * per_row):
         axes[j // per_row][j % per_row].axis("off")
-    fig.suptitle("bench traps: mu (0 dark, 1 yellow), the robot's path, the goal's radius", fontsize=10)
+    fig.suptitle("bench traps: mu (0 dark, 1 yellow; hatched: deep snow), the robot's path, the goal's radius",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -53,12 +53,13 @@ class Peer:
         self.feeding = threading.Event()
         self.feeding.set()
         self.last_state_sent = 0.0
+        self.mu = 1.0  # the estimate of traction sent
         self.traversability = bev_message(lambda x, y: np.ones_like(x, np.float32))
         self.node.every(0.05, self._feed, name="feed", wall=True)
 
     def _feed(self):
         if self.feeding.is_set():
-            self.state.put(State(pose=Pose3(x=0.0, y=0.0, yaw=0.0), covariance=np.eye(6)))
+            self.state.put(State(pose=Pose3(x=0.0, y=0.0, yaw=0.0), mu=self.mu, covariance=np.eye(6)))
             if self.maps_on.is_set():
                 self.traversability.source_stamp = time.time() - 0.1  # as if the frame took 100 ms to a map
                 self.map_sources.append(self.traversability.source_stamp)
@@ -207,6 +208,23 @@ def test_a_moving_robot_stops_when_its_state_goes_stale_not_at_the_next_control_
         peer.close()
         app.close()
         node.close()
+
+
+@pytest.mark.parametrize("stack", [dict(entrapped_after_s=0.5, backout_timeout_s=1.5)], indirect=True)
+def test_an_entrapped_robot_backs_out_once_then_its_goal_is_published_failed_stuck(stack):
+    """The estimator says mu 0 and the robot does not move: it is driven forward, then backed out,
+    in vain, and the failure goes out on the goal status key with why."""
+    app, peer = stack
+    peer.mu = 0.0
+    assert peer.goal(action="set", x=5.0, y=0.0).accepted
+    assert peer.wait_for(lambda: any(c.v > 0.2 and c.mode == "tracking" for _, c in peer.cmds))
+    assert peer.wait_for(lambda: any(c.v < 0 and c.mode == "recovery" for _, c in peer.cmds))
+    assert peer.wait_for(lambda: any(s.status == "failed" for s in peer.statuses), timeout=5.0)
+    failed = next(s for s in peer.statuses if s.status == "failed")
+    assert failed.detail.startswith("stuck: entrapped at (0.0, 0.0)") and "backing out moved it 0.00 m" in failed.detail
+    entrapped = [s.detail for s in peer.statuses if s.detail.startswith("entrapped")]
+    assert entrapped and "try 1 of 1" in entrapped[0]
+    assert peer.wait_for(lambda: stopped(peer) and peer.cmds[-1][1].mode == "stopped")
 
 
 def test_tracks_on_image_space_maps(stack):

@@ -3,15 +3,14 @@ import math
 
 import numpy as np
 import pytest
-from controller_sim import drive
+from controller_sim import drive, image_message
 
-from common.messages import TraversabilityMap
+from common.messages import Pose3, TraversabilityMap
 from common.robot_model import step_numpy
 from services.controller.cost_to_go import time_to_goal
-from services.controller.maps import GridMuMap
+from services.controller.maps import MU, VALID, GridMuMap
 from services.controller.optimizer import MppiOptimizer
 from services.controller.settings import ControllerSettings
-
 
 
 def _walled(n=121, res=0.1, half_width=3.0):
@@ -107,3 +106,33 @@ def test_navigator_goes_round_a_wall_it_sees_only_through_the_camera(route):
         # stopped at the wall, not through it: its mu = 0 holds the robot's centre at the face, 3.80 or
         # 3.81 m by the CPU's rounding (AVX-512 or not)
         assert nav.status == "failed" and path[:, 0].max() < 4.0, (nav.detail, path[-1])
+
+
+def test_an_avoided_disc_blocks_the_route_and_mppi_map_until_a_new_goal_forgets_it():
+    """Where the robot got entrapped: in the route at once, in every map MPPI samples (image maps through
+    the memory, grids given to `step`), never in the route's memory of what the camera saw."""
+    optimizer = MppiOptimizer(ControllerSettings(samples=256, device="cpu"), "cpu")
+    grass = lambda x, y: np.full_like(x, 0.95, np.float32)  # noqa: E731
+    optimizer.prepare_map(image_message(grass, Pose3(x=0.0, y=0.0, yaw=0.0), stamp=1.0))
+    straight = optimizer.update_route((8.0, 0.0), (0.0, 0.0)).polyline((0.0, 0.0), (8.0, 0.0), 6.0)
+    assert np.abs(straight[:, 1]).max() < 0.3
+
+    optimizer.avoid(3.0, 0.0, 1.0)
+    around = optimizer.update_route((8.0, 0.0), (0.0, 0.0)).polyline((0.0, 0.0), (8.0, 0.0), 6.0)
+    assert np.hypot(around[:, 0] - 3.0, around[:, 1]).min() > 1.0
+    memory_map = optimizer.prepare_map(image_message(grass, Pose3(x=0.0, y=0.0, yaw=0.0), stamp=1.2))
+    grid = GridMuMap.from_array(np.full((81, 81), 0.95, np.float32), (-4.0, -4.0), 0.1)
+    _, plan = optimizer.step((0.0, 0.0, 0.0), grid, (8.0, 0.0), 1.0)
+    for lookup in (memory_map, optimizer._avoiding(optimizer.prepare_map(grid))):
+        mu, valid = lookup.sample(np.array([[3.0, 0.0], [3.0, 0.9], [3.0, 1.2]]))[[MU, VALID]].numpy()
+        assert np.allclose(mu[:2], 0.0) and np.all(valid[:2] == 1.0) and mu[2] > 0.9
+    mu, remembered, origin, resolution = optimizer.remembered_ground()
+    col, row = np.round((np.array([3.0, 0.0]) - origin) / resolution).astype(int)
+    assert remembered[row, col] and mu[row, col] > 0.9  # what the camera saw, unpainted
+    assert np.hypot(plan.trajectory[:, 0] - 3.0, plan.trajectory[:, 1]).min() > 1.0
+
+    optimizer.forget_avoided()
+    again = optimizer.update_route((8.0, 0.0), (0.0, 0.0)).polyline((0.0, 0.0), (8.0, 0.0), 6.0)
+    assert np.abs(again[:, 1]).max() < 0.3
+    fresh = optimizer.prepare_map(image_message(grass, Pose3(x=0.0, y=0.0, yaw=0.0), stamp=1.4))
+    assert float(fresh.sample(np.array([[3.0, 0.0]]))[MU]) > 0.9

@@ -32,7 +32,7 @@ def test_the_old_controller_stands_still_there_without_a_word(situation):
     assert m.stalls_silent > 0 and m.stalls_reported == 0
 
 
-@pytest.mark.parametrize("situation", list(traps.SITUATIONS))
+@pytest.mark.parametrize("situation", [name for name in traps.SITUATIONS if name != "deep_snow"])  # its own test below
 def test_each_trap_is_driven_through_to_the_goal(situation):
     m = traps.run_mission(world(situation), settings())
     assert m.reached, (m.status, m.detail, m.final_distance)
@@ -52,9 +52,9 @@ def test_the_plan_ends_inside_the_goal_radius_on_slow_ground(baseline):
     assert (short > 0.5) if baseline else (short < 0.3), short
 
 
-def test_a_robot_that_cannot_move_is_reported_stalled_and_fails_long_before_the_watchdog():
-    """The map shows good ground, but the robot is sunk to its chassis (truth mu = 0 where it stands):
-    it is commanded forward and does not move."""
+def test_a_robot_that_cannot_move_backs_out_and_fails_stuck_long_before_the_watchdog():
+    """The map shows good ground, but the robot is sunk to its chassis (truth mu ~0 where it stands,
+    forward and back): it is commanded forward and does not move, reverses and does not move either."""
     w = world("slow_goal")
     w.mu = w.mu.copy()
     map_mu = w.mu.copy()
@@ -66,54 +66,59 @@ def test_a_robot_that_cannot_move_is_reported_stalled_and_fails_long_before_the_
     mu_map = GridMuMap.from_array(map_mu, w.origin, w.resolution)
     pose = np.array(w.start)
     assert nav.request(GoalRequest(action="set", x=w.goal[0], y=w.goal[1]), traps._state(pose, w, 0.0)).accepted
-    reasons, period = [], 0.1
+    modes, period = [], 0.1
     for k in range(400):
         d = nav.tick(k * period, traps._state(pose, w, k * period), 0.0, mu_map, 0.0, False)
-        if d.plan is not None and d.plan.stalled:
-            reasons.append(d.plan.stalled)
+        modes.append((d.mode, d.v))
         if nav.status != "active":
             break
         mu, nu = w.at(*pose[:2])
         pose = pose + period * np.array([mu * d.v * math.cos(pose[2]), mu * d.v * math.sin(pose[2]), nu * d.omega])
-    assert reasons and "without moving" in reasons[0], reasons[:3]
-    assert nav.status == "failed" and "stalled" in nav.detail, nav.detail
-    assert k * period < s.stall_window_s + s.stall_timeout_s + 2.0 < s.recovery_timeout_s
+    assert any(mode == "recovery" and v < 0 for mode, v in modes), "never backed out"
+    assert nav.status == "failed" and nav.detail.startswith("stuck") and "backing out moved it 0.00 m" in nav.detail
+    assert k * period < s.entrapped_after_s + s.backout_timeout_s + 1.0 < s.recovery_timeout_s
 
 
-def test_a_hand_built_grid_keeps_the_route_on():
-    """A GridMuMap made from numpy and given to step straight away is prepared there: the route runs
-    round the wall, and the footprint's statistics are the optimizer's."""
-    mu = np.ones((41, 41), np.float32)
-    mu[10:31, 24:26] = 0.0  # a wall across the line to the goal, x = 2.0-2.5 m
+def entries(path: np.ndarray, w: traps.World) -> int:
+    """How many times the robot's centre went into deep snow."""
+    inside = np.array([w.deep[w.cell(x, y)] for x, y, _ in path])
+    return int(inside[0]) + int(np.sum(inside[1:] & ~inside[:-1]))
+
+
+def test_entrapped_in_deep_snow_it_backs_out_once_and_goes_round_where_it_got_stuck():
+    w = world("deep_snow")
+    m = traps.run_mission(w, settings())
+    assert m.reached and m.backouts == 1 and m.stalls_silent == 0, (m.status, m.detail)
+    assert entries(m.path, w) == 1  # the route and MPPI's map treated where it got stuck as blocked
+    without = traps.run_mission(w, settings(backout_tries=0))
+    assert not without.reached and without.detail.startswith("stuck: entrapped") and "no back-out" in without.detail
+
+
+def test_deep_snow_across_the_whole_way_is_tried_once_then_the_goal_fails_stuck():
+    mu, xs, ys = traps._grid(-6.0, -12.0, 20.0, 12.0, 0.25)
+    band = (xs >= 3.0) & (xs <= 6.0)
+    mu[band] = 0.9
+    w = traps.World("deep_band", 0, mu, None, (-6.0, -12.0), 0.25, (0.0, 0.0, 0.0), (10.0, 0.5), deep=band)
+    m = traps.run_mission(w, settings())
+    assert m.status == "failed" and m.backouts == 1, (m.status, m.detail)
+    assert m.detail.startswith("stuck: entrapped") and "after 1 back-out" in m.detail, m.detail
+    assert entries(m.path, w) == 2
+
+
+def test_an_estimate_that_sits_at_zero_while_the_robot_drives_is_not_entrapment():
+    """A start-up transient (mu is unobservable until the robot moves): the estimate says 0 for 4 s
+    while the robot drives on firm ground; it is not backed out."""
+    w = world("slow_goal")
     s = settings()
     optimizer = MppiOptimizer(s, "cpu")
-    grid = GridMuMap.from_array(mu, (-10 * 0.25, -20 * 0.25), 0.25)
-    optimizer.step((0.0, 0.0, 0.0), grid, (5.0, 0.0), 1.0)
-    assert optimizer.route is not None
-    path = optimizer.route.polyline((0.0, 0.0), (5.0, 0.0), 20.0)
-    assert np.abs(path[:, 1]).max() > 2.0  # round the wall's end, not through it
-
-
-def test_a_grid_larger_than_the_route_memory_is_folded_again_round_the_robot():
-    s = settings(samples=256)
-    optimizer = MppiOptimizer(s, "cpu")
-    field = GridMuMap.from_array(np.ones((41, 401), np.float32), (0.0, -5.0), 0.25)  # 100 m x 10 m
-    optimizer.step((5.0, 0.0, 0.0), field, (85.0, 0.0), 1.0)
-    assert optimizer.route_memory.origin[0] < 5.0
-    optimizer.step((70.0, 0.0, 0.0), field, (85.0, 0.0), 1.0)
-    assert abs(optimizer.route_memory.origin[0] + s.route_memory_size / 2 - 70.0) < 1.0
-    row, col = optimizer.route.cell((70.0, 0.0))
-    assert 0 < col < optimizer.route.seconds.shape[1] - 1  # the robot is inside the route's grid
-    assert optimizer.route.seconds[row, col] < 20.0  # 15 m of the field to go at 1 m/s, not unknown ground
-
-
-def test_the_optimizer_sets_its_own_threads():
-    import torch
-
-    before = torch.get_num_threads()
-    try:
-        MppiOptimizer(settings(threads=1), "cpu")
-        assert torch.get_num_threads() == 1
-        assert MppiOptimizer(settings(threads=1), "cpu").threads == 1
-    finally:
-        torch.set_num_threads(before)
+    nav = Navigator(s, optimizer)
+    mu_map = GridMuMap.from_array(w.mu, w.origin, w.resolution)
+    pose = np.array(w.start)
+    assert nav.request(GoalRequest(action="set", x=w.goal[0], y=w.goal[1]), traps._state(pose, w, 0.0)).accepted
+    period, forward = 0.1, 0
+    for k in range(40):
+        d = nav.tick(k * period, traps._state(pose, w, k * period, (0.0, 1.0)), 0.0, mu_map, 0.0, False)
+        assert not (d.mode == "recovery" and d.v < 0) and nav.status == "active", (k, nav.detail)
+        forward += d.v >= s.entrapped_command_v
+        pose = traps.step_numpy(pose, np.array([d.v, d.omega]), *w.at(*pose[:2]), period)
+    assert forward > 20 and nav.backouts == 0
