@@ -213,7 +213,9 @@ class OperatorMap(Message):
     """What the controller remembers of the ground and the route it means to take, for the operator
     across the field link (`operator/map`, about 1 Hz): its route memory as an 8-bit grey PNG, each
     pixel round(mu * MU_LEVELS) or UNSEEN, row 0 at origin_y (rows along +y, cols along +x, cell
-    (0, 0) centred at (origin_x, origin_y)), and the route from the robot to the goal (world x, y)."""
+    (0, 0) centred at (origin_x, origin_y)), the route from the robot to the goal (world x, y), and
+    the discs (world x, y, radius) the controller treats as blocked for this goal: where the robot
+    got entrapped, which no map shows."""
 
     MU_LEVELS: ClassVar[int] = 250
     UNSEEN: ClassVar[int] = 255
@@ -225,6 +227,7 @@ class OperatorMap(Message):
     origin_y: float
     resolution: float = Field(gt=0)
     route: nd("float32", shape=(None, 2)) = Field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    avoided: nd("float32", shape=(None, 3)) = Field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
 # ---------------------------------------------------------------- controller

@@ -54,8 +54,9 @@ def plan_message(p: PlanResult) -> Plan:
 
 
 def operator_map(mu: np.ndarray, remembered: np.ndarray, origin, resolution: float,
-                 route: Optional[np.ndarray] = None) -> OperatorMap:
-    """The remembered ground as OperatorMap's 8-bit PNG (unseen cells UNSEEN), with the route."""
+                 route: Optional[np.ndarray] = None, avoided=()) -> OperatorMap:
+    """The remembered ground as OperatorMap's 8-bit PNG (unseen cells UNSEEN), with the route and the
+    avoided discs."""
     levels = np.round(np.clip(mu, 0.0, 1.0) * OperatorMap.MU_LEVELS).astype(np.uint8)
     levels[~remembered] = OperatorMap.UNSEEN
     ok, png = cv2.imencode(".png", levels)
@@ -64,7 +65,8 @@ def operator_map(mu: np.ndarray, remembered: np.ndarray, origin, resolution: flo
     rows, cols = mu.shape
     return OperatorMap(png=png.tobytes(), rows=rows, cols=cols, origin_x=float(origin[0]), origin_y=float(origin[1]),
                        resolution=resolution,
-                       route=np.zeros((0, 2), np.float32) if route is None else np.asarray(route, np.float32))
+                       route=np.zeros((0, 2), np.float32) if route is None else np.asarray(route, np.float32),
+                       avoided=np.asarray(avoided, np.float32).reshape(-1, 3))
 
 
 def kept_file(setting: str, name: str) -> Optional[Path]:
@@ -222,7 +224,8 @@ class ControllerApp:
         line = None
         if route is not None and goal is not None and state is not None and self.navigator.status == "active":
             line = route.polyline((state.pose.x, state.pose.y), (goal.x, goal.y), 4 * self.settings.route_memory_size)
-        self.operator_map.put(operator_map(*ground, line))
+        avoided = self.optimizer.avoided if self.navigator.status == "active" else ()
+        self.operator_map.put(operator_map(*ground, line, avoided))
 
     def _on_operator(self, alive: bool) -> None:
         if alive:

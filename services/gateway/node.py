@@ -132,6 +132,7 @@ class Gateway:
         self.trail = Trail(settings.trail_spacing, settings.trail_chunk, settings.trail_max_points)
         self.mosaic = GroundMosaic(settings.ground_tile, settings.ground_max_tiles)
         self._route: list = []
+        self._avoided: list = []  # discs [x, y, radius] the controller blocked where the robot got entrapped
         self._last_state_stamp = -np.inf
         self._history_reset = False  # set on Zenoh's side, acted on by the loop (which owns the mosaic)
         self._old_ground = 0  # operator/map versions up to this one are of the world before the reset
@@ -556,7 +557,7 @@ class Gateway:
         if self._history_reset:
             self._history_reset = False
             self.mosaic.clear()
-            self._route = []
+            self._route, self._avoided = [], []
         out: dict[str, str | bytes] = {}
         if m is not None and self.topics["ground"].version > self._old_ground:
             levels = cv2.imdecode(np.frombuffer(m.png, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -574,8 +575,9 @@ class Gateway:
                               "resolution": self.mosaic.resolution, "size": self.mosaic.tile}
                     out[f"tile:{key[0]}:{key[1]}"] = frame(header, self.mosaic.rgba_png(key))
             self._route = np.round(m.route.astype(np.float64), 2).tolist()
+            self._avoided = np.round(m.avoided.astype(np.float64), 2).tolist()
         out["ground"] = json.dumps({"type": "ground", "tiles": [f"{i}:{j}" for i, j in self.mosaic.tiles],
-                                    "route": self._route})
+                                    "route": self._route, "avoided": self._avoided})
         return out
 
     def _prune(self) -> None:

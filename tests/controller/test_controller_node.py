@@ -386,6 +386,10 @@ def test_operator_map_holds_the_remembered_ground_and_the_route(stack):
     assert level_at(-8.0, 0.0) == OperatorMap.UNSEEN  # behind the camera: unseen, not mu 0
     assert np.allclose(m.route[0], [0.0, 0.0], atol=m.resolution)
     assert np.linalg.norm(m.route[-1] - [5.0, 0.0]) < 0.3
+    assert m.avoided.shape == (0, 3)
+    app.optimizer.avoid(3.5, 0.0, 0.5)  # as the navigator does where the robot got entrapped
+    assert peer.wait_for(lambda: len(peer.operator_maps[-1].avoided) == 1, timeout=3.0)
+    assert np.allclose(peer.operator_maps[-1].avoided, [[3.5, 0.0, 0.5]])
     # Without a goal there is no route, and the ground stays.
     assert peer.goal(action="cancel").accepted
     n = len(peer.operator_maps)

@@ -351,7 +351,8 @@ def test_ground_history_survives_bad_maps_and_starts_over_on_a_new_episode(gatew
 
     def ground(data=png.tobytes()):
         return OperatorMap(png=data, rows=16, cols=16, origin_x=0.0, origin_y=0.0, resolution=0.25,
-                           route=np.array([[0.0, 0.0], [1.0, 1.0]], np.float32))
+                           route=np.array([[0.0, 0.0], [1.0, 1.0]], np.float32),
+                           avoided=np.array([[2.5, 0.5, 1.25]], np.float32))
 
     async def receive(ws, want, seconds=5.0):
         """Text messages of the types in `want` (the last of each) and the tile ids sent: until all of
@@ -382,13 +383,14 @@ def test_ground_history_survives_bad_maps_and_starts_over_on_a_new_episode(gatew
                 got, tiles = await receive(ws, {"ground", "trail"})
             assert tiles == {"0:0"} and got["ground"]["tiles"] == ["0:0"]
             assert got["ground"]["route"] == [[0.0, 0.0], [1.0, 1.0]]
+            assert got["ground"]["avoided"] == [[2.5, 0.5, 1.25]]  # where the robot got entrapped
             assert got["trail"]["points"][-1][0] == pytest.approx(5.8)
             # A new sim episode: the clock starts again; the old world's trail and ground go.
             async with http.ws_connect(base(gateway) + "/ws") as ws:
                 await receive(ws, {"ground"})
                 robot.state_pub.put(make_state(x=-3.0), stamp=1.0)
                 got, tiles = await receive(ws, {"ground", "trail"})
-                assert got["ground"]["tiles"] == [] and got["ground"]["route"] == []
+                assert got["ground"]["tiles"] == [] and got["ground"]["route"] == [] and got["ground"]["avoided"] == []
                 assert got["trail"]["points"] == [[-3.0, 0.0, 0.8]] and got["trail"]["first"] == got["trail"]["chunk"]
 
     run(go())

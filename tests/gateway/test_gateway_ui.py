@@ -184,7 +184,7 @@ def test_operator_page(browser, driving, connect, tmp_path):
         page.click("#cancel")
         page.wait_for_selector("#goal-status[data-status=canceled]", timeout=10_000)
         page.wait_for_selector("#commands li:has-text('goal/cancel')", timeout=5_000)
-        page.wait_for_timeout(100)  # a frame drawn
+        drawn(page)
         assert goal_pixel(page) == css_rgb(page.evaluate("window.wayfast.goalColour('canceled')"))
         assert page.evaluate("window.wayfast.goalColour('canceled') !== window.wayfast.goalColour('active')")
 
@@ -251,8 +251,9 @@ def goal_pixel(page):
                           .getImageData(Math.floor(px), Math.floor(py), 1, 1).data).slice(0, 3); }""")
 
 
-def publish_ground(robot: FakeRobot, route):
-    """The controller's operator/map: mu 0.2 on x in [-1, 4], y in [-0.5, 1.5] (0.25 m cells), unseen elsewhere."""
+def publish_ground(robot: FakeRobot, route, avoided=()):
+    """The controller's operator/map: mu 0.2 on x in [-1, 4], y in [-0.5, 1.5] (0.25 m cells), unseen
+    elsewhere; `avoided` discs (x, y, radius)."""
     import cv2
     import numpy as np
 
@@ -264,7 +265,7 @@ def publish_ground(robot: FakeRobot, route):
     ok, png = cv2.imencode(".png", levels)
     robot.node.publisher(K.OPERATOR_MAP, OperatorMap).put(OperatorMap(
         png=png.tobytes(), rows=40, cols=40, origin_x=-2.0, origin_y=-2.0, resolution=0.25,
-        route=np.asarray(route, np.float32)))
+        route=np.asarray(route, np.float32), avoided=np.asarray(avoided, np.float32).reshape(-1, 3)))
 
 
 def canvas_rgb(page, x, y):
@@ -286,7 +287,12 @@ def only_ground(page):
         page.uncheck(box)
     page.evaluate("window.wayfast.view.scale = 40; window.wayfast.view.follow = false;"
                   "window.wayfast.view.cx = 1.5; window.wayfast.view.cy = 0.5")
-    page.wait_for_timeout(100)  # a frame drawn
+    drawn(page)
+
+
+def drawn(page):
+    """Wait until the page has drawn a whole frame since now (a fixed wait is too short on a loaded machine)."""
+    page.evaluate("new Promise(done => requestAnimationFrame(() => requestAnimationFrame(done)))")
 
 
 def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, connect, tmp_path):
@@ -302,15 +308,19 @@ def test_history_is_the_gateways_and_every_page_sees_the_same(browser, driving, 
         driver.moving.set()
         page.wait_for_function("window.wayfast.trailPoints().length > 30", timeout=10_000)
         driver.moving.clear()
-        publish_ground(robot, route=[[2.0, 0.5], [3.0, 1.0], [4.0, 1.0]])
+        publish_ground(robot, route=[[2.0, 0.5], [3.0, 1.0], [4.0, 1.0]], avoided=[[3.0, -1.5, 0.5]])
         page.wait_for_function("window.wayfast.tiles.size > 0 && window.wayfast.route.length === 3", timeout=10_000)
+        assert page.evaluate("window.wayfast.avoided") == [[3.0, -1.5, 0.5]]
         trail = page.evaluate("window.wayfast.trailPoints()")
         # mu along the trail is the state's estimate, and it is drawn in the scale's colour
         assert {p[2] for p in trail} == {0.61} and all(p[1] == 0.5 for p in trail)
         page.evaluate("window.wayfast.view.follow = false; window.wayfast.view.cx = 1.5; window.wayfast.view.cy = 0.5")
-        page.wait_for_timeout(100)
+        drawn(page)
         trail_colour = page.evaluate("window.wayfast.muColour(0.61)")
         assert canvas_rgb(page, 1.0, 0.5) == [int(c) for c in trail_colour[4:-1].split(",")]
+        # where the robot got entrapped is drawn in red over the ground (beside its label)
+        r, g, b = canvas_rgb(page, 3.3, -1.5)
+        assert r > g + 30 and r > b + 30, (r, g, b)
 
         # Under the robot's path the canvas holds the ground map in the mu colour, not the background;
         # unseen ground, inside a map as outside, is hatched in two greys, neither of them mu 0's colour.

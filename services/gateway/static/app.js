@@ -17,6 +17,7 @@ const ui = {
   socket: null,
   tiles: new Map(),        // "col:row" -> {bitmap, x, y, resolution, size}: the ground the controller saw
   route: [],
+  avoided: [],             // [[x, y, radius], ...]: where the robot got entrapped, blocked for this goal
   muColours: ["#0d0887", "#f0f921"],  // replaced by the gateway's scale (common/colours.py) on hello
   estop: null,         // the controller's latched e-stop
   estopAt: null,       // when the controller reported it (this browser's clock, from the gateway's age of it)
@@ -177,6 +178,20 @@ function drawGround() {
   mapCtx.restore();
 }
 
+// Where the robot got entrapped: the controller routes round these for the rest of the goal.
+function drawAvoided() {
+  for (const [x, y, r] of ui.avoided) {
+    const [cx, cy] = worldToCanvas(x, y);
+    mapCtx.save();
+    mapCtx.beginPath(); mapCtx.arc(cx, cy, r * ui.view.scale, 0, 2 * Math.PI);
+    mapCtx.fillStyle = "rgba(220, 50, 47, 0.35)"; mapCtx.fill();
+    mapCtx.setLineDash([4, 3]); mapCtx.strokeStyle = "rgb(220, 50, 47)"; mapCtx.lineWidth = 2; mapCtx.stroke();
+    mapCtx.setLineDash([]); mapCtx.fillStyle = "rgb(250, 250, 250)"; mapCtx.font = "11px sans-serif";
+    mapCtx.textAlign = "center"; mapCtx.fillText("stuck", cx, cy + 4);
+    mapCtx.restore();
+  }
+}
+
 function drawMap() {
   mapCtx.fillStyle = unseenFill; mapCtx.fillRect(0, 0, map.width, map.height);  // ground not seen shows through
   if ($("show-ground").checked) drawGround();
@@ -190,6 +205,7 @@ function drawMap() {
   }
   drawGrid();
   if ($("show-route").checked && ui.route.length > 1) polyline(ui.route, "rgba(235, 240, 245, 0.85)", 2, [7, 5]);
+  if ($("show-route").checked) drawAvoided();
   if ($("show-trail").checked) drawTrail();
   if (ui.plan) {
     if ($("show-rollouts").checked) {
@@ -491,6 +507,7 @@ function onText(text) {
       const live = new Set(m.tiles);
       for (const id of [...ui.tiles.keys()]) if (!live.has(id)) ui.tiles.delete(id);
       ui.route = m.route;
+      ui.avoided = m.avoided || [];
       break;
     }
     case "meta": showMeta(m); break;
