@@ -7,6 +7,12 @@ a future footprint and between just below the path's ground and the robot's heig
 what the robot felt where it later drove, a point hidden behind something nearer is never labeled
 (the nearer surface is what the pixel sees), and a surface the robot pushed into (an obstacle it hit
 or got stuck against, tall grass it drove through) is labeled with the mu measured there.
+Where the robot stopped (mu < STUCK_MU) after driving there, the frame's own points at its front
+edge say why: a face standing there stopped it, and the face is labeled, not the ground at its foot;
+only ground there (it sank, or could not climb the slope) and the ground under the stopped robot is
+labeled with the mu it had, since that ground held it. A frame that sees neither, or a robot whose
+estimate sits low where it stood still from the start (mu is unobservable until it moves), labels
+the face band alone.
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
 from that ground point (the path keeps going where the depth camera no longer reaches).
 Only `state` (the estimator) is used; never truth.
@@ -154,29 +160,54 @@ class SweptGrid:
         return covered, self.mu_sum[r, c] / safe, self.nu_sum[r, c] / safe, self.z_sum[r, c] / safe
 
 
+    def plus(self, other: "SweptGrid") -> "SweptGrid":
+        """Both grids' footprints together (grids made by `around` for the same path)."""
+        return SweptGrid(self.origin_x, self.origin_y, self.resolution, self.mu_sum + other.mu_sum,
+                         self.nu_sum + other.nu_sum, self.z_sum + other.z_sum, self.count + other.count)
+
+
+@dataclass
+class Stop:
+    """Consecutive stuck poses in one place: the band about their front edge, where a face that stopped
+    the robot stands, and the ground under them, which held it if no face did."""
+
+    face: SweptGrid
+    ground: SweptGrid
+    x: float
+    y: float
+    drove_in: bool  # the robot got there from more than half a footprint away (not a standstill's low estimate)
+
+
 @dataclass
 class Swept:
-    """What the path touched: the ground its footprints drove over, and the faces it got stuck against."""
+    """What the path touched: the ground its moving footprints drove over, and where it stopped."""
 
     ground: SweptGrid
-    faces: SweptGrid
+    stops: list[Stop]
 
 
 def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
-    """Rasterize the path's poses: a moving pose labels its footprint, a stuck one (mu < STUCK_MU) only
-    the band about its front edge where the face it pushes against stands; the ground under a stuck
-    robot is not what stopped it, so a stuck pose leaves it to the poses that drove there."""
+    """Rasterize the path's poses: a moving pose labels its footprint; a stuck one (mu < STUCK_MU) the
+    band about its front edge and, apart, its footprint, for `label_frame` to choose between."""
     half_l, half_w = settings.footprint_length_m / 2, settings.footprint_width_m / 2
     reach_m = settings.obstacle_reach_m
     margin = math.hypot(half_l + reach_m, half_w) + 0.2
     ground = SweptGrid.around(path, margin, settings.grid_resolution_m)
-    faces = SweptGrid.around(path, margin, settings.grid_resolution_m)
+    stops: list[Stop] = []
+    stuck_before = False
     for x, y, z, yaw, mu, nu in zip(path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
         if mu < STUCK_MU:
-            faces.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
+            if not stuck_before or math.hypot(x - stops[-1].x, y - stops[-1].y) > half_l:
+                drove_in = math.hypot(x - path["x"][0], y - path["y"][0]) > half_l
+                stops.append(Stop(SweptGrid.around(path, margin, settings.grid_resolution_m),
+                                  SweptGrid.around(path, margin, settings.grid_resolution_m), float(x), float(y),
+                                  drove_in))
+            stops[-1].face.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
+            stops[-1].ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
         else:
             ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
-    return Swept(ground, faces)
+        stuck_before = mu < STUCK_MU
+    return Swept(ground, stops)
 
 
 @dataclass
@@ -227,14 +258,26 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
     else:
         usable = returned
     swept = sweep(path, settings)
-    on_path, mu, nu, path_z = swept.ground.lookup(points[..., 0], points[..., 1])
+    ground, faces = swept.ground, []
+    tolerance, evidence = settings.ground_tolerance_m, settings.stop_evidence_pixels
+    for stop in swept.stops:
+        band, face_mu, face_nu, face_z = stop.face.lookup(points[..., 0], points[..., 1])
+        band &= usable
+        face_height = points[..., 2] - face_z
+        face = band & (face_height > tolerance) & (face_height <= settings.robot_height_m)
+        bare = band & (np.abs(face_height) <= tolerance)
+        if stop.drove_in and face.sum() < evidence and bare.sum() >= evidence:
+            ground = ground.plus(stop.ground)  # nothing stands before it: the ground it is on held it
+        else:
+            faces.append((face, face_mu, face_nu))
+    on_path, mu, nu, path_z = ground.lookup(points[..., 0], points[..., 1])
     height = points[..., 2] - path_z
-    on_path &= (height >= -settings.ground_tolerance_m) & (height <= settings.robot_height_m)
+    on_path &= (height >= -tolerance) & (height <= settings.robot_height_m)
     # A face is what stands above the ground by the stuck robot's front, never the ground at its foot.
-    at_face, face_mu, face_nu, face_z = swept.faces.lookup(points[..., 0], points[..., 1])
-    face_height = points[..., 2] - face_z
-    at_face &= (face_height > settings.ground_tolerance_m) & (face_height <= settings.robot_height_m)
-    mu, nu = np.where(at_face, face_mu, mu), np.where(at_face, face_nu, nu)
+    at_face = np.zeros_like(on_path)
+    for face, face_mu, face_nu in faces:
+        mu, nu = np.where(face, face_mu, mu), np.where(face, face_nu, nu)
+        at_face |= face
     mask = usable & (on_path | at_face)
     pose = {"x": now["x"], "y": now["y"], "z": now["z"], "roll": now["roll"], "pitch": now["pitch"],
             "yaw": float(wrap_angle(now["yaw"]))}

@@ -18,6 +18,9 @@ class LabelSettings(BaseModel):
     ground_tolerance_m: float = Field(0.05, ge=0)  # and down to this far below it
     grid_resolution_m: float = Field(0.02, gt=0)  # cell of the swept-footprint raster
     obstacle_reach_m: float = Field(0.08, ge=0)  # a stuck pose labels what stands within this of its front edge (the face)
+    # Seen points of a stop's front band that decide why the robot stopped: this many standing above the
+    # ground there, a face stopped it; fewer, and at least this many on the ground, the ground did.
+    stop_evidence_pixels: int = Field(3, ge=1)
     max_pose_gap_s: float = Field(0.25, gt=0)  # a frame further than this from any state gets no pose
     max_jump_m: float = Field(1.0, gt=0)  # a pose step longer than this ends a segment (episode reset)
     beyond_range_margin: float = Field(0.05, ge=0)  # relative: a no-return pixel is "beyond range" past (1 - this) x the farthest return
