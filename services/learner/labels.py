@@ -7,12 +7,13 @@ a future footprint and between just below the path's ground and the robot's heig
 what the robot felt where it later drove, a point hidden behind something nearer is never labeled
 (the nearer surface is what the pixel sees), and a surface the robot pushed into (an obstacle it hit
 or got stuck against, tall grass it drove through) is labeled with the mu measured there.
-Where the robot stopped (mu < STUCK_MU) after driving there, the frame's own points at its front
-edge say why: a face standing there stopped it, and the face is labeled, not the ground at its foot;
-only ground there (it sank, or could not climb the slope) and the ground under the stopped robot is
-labeled with the mu it had, since that ground held it. A frame that sees neither, or a robot whose
-estimate sits low where it stood still from the start (mu is unobservable until it moves), labels
-the face band alone.
+Where the robot was held in place (mu < STUCK_MU for stop_min_s, within stop_still_m) after driving
+there, the frame's own points at its front edge say why: a face standing there stopped it, and the
+face is labeled, not the ground at its foot; only ground there (it sank, or could not climb the
+slope) and the ground under the stopped robot is labeled with the mu it had, since that ground held
+it. Anything else labels the face band alone: a frame that sees neither, an estimate that sits low
+where the robot stood still from the start (mu is unobservable until it moves), or one that dips
+while the robot crawls on (labeling the ground with such dips once read snow as an obstacle).
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
 from that ground point (the path keeps going where the depth camera no longer reaches).
 Only `state` (the estimator) is used; never truth.
@@ -176,6 +177,13 @@ class Stop:
     x: float
     y: float
     drove_in: bool  # the robot got there from more than half a footprint away (not a standstill's low estimate)
+    since: float = 0.0
+    until: float = 0.0
+    strayed: float = 0.0  # farthest from (x, y) while stuck
+
+    def held(self, settings: LabelSettings) -> bool:
+        """Held in place: driven there, then stuck for stop_min_s within stop_still_m."""
+        return self.drove_in and self.until - self.since >= settings.stop_min_s and self.strayed <= settings.stop_still_m
 
 
 @dataclass
@@ -195,13 +203,15 @@ def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
     ground = SweptGrid.around(path, margin, settings.grid_resolution_m)
     stops: list[Stop] = []
     stuck_before = False
-    for x, y, z, yaw, mu, nu in zip(path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
+    for t, x, y, z, yaw, mu, nu in zip(path["t"], path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
         if mu < STUCK_MU:
             if not stuck_before or math.hypot(x - stops[-1].x, y - stops[-1].y) > half_l:
                 drove_in = math.hypot(x - path["x"][0], y - path["y"][0]) > half_l
                 stops.append(Stop(SweptGrid.around(path, margin, settings.grid_resolution_m),
                                   SweptGrid.around(path, margin, settings.grid_resolution_m), float(x), float(y),
-                                  drove_in))
+                                  drove_in, float(t), float(t)))
+            stop = stops[-1]
+            stop.until, stop.strayed = float(t), max(stop.strayed, math.hypot(x - stop.x, y - stop.y))
             stops[-1].face.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
             stops[-1].ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
         else:
@@ -238,6 +248,7 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
     now = {k: float(v[0]) for k, v in track.sample(np.array([t])).items()}
     stamps = np.arange(t, t_end + 1e-9, settings.pose_step_s)
     path = track.sample(stamps)
+    path["t"] = stamps
     camera = camera_of(frame.camera)
     T_world_base = pose_to_matrix(now["x"], now["y"], now["yaw"], now["z"], now["roll"], now["pitch"])
     T_world_cam = T_world_base @ np.asarray(frame.T_base_camera, np.float64)
@@ -266,7 +277,7 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
         face_height = points[..., 2] - face_z
         face = band & (face_height > tolerance) & (face_height <= settings.robot_height_m)
         bare = band & (np.abs(face_height) <= tolerance)
-        if stop.drove_in and face.sum() < evidence and bare.sum() >= evidence:
+        if stop.held(settings) and face.sum() < evidence and bare.sum() >= evidence:
             ground = ground.plus(stop.ground)  # nothing stands before it: the ground it is on held it
         else:
             faces.append((face, face_mu, face_nu))

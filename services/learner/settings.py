@@ -21,6 +21,10 @@ class LabelSettings(BaseModel):
     # Seen points of a stop's front band that decide why the robot stopped: this many standing above the
     # ground there, a face stopped it; fewer, and at least this many on the ground, the ground did.
     stop_evidence_pixels: int = Field(3, ge=1)
+    # ... for a robot held in place: stuck poses for stop_min_s within stop_still_m of where they began
+    # (an estimate that dips below STUCK_MU while the robot crawls through snow is no stop).
+    stop_min_s: float = Field(1.0, ge=0)
+    stop_still_m: float = Field(0.1, ge=0)
     max_pose_gap_s: float = Field(0.25, gt=0)  # a frame further than this from any state gets no pose
     max_jump_m: float = Field(1.0, gt=0)  # a pose step longer than this ends a segment (episode reset)
     beyond_range_margin: float = Field(0.05, ge=0)  # relative: a no-return pixel is "beyond range" past (1 - this) x the farthest return

@@ -132,6 +132,18 @@ def test_a_robot_stopped_with_no_face_before_it_labels_the_ground_it_sank_in():
     assert label is None or not label.mask.any()
 
 
+def test_an_estimate_that_dips_while_the_robot_crawls_on_is_no_stop():
+    """Snow at 0.28 whose estimate dips to 0.15 for 3 s while the robot crawls on at 0.14 m/s: the
+    ground there keeps the mu of the poses that were not stuck (with the dip's, it would read 0.18)."""
+    scene = Scene()
+    stamps, xs, mus = straight_run(lambda x: 0.28 if x >= 1.5 else 1.0, duration=14.0)
+    mus = np.where((xs >= 1.8) & (xs < 2.2), 0.15, mus)
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(stamps, xs, mus), LabelSettings(horizon_s=14.0))
+    uv, _ = ground_pixels(scene, [(2.0, 0.0)], 0.0)
+    u, v = np.round(uv[0]).astype(int)
+    assert label.mask[v, u] and label.mu[v, u] == pytest.approx(0.28, abs=0.03)
+
+
 def test_no_label_without_pose_or_future(run):
     scene = Scene()
     track = track_of(*run)
