@@ -217,11 +217,11 @@ class MppiOptimizer:
             self.route = None
             return None
         mu, remembered, origin, resolution, stamp = self._route_cells
-        if self.avoided:
-            mu, remembered = paint_avoided(mu, remembered, origin, resolution, self.avoided)
         tolerance = s.goal_tolerance if tolerance is None else float(tolerance)
         key, goal = self._route_for, (float(goal[0]), float(goal[1]), tolerance)
         if self.route is None or key[:3] != goal or not 0 <= stamp - key[3] < s.route_every_s:
+            if self.avoided:
+                mu, remembered = paint_avoided(mu, remembered, origin, resolution, self.avoided)
             same_goal = self.route is not None and key[:3] == goal
             keep = self.route.polyline(xy, goal[:2], s.route_memory_size / 2) if same_goal else None
             self.route = time_to_goal(mu, remembered, origin, resolution, goal[:2], s.v_max, s.route_unknown_mu,
