@@ -104,6 +104,20 @@ def recorded_stack(tmp_path):
         s.down()
 
 
+def mosaic_seen(mosaic, x: float, y: float):
+    """Whether the ground mosaic has seen the cell at (x, y): True, False, or None beside a seen cell's edge."""
+    from common.messages import OperatorMap
+
+    n, res = mosaic.tile, mosaic.resolution
+    col, row = round(x / res), round(y / res)
+    around = set()
+    for c in (col - 1, col, col + 1):
+        for r in (row - 1, row, row + 1):
+            tile = mosaic.tiles.get((c // n, r // n))
+            around.add(tile is not None and tile[r - (r // n) * n, c - (c // n) * n] != OperatorMap.UNSEEN)
+    return around.pop() if len(around) == 1 else None
+
+
 def wait_alive(gw, services, timeout):
     return wait_until(lambda: all(any(h["service"] == s and h["alive"] for h in gw.health()) for s in services),
                       timeout=timeout, period=0.2)
@@ -141,22 +155,31 @@ def test_page_shows_the_robot_moving_to_a_clicked_goal(stack, tmp_path):
                 page.wait_for_selector("#goal-status[data-status=reached]", timeout=120_000)
                 page.screenshot(path=str(tmp_path / "sim_operator.png"))
 
-                # The ground the controller saw lies under the path it drove: drawn, not the hatching of unseen ground.
+                # The ground the controller saw lies under the path it drove, and the page draws it there:
+                # where the gateway's mosaic (what the page was sent) has seen cells, the canvas shows ground,
+                # not the hatching of unseen ground; where it has none, the hatching. Judged away from a
+                # seen cell's edge; how much of the path perception saw depends on how loaded the machine is.
                 trail = page.evaluate("window.wayfast.trailPoints()")
                 assert len(trail) > 10, trail
                 for box in ("#show-trail", "#show-rollouts", "#show-route"):
                     page.uncheck(box)
                 page.evaluate("window.wayfast.fitAll()")
-                page.wait_for_timeout(200)
+                page.evaluate("new Promise(done => requestAnimationFrame(() => requestAnimationFrame(done)))")
+                # Most of a 7x7-pixel box round each point: a grid line or the edge of a cell is not the verdict.
                 drawn = page.evaluate("""(pts) => { const c = document.getElementById('map').getContext('2d');
+                    const unseen = (d, i) => window.wayfast.unseenRgb.some((u) => Math.abs(d[i] - u[0])
+                                                 + Math.abs(d[i + 1] - u[1]) + Math.abs(d[i + 2] - u[2]) <= 12);
                     return pts.map(([x, y]) => { const [px, py] = window.wayfast.worldToCanvas(x, y);
-                      const d = c.getImageData(Math.round(px), Math.round(py), 1, 1).data;
-                      return window.wayfast.unseenRgb.every((u) => Math.abs(d[0] - u[0]) + Math.abs(d[1] - u[1])
-                                                                   + Math.abs(d[2] - u[2]) > 12); }); }""",
-                                      # past the first 1.5 m: the camera's view starts 0.55 m ahead of the robot,
-                                      # and the route memory's first map may come once it has driven a little
-                                      [p for p in trail if math.hypot(p[0] - trail[0][0], p[1] - trail[0][1]) > 1.5])
-                assert drawn and sum(drawn) >= 0.8 * len(drawn), drawn
+                      const d = c.getImageData(Math.round(px) - 3, Math.round(py) - 3, 7, 7).data;
+                      let ground = 0;
+                      for (let i = 0; i < d.length; i += 4) ground += unseen(d, i) ? 0 : 1;
+                      return ground > 49 / 2; }); }""", trail)
+                end = trail[-1]
+                seen = [None if math.hypot(x - end[0], y - end[1]) < 0.6 else mosaic_seen(gw.mosaic, x, y)
+                        for x, y, _ in trail]  # the robot and the goal's marker stand at the end
+                judged = [(d, s) for d, s in zip(drawn, seen) if s is not None]
+                assert sum(s for _, s in judged) >= len(trail) / 3, (seen, drawn)  # the camera saw much of the way
+                assert all(d == s for d, s in judged), list(zip(seen, drawn))
                 # A reload shows the same trail (the robot stands at its goal).
                 page.reload()
                 page.wait_for_function(f"window.wayfast.trailPoints().length >= {len(trail)}", timeout=10_000)
