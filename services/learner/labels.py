@@ -169,7 +169,7 @@ class SweptGrid:
 
 @dataclass
 class Stop:
-    """Consecutive stuck poses in one place: the band about their front edge, where a face that stopped
+    """Stuck poses in one place: the band about their front edge, where a face that stopped
     the robot stands, and the ground under them, which held it if no face did."""
 
     face: SweptGrid
@@ -202,21 +202,20 @@ def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
     margin = math.hypot(half_l + reach_m, half_w) + 0.2
     ground = SweptGrid.around(path, margin, settings.grid_resolution_m)
     stops: list[Stop] = []
-    stuck_before = False
     for t, x, y, z, yaw, mu, nu in zip(path["t"], path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
         if mu < STUCK_MU:
-            if not stuck_before or math.hypot(x - stops[-1].x, y - stops[-1].y) > half_l:
+            # an estimate that flickers about STUCK_MU where the robot stands is still the one stop
+            if not stops or math.hypot(x - stops[-1].x, y - stops[-1].y) > half_l:
                 drove_in = math.hypot(x - path["x"][0], y - path["y"][0]) > half_l
                 stops.append(Stop(SweptGrid.around(path, margin, settings.grid_resolution_m),
                                   SweptGrid.around(path, margin, settings.grid_resolution_m), float(x), float(y),
                                   drove_in, float(t), float(t)))
             stop = stops[-1]
             stop.until, stop.strayed = float(t), max(stop.strayed, math.hypot(x - stop.x, y - stop.y))
-            stops[-1].face.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
-            stops[-1].ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
+            stop.face.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
+            stop.ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
         else:
             ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
-        stuck_before = mu < STUCK_MU
     return Swept(ground, stops)
 
 
