@@ -348,7 +348,12 @@ class TruthTraction(Message):
 
 @message("wayfast.TruthTerrain")
 class TruthTerrain(Message):
+    """The ground class under the robot; in a deep layer its mean wheel sinkage (m), and whether it is
+    high-centred there (trapped: the belly carries half its weight or more, services/sim/world.py)."""
+
     terrain: str
+    sinkage: float = Field(0.0, ge=0)
+    trapped: bool = False
 
 
 # Sim seconds per wall second an episode may ask for.
@@ -379,6 +384,7 @@ class EpisodeReply(Message):
     goal_y: Optional[float] = None
     collisions: int = 0
     stuck: bool = False
+    trapped: bool = False  # high-centred in a deep layer at some time in the episode
     world_size: float = 0.0
     realtime_factor: Optional[float] = None  # the pace the episode runs at; None: as fast as it can
 

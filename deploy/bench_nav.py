@@ -94,6 +94,7 @@ def summarize(results: list[MissionResult]) -> dict:
         "path_ratio": float(np.mean([r.path_length_m / max(r.straight_m, 1e-6) for r in ok])) if ok else None,
         "collisions": int(sum(r.collisions for r in results)),
         "stuck": int(sum(r.stuck for r in results)),
+        "trapped": int(sum(r.trapped for r in results)),
         "mean_true_mu": float(np.mean(finite([r.mean_true_mu for r in results]))) if finite(
             [r.mean_true_mu for r in results]) else None,
     }
@@ -102,12 +103,12 @@ def summarize(results: list[MissionResult]) -> dict:
 def print_table(scenario: str, table: dict) -> None:
     print(f"\n{scenario}")
     print(f"  {'method':10} {'success':>8} {'95% CI':>13} {'time s':>7} {'path/straight':>13} {'coll':>5} "
-          f"{'stuck':>5} {'true mu':>7}")
+          f"{'stuck':>5} {'trap':>5} {'true mu':>7}")
     fmt = lambda v, f: format("-", f">{f.split('.')[0]}") if v is None else format(v, f)
     for method, s in table.items():
         print(f"  {method:10} {s['success_rate']:8.0%} {s['success_ci95'][0]:6.0%}-{s['success_ci95'][1]:<6.0%} "
               f"{fmt(s['time_to_goal_s'], '7.1f')} {fmt(s['path_ratio'], '13.2f')} {s['collisions']:5d} "
-              f"{s['stuck']:5d} {fmt(s['mean_true_mu'], '7.2f')}")
+              f"{s['stuck']:5d} {s.get('trapped', 0):5d} {fmt(s['mean_true_mu'], '7.2f')}")
 
 
 def perception_for(is_oracle: bool, launcher: Launcher, session: zenoh.Session, keys: Keys, out: Path) -> None:
@@ -186,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
 def register(benches) -> None:
     p = benches.add_parser("nav", help="navigation benchmark: methods x scenarios x episodes, whole stack in the sim")
     p.add_argument("--profile", default="sim", help="the profile whose stack runs the missions")
-    p.add_argument("--scenarios", default="forest,snowfield,urban,tallgrass")
+    p.add_argument("--scenarios", default="forest,snowfield,drifts,urban,tallgrass")
     p.add_argument("--methods", default="wayfast,geometric,blind",
                    help=f"comma-separated, of {', '.join(METHOD_MODELS)} (oracle: the sim's true traction map)")
     p.add_argument("--episodes", type=int, default=5)

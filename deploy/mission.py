@@ -34,7 +34,7 @@ from common.node import QueryError, query
 
 @dataclass
 class MissionResult:
-    outcome: str  # reached / failed / timeout / collision / stuck
+    outcome: str  # reached / failed / timeout / collision / trapped / stuck
     scenario: str
     seed: int
     model: str
@@ -52,6 +52,7 @@ class MissionResult:
     trajectory: np.ndarray = field(repr=False)
     world: Optional[TraversabilityMap] = field(default=None, repr=False)
     detail: str = ""  # the last goal status's detail (why it failed)
+    trapped: bool = False  # high-centred in a deep layer at some time in the mission (the sim's truth)
 
     @property
     def success(self) -> bool:
@@ -239,12 +240,14 @@ def run_mission(session: zenoh.Session, keys: K.Keys, scenario: str, seed: int, 
         final_distance = math.hypot(end_xy[0] - gx, end_xy[1] - gy)
         if outcome == "reached" and final.collisions:
             outcome = "collision"
-        if outcome != "reached" and final.stuck:
+        if outcome != "reached" and final.trapped:
+            outcome = "trapped"
+        elif outcome != "reached" and final.stuck:
             outcome = "stuck"
         return MissionResult(outcome=outcome, scenario=scenario, seed=seed, model=model, start=start, goal=(gx, gy),
                              time_s=elapsed, path_length_m=float(np.linalg.norm(steps, axis=1).sum()),
                              straight_m=math.hypot(gx - start[0], gy - start[1]), final_distance_m=final_distance,
-                             collisions=final.collisions, stuck=final.stuck,
+                             collisions=final.collisions, stuck=final.stuck, trapped=final.trapped,
                              mean_true_mu=float(np.mean(mus)) if mus else float("nan"),
                              realtime_factor=episode.realtime_factor, wall_s=wall, trajectory=trail,
                              world=watch.world, detail=detail)

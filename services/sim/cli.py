@@ -50,7 +50,7 @@ def cmd_bench(args) -> int:
 
 def register(commands, benches) -> None:
     p = commands.add_parser("sim", help="run the simulated robot (sim service), or --snapshot a world to PNGs")
-    p.add_argument("--scenario", default=None, help="forest, snowfield, urban, tallgrass, mixed or uniform:<ground>")
+    p.add_argument("--scenario", default=None, help="forest, snowfield, urban, tallgrass, mixed, drifts or uniform:<ground>")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--snapshot", default=None, metavar="DIR", help="write top-down and camera PNGs to DIR and exit")
     p.add_argument("--profile", default=None, help="profile name in deploy/profiles or a YAML path")

@@ -246,7 +246,8 @@ class SimService:
         mu, nu = world.traction()
         vc, wc = world.command
         self._pub_traction.put(TruthTraction(mu=mu, nu=nu, commanded_v=vc, commanded_omega=wc), stamp=t)
-        self._pub_terrain.put(TruthTerrain(terrain=world.terrain_under()), stamp=t)
+        self._pub_terrain.put(TruthTerrain(terrain=world.terrain_under(), sinkage=world.sinkage(), trapped=world.trapped()),
+                              stamp=t)
 
     def _publish_clock(self, now: float) -> None:
         now = self._stamp(now)
@@ -299,6 +300,7 @@ class SimService:
         reply = EpisodeReply(ok=True, scenario=ep.scenario, seed=ep.seed, sim_time=world.time,
                              start=Pose3(x=x, y=y, yaw=yaw), goal_x=ep.goal[0] if ep.goal else None,
                              goal_y=ep.goal[1] if ep.goal else None, collisions=ep.collisions, stuck=ep.stuck,
+                             trapped=ep.trapped,
                              world_size=world.scenario.size,
                              realtime_factor=None if self.settings.fast else self._realtime_factor)
         with self._status_lock:

@@ -1,12 +1,29 @@
 """Every tunable of the simulated robot, its world, its sensors and the sim service."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from common.config import ServiceSettings
 from services.sim.ros2_robot import SimRos2Settings
+
+
+class DeepLayer(BaseModel):
+    """A deformable layer deeper than the robot's ground clearance: Bekker pressure-sinkage
+    p = (k_c / b + k_phi) z^n, with the exponent growing with slip as n + slip_exponent * s
+    (Ding et al. 2011). SI units: k_c in N/m^(n+1), k_phi in N/m^(n+2)."""
+
+    n: float = Field(gt=0, lt=3)
+    k_c: float = Field(ge=0)
+    k_phi: float = Field(ge=0)
+    slip_exponent: float = Field(0.0, ge=0)
+
+    @model_validator(mode="after")
+    def _bounded_exponent(self) -> "DeepLayer":
+        if self.n + self.slip_exponent >= 3.0:
+            raise ValueError(f"n + slip_exponent must stay below 3 (Bekker's rigid-wheel sinkage), got {self.n + self.slip_exponent}")
+        return self
 
 
 class TerrainPhysics(BaseModel):
@@ -14,14 +31,17 @@ class TerrainPhysics(BaseModel):
 
     friction: Coulomb coefficient once the soil's shear strength is fully mobilized;
     shear_slip: slip at which 63 % of it is mobilized (Janosi-Hanamoto, K / L); firm ground ~0.02;
-    rolling_resistance: compaction/sinkage resistance per unit wheel load (dimensionless);
-    vegetation_resistance: drag of stems on the chassis per unit robot weight (dimensionless).
+    rolling_resistance: compaction/sinkage resistance per unit wheel load (dimensionless): a layer
+        over firm ground, whose sinkage the firm base bounds, lumped into one steady coefficient;
+    vegetation_resistance: drag of stems on the chassis per unit robot weight (dimensionless);
+    deep: a layer with no firm base within reach, whose sinkage is a state of each wheel (world.py).
     """
 
     friction: float = Field(gt=0)
     shear_slip: float = Field(0.02, gt=0)
     rolling_resistance: float = Field(0.0, ge=0)
     vegetation_resistance: float = Field(0.0, ge=0)
+    deep: Optional[DeepLayer] = None
 
 
 def default_terrain() -> dict[str, TerrainPhysics]:
@@ -32,6 +52,13 @@ def default_terrain() -> dict[str, TerrainPhysics]:
         "mud": TerrainPhysics(friction=0.3, shear_slip=0.38, rolling_resistance=0.27),
         "sand": TerrainPhysics(friction=0.55, shear_slip=0.3, rolling_resistance=0.4),
         "tallgrass": TerrainPhysics(friction=0.6, shear_slip=0.2, rolling_resistance=0.05, vegetation_resistance=0.3),
+        # Fresh deep snow: Bekker's parameters for snow (US) in Wong, Theory of Ground Vehicles, 4th ed.,
+        # table 2.3 (n 1.6, k_c 4.37 kN/m^2.6, k_phi 196.72 kN/m^3.6); the surface shears as "snow".
+        # Ding et al. (2011) give the slip exponent's form and fit it for lunar soil simulant; no value
+        # measured on snow was found, so 0.5 is this model's assumption. Bekker's static sinkage for
+        # this robot's wheels (~0.13 m) is already past its 0.06 m clearance: no slip is needed to trap it.
+        "deepsnow": TerrainPhysics(friction=0.35, shear_slip=0.38,
+                                   deep=DeepLayer(n=1.6, k_c=4370.0, k_phi=196720.0, slip_exponent=0.5)),
     }
 
 

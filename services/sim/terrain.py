@@ -14,19 +14,20 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 # Ground classes (index = value in the class grid), then solid obstacle classes.
-GROUND_CLASSES = ("grass", "dirt", "snow", "mud", "sand", "tallgrass")
+GROUND_CLASSES = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow")
 OBSTACLE_CLASSES = ("tree", "rock", "wall", "building")
 CLASS_NAMES = GROUND_CLASSES + OBSTACLE_CLASSES + ("robot",)
 CLASS_ID = {name: i for i, name in enumerate(CLASS_NAMES)}
 NO_CLASS = 255  # sky / nothing in a per-pixel class render
 
-SCENARIOS = ("forest", "snowfield", "urban", "tallgrass", "mixed")
+SCENARIOS = ("forest", "snowfield", "urban", "tallgrass", "mixed", "drifts")
 UNIFORM_PREFIX = "uniform:"  # "uniform:snow": one ground class everywhere (calibration, tests)
 
 # Expected traction (steady speed over commanded, 1 m/s straight) per class: the oracle's mu.
 # Values follow from the physics parameters in settings.TerrainPhysics (see world.py) and are
-# the ones `wayfast bench sim` measures; obstacles are 0.
-NOMINAL_MU = {"grass": 0.96, "dirt": 0.96, "snow": 0.28, "mud": 0.25, "sand": 0.63, "tallgrass": 0.83,
+# the ones `wayfast bench sim` measures; obstacles are 0, and so is deep snow, where the robot sinks
+# to its belly and stays (world.py).
+NOMINAL_MU = {"grass": 0.96, "dirt": 0.96, "snow": 0.28, "mud": 0.25, "sand": 0.63, "tallgrass": 0.83, "deepsnow": 0.0,
               "tree": 0.0, "rock": 0.0, "wall": 0.0, "building": 0.0}
 
 
@@ -214,6 +215,12 @@ def make_scenario(name: str, seed: int, size: float = 40.0, cell: float = 1.0) -
     elif name == "snowfield":
         _paint(rng, classes, "dirt", 0.10, blob)
         _paint(rng, classes, "snow", 0.45, 1.5 * blob)
+        _place(rng, obstacles, _tree(rng), int(10 * area), inner, keep_clear)
+        _place(rng, obstacles, _rock(rng), int(8 * area), inner, keep_clear)
+    elif name == "drifts":  # the paper's snow trial: packed snow with drifts of fresh deep snow in it
+        _paint(rng, classes, "dirt", 0.10, blob)
+        _paint(rng, classes, "snow", 0.45, 1.5 * blob)
+        _paint(rng, classes, "deepsnow", 0.15, blob)
         _place(rng, obstacles, _tree(rng), int(10 * area), inner, keep_clear)
         _place(rng, obstacles, _rock(rng), int(8 * area), inner, keep_clear)
     elif name == "urban":

@@ -18,6 +18,26 @@ with the per-class parameters of settings.TerrainPhysics:
        F_i = -N_i * rolling_resistance_c * v_i / (|v_i| + 0.01 m/s),   N_i = m g / 4,
    and on tall grass the stems drag the chassis: F = -m g * vegetation_resistance * v / |v|.
 
+3. Sinkage in a deep layer (classes with settings.DeepLayer: deep snow), where no firm base
+   bounds it. Each wheel i carries a sinkage state z_i. Its equilibrium is Bekker's rigid-wheel
+   sinkage (Bekker 1969; Wong, Theory of Ground Vehicles, eq. 2.53) with the exponent growing
+   with slip as Ding et al. (2011) fit it:
+       z_eq = (3 W_i / ((3 - n_s) (k_c + b k_phi) sqrt(D)))^(2 / (2 n_s + 1)),   n_s = n + n_1 s_i,
+   for wheel load W_i, width b and diameter D. The soil is cut as the rim turns, so z_i goes to
+   z_eq over one contact chord l = sqrt(D z) of rim travel, and a wheel spinning in place keeps
+   digging; a wheel rises out of its rut (z_eq < z_i, or firm ground) only as it moves on:
+       dz_i/dt = (z_eq - z_i) |omega_i r| / l   (z_eq > z_i),   (z_eq - z_i) |v_i| / l   otherwise.
+   The compaction resistance of the rut (Bekker) replaces the lumped rolling resistance:
+       R_i = (k_c + b k_phi) z_i^(n+1) / (n + 1).
+   Past the ground clearance c the belly bears (high-centring): sunk h = mean(z_i) - c into the
+   layer, it carries F_b = min(m g, A (k_c / w + k_phi) h^n) of the weight (belly area A, width w)
+   and drags friction_c F_b + w (k_c / w + k_phi) h^(n+1) / (n + 1); the wheels keep the rest of
+   the load, and their friction (the coefficient MuJoCo multiplies by the full normal force) is
+   scaled by that share. The robot is `trapped` while the belly carries half its weight or more.
+   Sinkage is a state of the model, not of the geometry: the bodies stay on the surface, so the
+   camera does not drop into the snow; the model does not remember ruts, so a wheel reversing
+   along its own meets the same resistance as fresh snow.
+
 The wheels are velocity actuators with a torque limit (wheel_velocity_gain, wheel_torque_limit) and
 a ramp (max_acceleration), so on soft ground they keep turning at the commanded rate while the
 robot moves at the slip where the mobilized traction equals the resistance:
@@ -25,7 +45,7 @@ robot moves at the slip where the mobilized traction equals the resistance:
 which does not depend on the commanded speed (as drawbar pull versus slip in terramechanics).
 Turning scrubs the wheels sideways against the same friction and resistance, so yaw rate suffers
 most on soft ground. Defaults at 1 m/s straight (`wayfast bench sim` measures them): grass and dirt
-~0.96, snow ~0.28, mud ~0.25, sand ~0.63, tall grass ~0.83; trees, rocks, walls and buildings are
+~0.96, snow ~0.28, mud ~0.25, sand ~0.63, tall grass ~0.83, deep snow 0 (trapped within seconds); trees, rocks, walls and buildings are
 solid geoms the robot stops against. Wheel contacts are soft at first touch (model.WHEEL_SOLIMP),
 ~4 mm of penetration that reads as sinkage and keeps sliding wheels from chattering.
 
@@ -61,6 +81,8 @@ ROLLING_SMOOTHING = 0.01  # m/s: below this the resistance fades out instead of 
 SLIP_SPEED_FLOOR = 0.05  # m/s: slip is measured against at least this speed
 MIN_MOBILIZATION = 0.05  # share of the friction available at zero slip
 MIN_COMMAND = 0.05  # |v| (m/s) or |omega| (rad/s) below which traction is reported as 1
+MIN_CHORD_SINKAGE = 1e-3  # m: the contact chord of a wheel just touching the layer
+TRAPPED_BELLY_SHARE = 0.5  # trapped while the belly carries this share of the weight or more
 
 
 def rotation_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
@@ -79,6 +101,7 @@ class EpisodeState:
     stuck: bool = False
     progress_xy: tuple[float, float] = (0.0, 0.0)
     progress_time: float = 0.0
+    trapped: bool = False  # high-centred at some time in the episode
 
 
 class SimWorld:
@@ -127,6 +150,8 @@ class SimWorld:
         self._command = (0.0, 0.0)
         self._wheel_target = np.zeros(4)
         d.ctrl[:] = 0.0
+        self._sinkage = [0.0] * 4
+        self._belly_load = 0.0
         mujoco.mj_forward(m, d)
         self._advance(s.settle_time)
         d.time = 0.0
@@ -165,6 +190,11 @@ class SimWorld:
         # Per-class physics tables, indexed by the class grid's values.
         self._phys = [(p.friction, p.shear_slip, p.rolling_resistance, p.vegetation_resistance)
                       for p in (s.terrain[c] for c in GROUND_CLASSES)]
+        self._deep = [s.terrain[c].deep for c in GROUND_CLASSES]
+        belly = m.geom("chassis")
+        self._clearance = s.vehicle.wheel_radius + float(belly.pos[2] - belly.size[2])
+        self._belly_width = 2.0 * float(belly.size[1])
+        self._belly_area = 4.0 * float(belly.size[0] * belly.size[1])
         self._grid_rows = self.scenario.classes.tolist()
         self._grid_n = len(self._grid_rows)
         self._truth_grid = self.scenario.traversability_grid(s.truth_map_resolution)
@@ -207,6 +237,7 @@ class SimWorld:
         """Advance the physics by `duration` sim seconds (whole timesteps) and update the episode."""
         self._advance(duration, track=True)
         self._update_stuck()
+        self.episode.trapped |= self.trapped()
 
     def _advance(self, duration: float, track: bool = False) -> None:
         m, d = self.model, self.data
@@ -244,10 +275,14 @@ class SimWorld:
         cx, cy, cz = d.xpos[self._chassis].tolist()
         wheel_pos = d.xpos[self._wheel_bodies].tolist()
         spins = d.qvel[self._wheel_qvel].tolist()
-        radius = self.settings.vehicle.wheel_radius
-        load = self._robot_mass * GRAVITY / 4.0
+        rob = self.settings.vehicle
+        radius, dt = rob.wheel_radius, self.model.opt.timestep
+        weight = self._robot_mass * abs(float(self.model.opt.gravity[2]))
+        load = (weight - self._belly_load) / 4.0
+        share = load / (weight / 4.0) if weight > 0 else 1.0
         friction = [0.0] * 4
         forces = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+        sinkage = self._sinkage
         for i, ((px, py, pz), spin) in enumerate(zip(wheel_pos, spins)):
             ax, ay, az = px - cx, py - cy, pz - cz
             vx = qv[0] + wy * az - wz * ay
@@ -257,20 +292,51 @@ class SimWorld:
             slip_lat = -vx * hy + vy * hx
             speed = math.hypot(vx, vy)
             slip = math.hypot(slip_long, slip_lat) / max(abs(surface), speed, SLIP_SPEED_FLOOR)
-            phys = self._phys[self._ground_class(px, py)]
+            cls = self._ground_class(px, py)
+            phys = self._phys[cls]
             mobilized = MIN_MOBILIZATION + (1.0 - MIN_MOBILIZATION) * (1.0 - math.exp(-slip / phys[1]))
-            friction[i] = phys[0] * mobilized
+            friction[i] = phys[0] * mobilized * share
             if pz < radius + 0.02:  # in contact with the ground
-                scale = -load * phys[2] / (speed + ROLLING_SMOOTHING)
+                resistance = load * phys[2]
+                sinkage[i], rut = self._sink(self._deep[cls], sinkage[i], load, min(slip, 1.0), abs(surface), speed, dt)
+                scale = -(resistance + rut) / (speed + ROLLING_SMOOTHING)
                 forces[i] = [vx * scale, vy * scale]
         self.model.geom_friction[self._wheel_geoms, 0] = friction
         d.xfrc_applied[self._wheel_bodies, 0:2] = forces
-        veg = self._phys[self._ground_class(cx, cy)][3]
-        if veg > 0:
-            scale = -self._robot_mass * GRAVITY * veg / (math.hypot(qv[0], qv[1]) + ROLLING_SMOOTHING)
+        chassis_class = self._ground_class(cx, cy)
+        drag = weight * self._phys[chassis_class][3] + self._belly(chassis_class, sum(sinkage) / 4.0, weight)
+        if drag > 0:
+            scale = -drag / (math.hypot(qv[0], qv[1]) + ROLLING_SMOOTHING)
             d.xfrc_applied[self._chassis, 0:2] = (qv[0] * scale, qv[1] * scale)
         else:
             d.xfrc_applied[self._chassis, 0:2] = 0.0
+
+    def _sink(self, deep, z: float, load: float, slip: float, rim_speed: float, speed: float,
+              dt: float) -> tuple[float, float]:
+        """One wheel's next sinkage and its rut's compaction resistance (N): item 3 of the docstring."""
+        rob = self.settings.vehicle
+        diameter = 2.0 * rob.wheel_radius
+        z_eq, bk = 0.0, 0.0
+        if deep is not None:
+            n_s = deep.n + deep.slip_exponent * slip
+            bk = deep.k_c + rob.wheel_width * deep.k_phi
+            z_eq = min(diameter, (3.0 * load / ((3.0 - n_s) * bk * math.sqrt(diameter))) ** (2.0 / (2.0 * n_s + 1.0)))
+        elif z == 0.0:
+            return 0.0, 0.0
+        chord = math.sqrt(diameter * max(z, z_eq, MIN_CHORD_SINKAGE))
+        rate = rim_speed if z_eq > z else speed
+        z += (z_eq - z) * min(1.0, rate * dt / chord)
+        return z, 0.0 if deep is None else bk * z ** (deep.n + 1.0) / (deep.n + 1.0)
+
+    def _belly(self, chassis_class: int, mean_sinkage: float, weight: float) -> float:
+        """The drag (N) of a belly sunk into a deep layer; sets the share of the weight it carries."""
+        deep, sunk = self._deep[chassis_class], mean_sinkage - self._clearance
+        if deep is None or sunk <= 0.0:
+            self._belly_load = 0.0
+            return 0.0
+        k = deep.k_c / self._belly_width + deep.k_phi
+        self._belly_load = min(weight, self._belly_area * k * sunk ** deep.n)
+        return self._phys[chassis_class][0] * self._belly_load + self._belly_width * k * sunk ** (deep.n + 1.0) / (deep.n + 1.0)
 
     def _track_contacts(self) -> None:
         d = self.data
@@ -324,6 +390,14 @@ class SimWorld:
     def T_world_base(self) -> np.ndarray:
         p = self.pose()
         return pose_to_matrix(p.x, p.y, p.yaw, z=p.z, roll=p.roll, pitch=p.pitch)
+
+    def sinkage(self) -> float:
+        """Mean sinkage of the four wheels (m): 0 except in a deep layer (docstring, item 3)."""
+        return sum(self._sinkage) / 4.0
+
+    def trapped(self) -> bool:
+        """High-centred: the belly bears on the ground and carries half the weight or more."""
+        return self._belly_load >= TRAPPED_BELLY_SHARE * self._robot_mass * abs(float(self.model.opt.gravity[2]))
 
     def terrain_under(self) -> str:
         p = self.pose()

@@ -61,6 +61,10 @@ def test_bench_writes_its_json(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     result = json.loads(path.read_text())
-    assert set(result["traction"]) == {"grass", "dirt", "snow", "mud", "sand", "tallgrass", "tree"}
+    grounds = {"grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow"}
+    assert set(result["traction"]) == grounds | {"tree"}
     assert result["traction"]["grass"] > 0.9 and result["traction"]["snow"] < 0.4 and result["traction"]["tree"] < 0.1
+    assert set(result["trapped"]) == set(result["slope"]) == grounds
+    assert result["trapped"]["deepsnow"] and not any(trapped for g, trapped in result["trapped"].items() if g != "deepsnow")
+    assert result["slope"]["grass"]["10"] > 0.9 and result["slope"]["snow"]["10"] < 0.05
     assert result["rtf"] > 0

@@ -11,7 +11,7 @@ from common import keys as K
 from common.codec import decode, encode, encoding_for
 from common.config import ZenohSettings
 from common.messages import (Clock, CmdVel, EpisodeReply, EpisodeRequest, GnssFix, Imu, Pose3, RgbdFrame, SimFault,
-                             SimFaultReply, TraversabilityMap, TruthPose, TruthTraction, WheelSpeeds)
+                             SimFaultReply, TraversabilityMap, TruthPose, TruthTerrain, TruthTraction, WheelSpeeds)
 from common.node import Node, QueryError, query
 from common.session import open_session
 from common.testing import connect_zenoh, free_port, listen_zenoh
@@ -204,4 +204,28 @@ def test_faults_through_the_queryable_reach_what_the_sim_publishes(sim):
             query(client, keys(K.SIM_FAULT), SimFault.model_construct(kind="meteor", duration_s=1.0,
                                                                         magnitude=None), SimFaultReply)
     finally:
+        rec.close()
+
+
+def test_truth_and_the_episode_say_when_the_robot_is_trapped(sim):
+    """Driven into deep snow, the robot high-centres: truth/terrain carries its sinkage and `trapped`,
+    and the episode's status keeps that it was trapped."""
+    service, client = sim(fast=True, render=False, scenario="uniform:deepsnow", seed=0)
+    keys = K.Keys(ROBOT)
+    rec = Recorder(client, {K.TRUTH_TERRAIN: TruthTerrain})
+    pub = client.declare_publisher(keys(K.CMD_VEL), encoding=zenoh.Encoding(encoding_for(CmdVel)))
+    try:
+        assert wait_for(lambda: K.TRUTH_TERRAIN in rec.last)
+        first = rec.last[K.TRUTH_TERRAIN]
+        assert first.terrain == "deepsnow" and not first.trapped
+        assert not query(client, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply).trapped
+
+        def trapped():
+            pub.put(encode(CmdVel(v=1.0, omega=0.0)))
+            return rec.last[K.TRUTH_TERRAIN].trapped
+        assert wait_for(trapped, timeout=20)
+        assert rec.last[K.TRUTH_TERRAIN].sinkage > 0.06
+        assert query(client, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply).trapped
+    finally:
+        pub.undeclare()
         rec.close()

@@ -21,8 +21,9 @@ def test_scenarios_hold_their_terrain():
     assert (make_scenario("tallgrass", 3).classes == GROUND_CLASSES.index("tallgrass")).mean() > 0.2
     assert any(o.kind == "building" for o in make_scenario("urban", 3).obstacles)
     assert sum(o.kind == "tree" for o in make_scenario("forest", 3).obstacles) > 30
-    mixed = make_scenario("mixed", 3)
-    assert set(np.unique(mixed.classes)) == set(range(len(GROUND_CLASSES)))
+    assert (make_scenario("drifts", 3).classes == GROUND_CLASSES.index("deepsnow")).mean() > 0.1
+    mixed = make_scenario("mixed", 3)  # every class but deep snow, which only the drifts have
+    assert set(np.unique(mixed.classes)) == set(range(len(GROUND_CLASSES))) - {GROUND_CLASSES.index("deepsnow")}
 
 
 def test_terrain_lookup_and_truth_grid_agree():

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from common.messages import Pose3
-from services.sim.settings import SimSettings
+from services.sim.bench import RUN_UP_M, TRAP_WINDOW_S, incline, run_in, speed_ratio
+from services.sim.settings import DeepLayer, SimSettings
 from services.sim.terrain import GROUND_CLASSES, NOMINAL_MU, Obstacle, make_scenario
 from services.sim.world import SimWorld
 
@@ -158,3 +159,49 @@ def test_terrain_parameters_are_settings_and_drive_the_physics():
     assert steady_speed(SimWorld("uniform:snow", 0, firm_snow)) > 0.9
     with pytest.raises(ValueError, match="unknown ground class"):
         SimSettings(terrain={"lava": {"friction": 0.1}})
+
+
+def test_deep_snow_traps_a_robot_driven_in_at_full_speed_and_grass_does_not(settings):
+    """Driven in from firm ground at 1 m/s, the robot sinks past its clearance in deep snow, the belly
+    takes its weight and it stays there; on grass the same run goes on."""
+    for ground, trapped in (("deepsnow", True), ("grass", False)):
+        world = SimWorld(run_in(ground, settings), 0, settings)
+        entry = world.pose().x + RUN_UP_M
+        world.apply_command(1.0, 0.0)
+        world.step(RUN_UP_M + TRAP_WINDOW_S)
+        assert world.episode.trapped is trapped and world.trapped() is trapped, ground
+        if trapped:
+            assert world.pose().x < entry + 0.5 and world.sinkage() > world._clearance
+            assert world.traction()[0] < 0.05
+            world.apply_command(-0.5, 0.0)  # high-centred, the wheels carry too little to back out
+            world.step(5.0)
+            assert world.trapped()
+        else:
+            assert world.pose().x > entry + 8.0 and world.sinkage() == 0.0
+
+
+def test_slip_sinkage_decides_whether_a_deep_layer_traps(settings):
+    """A stiffer deep layer whose static sinkage (~4 cm) is under the 6 cm clearance: without the slip
+    term the robot creeps on above it; with it, the slipping wheels dig to the belly."""
+    sunk = {}
+    for slip_exponent in (0.0, 0.5):
+        layer = DeepLayer(n=1.6, k_c=4370.0, k_phi=3.3e6, slip_exponent=slip_exponent)
+        world = SimWorld("uniform:deepsnow", 0, settings.model_copy(
+            update={"terrain": SimSettings(terrain={"deepsnow": {"deep": layer}}).terrain}))
+        world.apply_command(1.0, 0.0)
+        world.step(10.0)
+        sunk[slip_exponent] = (world.sinkage(), world.episode.trapped)
+    assert sunk[0.0][0] < 0.05 and not sunk[0.0][1]
+    assert sunk[0.5][0] > 0.06 and sunk[0.5][1]
+    with pytest.raises(ValueError, match="below 3"):
+        DeepLayer(n=2.6, k_c=0.0, k_phi=1.0, slip_exponent=0.5)
+
+
+def test_a_firm_slope_is_climbed_and_the_same_slope_in_snow_is_not(settings):
+    for ground, climbs in (("grass", True), ("dirt", True), ("snow", False), ("mud", False)):
+        world = SimWorld(f"uniform:{ground}", 0, settings)
+        incline(world, 10.0)
+        ratio = speed_ratio(world)
+        assert (ratio > 0.9) if climbs else (ratio < 0.05), (ground, ratio)
+        incline(world, 0.0)
+        assert speed_ratio(world) == pytest.approx(NOMINAL_MU[ground], abs=0.05)
