@@ -73,14 +73,16 @@ def _entry(threads: int, cores: Optional[tuple[int, ...]] = None, nice: int = 0)
 #   thread. The controller keeps 1 thread for the same reason (K=4096 MPPI beside TravNet in
 #   another process: ~20 ms on 1 thread, 78-117 ms on 2, `bench mppi`'s contended figures).
 #   Pinning perception to a core of its own would leave the sim, estimator and controller one core
-#   between them. The gateway (the operator's view, not in the robot's loop) yields to everything.
+#   between them. The gateway (the operator's view, not in the robot's loop) yields to everything, and
+#   the online learner (services/learner/node.py) to everything and the gateway.
 # - 4 cores: perception's 2 threads get cores 2-3 to themselves, the controller core 1, the rest 0-1.
 # - 8+ cores: perception 4 threads on 4-7, the controller 2 on 2-3, the rest on 0-1.
 DEFAULTS: dict[int, dict[str, CpuBudget]] = {
-    2: {"perception": _entry(1), "gateway": _entry(1, nice=10)},
-    4: {"perception": _entry(2, (2, 3)), "controller": _entry(1, (1,)), "gateway": _entry(1, (0, 1), nice=10)},
+    2: {"perception": _entry(1), "gateway": _entry(1, nice=10), "learner": _entry(1, nice=19)},
+    4: {"perception": _entry(2, (2, 3)), "controller": _entry(1, (1,)), "gateway": _entry(1, (0, 1), nice=10),
+        "learner": _entry(1, (0, 1), nice=19)},
     8: {"perception": _entry(4, (4, 5, 6, 7)), "controller": _entry(2, (2, 3)),
-        "gateway": _entry(1, (0, 1), nice=10)},
+        "gateway": _entry(1, (0, 1), nice=10), "learner": _entry(2, (0, 1), nice=10)},
 }
 # Services without an entry (sim, estimator, router, ros2, tools): one thread, anywhere, or on 0-1.
 FALLBACK = {2: _entry(1), 4: _entry(1, (0, 1)), 8: _entry(1, (0, 1))}

@@ -312,6 +312,56 @@ class ModelReply(Message):
     models: list[ModelInfo] = Field(default_factory=list)
 
 
+# ---------------------------------------------------------------- learner (services/learner/node.py)
+class LearnerRound(Strict):
+    """One round of fine-tuning: the candidate's and the running model's masked MAE on the same
+    held-back recent frames, and whether the candidate was pushed."""
+
+    stamp: float
+    masked_mae: float
+    parent_masked_mae: float
+    frames: int
+    val_frames: int
+    pushed: Optional[str] = None  # the name it was pushed under
+    stopped: bool = False  # paused or shut down midway: no candidate
+
+
+class LearnerPush(Strict):
+    name: str
+    stamp: float
+    bytes: int
+    masked_mae: float
+    parent_masked_mae: float
+    parent: str
+
+
+@message("wayfast.LearnerStatus")
+class LearnerStatus(Message):
+    state: Literal["collecting", "training", "paused", "stopped"]
+    model: str  # what the learner fine-tunes from: what it pushed last, or the model it started from
+    frames: int = 0  # training frames in the buffer
+    val_frames: int = 0  # held-back frames
+    capacity: int = 0
+    labelled: int = 0  # frames labelled since the buffer was made
+    rounds: list[LearnerRound] = Field(default_factory=list)  # the last ones, oldest first
+    pushes: list[LearnerPush] = Field(default_factory=list)  # what is live now is the last
+    push_failures: int = 0
+    detail: str = ""  # the last failure, for a person
+
+
+@message("wayfast.LearnerRequest")
+class LearnerRequest(Message):
+    action: Literal["status", "pause", "resume", "rollback"]
+    client: str = ""
+
+
+@message("wayfast.LearnerReply")
+class LearnerReply(Message):
+    ok: bool
+    error: str = ""
+    status: Optional[LearnerStatus] = None
+
+
 # ---------------------------------------------------------------- infrastructure
 @message("wayfast.Clock")
 class Clock(Message):

@@ -4,9 +4,10 @@ The stack runs as in the sim profile (deploy.launcher.Launcher), one stack per w
 stack is already running. Episodes follow each other without resets (sim time and the estimator's
 track run on) and alternate between
 - errands: a random goal 6-15 m away, and
-- exploration, as a person with a joystick would: straight across a nearby patch of snow, mud, sand
-  or tall grass, or into an obstacle (tree, rock, wall or building), the border wall included (recorded pushing against it, then
-  backing off unrecorded); every kind keeps its share of exploration (EXPLORE_SHARE).
+- exploration, as a person with a joystick would: straight across a nearby patch of snow, mud, sand,
+  tall grass or deep snow, or into an obstacle (tree, rock, wall or building), the border wall included (recorded pushing against it, then
+  backing off unrecorded); every kind keeps its share of exploration (EXPLORE_SHARE). A robot trapped
+  in deep snow stays there: the next episode resets the sim instead.
 Driver `controller`: MPPI drives (errands with the geometric or blind model, exploration with blind,
 so it goes through patches instead of around them); `teleop`: collect itself steers straight at
 each goal from the estimator's pose; `auto`: the controller when it is up.
@@ -43,7 +44,7 @@ from services.learner.recording import RecordingWriter
 from services.learner.settings import CollectSettings
 from services.sim.terrain import GROUND_CLASSES, make_scenario
 
-HARD_GROUND = ("snow", "mud", "sand", "tallgrass")
+HARD_GROUND = ("snow", "mud", "sand", "tallgrass", "deepsnow")
 SOLID = ("tree", "rock", "wall", "building")
 # Share of exploration episodes per kind: mostly low-traction ground (what geometry cannot see), and
 # enough bumps into each kind of obstacle that the network learns them all.
@@ -263,8 +264,11 @@ def teleop_command(state: State, goal: tuple[float, float], s: CollectSettings) 
 
 
 def run_episode(session, keys: K.Keys, watch: SimClockWatch, plan: EpisodePlan, scenario: str, seed: int,
-                path: Path, s: CollectSettings, bar: tqdm, teleop: bool = False, reset: bool = False) -> tuple[float, int]:
-    """One recorded episode, from a reset at the plan's start or from where the robot is.
+                path: Path, s: CollectSettings, bar: tqdm, teleop: bool = False,
+                reset: bool = False) -> tuple[float, int, bool]:
+    """One recorded episode, from a reset at the plan's start or from where the robot is; returns the sim
+    seconds driven, the frames recorded and whether the robot was trapped (it cannot drive out: the next
+    episode resets).
 
     Returns (sim seconds driven, frames recorded)."""
     from deploy.mission import use_model
@@ -329,7 +333,8 @@ def run_episode(session, keys: K.Keys, watch: SimClockWatch, plan: EpisodePlan, 
         cmd.undeclare()
     else:
         query(session, keys(K.GOAL), GoalRequest(action="cancel", client="collect"), GoalReply)
-    return driven, recorder.frames
+    trapped = query(session, keys(K.SIM_EPISODE), EpisodeRequest(action="status"), EpisodeReply).trapped
+    return driven, recorder.frames, trapped
 
 
 class Teleop:
@@ -471,8 +476,7 @@ def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_fir
             plan = plan_episode(scenario, rng, rng.random() < s.explore_fraction, s.model, origin=here,
                                 explored=explored)
             path = out / f"{s.scenario}-s{seed}-e{episode:03d}-{plan.kind.replace(':', '-')}.mcap"
-            took, frames = run_episode(session, keys, watch, plan, s.scenario, seed, path, s, bar, teleop, reset)
-            reset = False
+            took, frames, reset = run_episode(session, keys, watch, plan, s.scenario, seed, path, s, bar, teleop, reset)
             driven += took
             episode += 1
             if frames < 4:

@@ -9,3 +9,8 @@ zenoh:
 services: [router, sim, estimator, perception, controller]
 router:
   zenoh: {mode: router, listen: ["tcp/0.0.0.0:7447"], connect: []}
+# The online learner (services/learner/node.py) is not started by default: `wayfast up --profile robot
+# --only router,...,learner` adds it. It runs where the camera is, so frames never cross the field link.
+learner:
+  model: default  # what perception starts with; the learner fine-tunes from it and from what it pushes
+  buffer_dir: ~/.local/share/wayfast/learner

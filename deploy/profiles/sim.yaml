@@ -19,3 +19,8 @@ perception:
   device: auto
 # Threads, cores and nice level of each service come from common.cpu.DEFAULTS by this machine's core
 # count; a section's `cpu: {threads: 2, cores: [1], nice: 5}` overrides them.
+# The online learner (services/learner/node.py) is not started by default: `wayfast up --profile sim
+# --only router,...,learner` adds it. It runs where the camera is, so frames never cross the field link.
+learner:
+  model: default  # what perception starts with; the learner fine-tunes from it and from what it pushes
+  buffer_dir: ~/.local/share/wayfast/learner

@@ -1,5 +1,6 @@
 """`wayfast dataset build | train | quantize`: self-supervised learning of TravNet from recordings
-(`wayfast collect | eval | learn`, which drive the sim, are deploy/learn.py's)."""
+(`wayfast collect | eval | learn`, which drive the sim, are deploy/learn.py's); `wayfast learner
+status | pause | resume | rollback`: the online learner of a running robot, over Zenoh."""
 from __future__ import annotations
 
 import argparse
@@ -41,6 +42,20 @@ def register(commands, benches) -> None:
     q.add_argument("--threads", type=int, default=2)
     q.add_argument("-o", "--out", required=True, help="checkpoint to write (may be MODEL itself)")
     q.set_defaults(func=cmd_quantize)
+
+    learner = commands.add_parser("learner", help="the online learner of a running robot: its state, pause, resume, "
+                                  "roll back its last push")
+    actions = learner.add_subparsers(dest="learner_action", required=True, metavar="ACTION")
+    for name, help_text in (("status", "buffer, rounds (candidate against running model) and pushes"),
+                            ("pause", "no new round; a round under way stops"), ("resume", "rounds again"),
+                            ("rollback", "serve again the model before the learner's last push")):
+        p = actions.add_parser(name, help=help_text)
+        from common.cli_options import add_network_args
+
+        add_network_args(p)
+        p.add_argument("--timeout", type=float, default=90.0, help="seconds to wait for the reply")
+        p.add_argument("--json", dest="json_path", help="also write the status as JSON")
+        p.set_defaults(func=cmd_learner)
 
 
 def add_train_args(p: argparse.ArgumentParser) -> None:
@@ -157,3 +172,48 @@ def cmd_quantize(args) -> int:
           f"{record['masked_mae_float32']:.4f} (delta {record['mae_delta']:+.4f}) on "
           f"{record['validation']['frames']} validation frames; calibrated on {record['calibration']['frames']}")
     return 0
+
+
+def cmd_learner(args) -> int:
+    import getpass
+    import json
+    import socket
+
+    from common import keys as K
+    from common.cli_options import open_client
+    from common.messages import LearnerReply, LearnerRequest
+    from common.node import QueryError, query
+
+    session, keys, _ = open_client(args)
+    try:
+        reply = query(session, keys(K.LEARNER_CONTROL), LearnerRequest(action=args.learner_action,
+                      client=f"{getpass.getuser()}@{socket.gethostname()}"), LearnerReply, timeout=args.timeout)
+    except QueryError as exc:
+        print(f"no learner answered: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        session.close()
+    if reply.status is not None:
+        print_learner(reply.status)
+        if args.json_path:
+            Path(args.json_path).write_text(json.dumps(reply.status.model_dump(mode="json", exclude={"header"}), indent=1))
+    if not reply.ok:
+        print(f"{args.learner_action} refused: {reply.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def print_learner(st) -> None:
+    print(f"learner {st.state}, fine-tuning from {st.model}; buffer {st.frames} + {st.val_frames} held back "
+          f"of {st.capacity} ({st.labelled} labelled); {len(st.pushes)} push(es), {st.push_failures} failed")
+    if st.detail:
+        print(f"  last problem: {st.detail}")
+    for r in st.rounds[-10:]:
+        if r.stopped:
+            print(f"  round at {r.stamp:9.1f} s: stopped before it ended")
+        else:
+            print(f"  round at {r.stamp:9.1f} s: candidate {r.masked_mae:.4f} against {r.parent_masked_mae:.4f} "
+                  f"on {r.val_frames} held-back frames ({r.frames} trained on){'  -> ' + r.pushed if r.pushed else ''}")
+    for p in st.pushes:
+        print(f"  pushed {p.name} at {p.stamp:.1f} s ({p.bytes / 1e6:.1f} MB), {p.masked_mae:.4f} against "
+              f"{p.parent_masked_mae:.4f} for {p.parent}")

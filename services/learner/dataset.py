@@ -66,6 +66,20 @@ def write_frame(folder: Path, frame_id: str, frame: RgbdFrame, label: FrameLabel
                         depth_scale=np.float64(frame.depth_scale))
 
 
+def frame_entry(frame_id: str, recording_name: str, frame: RgbdFrame, label: FrameLabel) -> dict:
+    """A frame's line in the manifest: where it came from, its pose and camera, its label's statistics."""
+    return {"id": frame_id, "recording": recording_name, "stamp": frame.stamp, "pose": label.pose,
+            "camera": frame.camera.model_dump(), "T_base_camera": np.asarray(frame.T_base_camera).round(6).tolist(),
+            **label.stats()}
+
+
+def manifest_of(entries: list[dict], settings: DatasetSettings) -> dict:
+    histogram = np.sum([e["mu_histogram"] for e in entries], axis=0).tolist() if entries else []
+    return {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": settings.model_dump(),
+            "recordings": sorted({e["recording"] for e in entries}), "frames": entries,
+            "mu_histogram": histogram, "labeled_pixels": int(sum(e["labeled_pixels"] for e in entries))}
+
+
 def read_frame(folder: str | os.PathLike, frame_id: str) -> dict[str, np.ndarray]:
     """rgb uint8 [H, W, 3], depth_m float32, mu, nu float32, mask bool."""
     folder = Path(folder)
@@ -141,16 +155,10 @@ def build(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
                 continue
             frame_id = f"{index:03d}_{n:05d}"
             write_frame(frames_dir, frame_id, frame, label)
-            entries.append({"id": frame_id, "recording": path.stem, "stamp": frame.stamp, "pose": label.pose,
-                            "camera": frame.camera.model_dump(),
-                            "T_base_camera": np.asarray(frame.T_base_camera).round(6).tolist(), **stats})
+            entries.append(frame_entry(frame_id, path.stem, frame, label))
             if len(previews) < settings.preview_frames and n % 3 == 0:
                 previews.append((frame_id, frame, label))
-    histogram = np.sum([e["mu_histogram"] for e in entries], axis=0).tolist() if entries else []
-    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "settings": settings.model_dump(),
-                "recordings": sorted({e["recording"] for e in entries}), "frames": entries,
-                "mu_histogram": histogram, "labeled_pixels": int(sum(e["labeled_pixels"] for e in entries)),
-                "skipped": skipped, "unreadable": unreadable}
+    manifest = manifest_of(entries, settings) | {"skipped": skipped, "unreadable": unreadable}
     tmp = out / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, out / MANIFEST)

@@ -1,9 +1,11 @@
 """Every tunable of the learning pipeline, one pydantic class per step (defaults = the paper's settings)."""
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Optional
 
 from pydantic import BaseModel, Field
+
+from common.config import ServiceSettings
 
 
 class LabelSettings(BaseModel):
@@ -58,6 +60,21 @@ class TrainSettings(BaseModel):
     init: str | None = None  # a TravNet checkpoint to start from (fine-tuning on new data); same variant and outputs
 
 
+class OnlineTrainSettings(BaseModel):
+    """One round of the learner's fine-tuning (services/learner/finetune.py): a few steps, small frames,
+    so a round fits beside the stack on the robot's CPU."""
+
+    steps: int = Field(20, ge=1)
+    batch_size: int = Field(8, ge=1)
+    replay_share: float = Field(0.25, ge=0, lt=1)  # of each batch, from the replay dataset when there is one
+    lr: float = Field(3e-5, gt=0)
+    weight_decay: float = Field(1e-5, ge=0)
+    width: int = Field(212, ge=16)
+    height: int = Field(120, ge=16)
+    n_bins: int = Field(5, ge=2)
+    half: bool = True
+
+
 class CollectSettings(BaseModel):
     scenario: str = "mixed"
     minutes: float = Field(10.0, gt=0)  # sim minutes of driving
@@ -78,3 +95,25 @@ class CollectSettings(BaseModel):
     realtime_factor: float = Field(1.0, gt=0)
     startup_timeout_s: float = Field(120.0, gt=0)
     seed: int = 0
+
+
+class LearnerSettings(ServiceSettings):
+    """The online learner service (services/learner/node.py)."""
+
+    model: str = "default"  # the checkpoint it starts from: what perception serves at start
+    buffer_dir: str = "~/.local/share/wayfast/learner"  # labelled frames and pushed models; kept across runs
+    buffer_frames: int = Field(1000, ge=10)  # at most this many labelled frames on disk
+    val_every: int = Field(5, ge=2)  # every this many frames is held back for validation
+    replay: Optional[str] = None  # a dataset folder like the start model's training data, mixed into each batch
+    dataset: DatasetSettings = Field(default_factory=DatasetSettings)  # labels and frame rate, as `dataset build`
+    train: OnlineTrainSettings = Field(default_factory=OnlineTrainSettings)
+    min_train_frames: int = Field(40, ge=1)  # no round before the buffer holds this many
+    min_val_frames: int = Field(10, ge=1)
+    new_frames_per_round: int = Field(10, ge=1)  # a round waits for this many new frames since the last
+    min_improvement: float = Field(0.002, ge=0)  # masked MAE a candidate must gain over the running model
+    round_period_s: float = Field(5.0, gt=0)  # wall seconds between checks for a round
+    push_timeout_s: float = Field(60.0, gt=0)
+    keep_models: int = Field(5, ge=1)  # pushed models kept on disk for rollback
+    queue_frames: int = Field(8, ge=1)  # frames waiting for the labelling thread before new ones are dropped
+    start_paused: bool = False
+    status_period_s: float = Field(1.0, gt=0)

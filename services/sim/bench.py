@@ -20,7 +20,6 @@ TURN_RATE = 0.5  # rad/s, with 0.5 m/s forward, for the yaw-rate ratio
 SLOPES_DEG = (0, 5, 10, 15, 20)
 RUN_UP_M = 2.0  # firm ground before the class, so the robot drives in at speed
 TRAP_WINDOW_S = 10.0
-GRAVITY = 9.81
 
 
 def speed_ratio(world: SimWorld, v: float = COMMAND_SPEED, settle: float = SETTLE_S, window: float = WINDOW_S) -> float:
@@ -46,8 +45,8 @@ def incline(world: SimWorld, degrees: float) -> None:
     """Make the world a uniform slope rising along +x by rotating gravity (exact for a plane), then
     restart the episode so the robot settles on it. Only the physics sees the slope: pose, IMU
     and camera stay level."""
-    theta = math.radians(degrees)
-    world.model.opt.gravity[:] = (-GRAVITY * math.sin(theta), 0.0, -GRAVITY * math.cos(theta))
+    theta, g = math.radians(degrees), float(np.linalg.norm(world.model.opt.gravity))
+    world.model.opt.gravity[:] = (-g * math.sin(theta), 0.0, -g * math.cos(theta))
     world.reset()
 
 

@@ -20,8 +20,10 @@ with the per-class parameters of settings.TerrainPhysics:
 
 3. Sinkage in a deep layer (classes with settings.DeepLayer: deep snow), where no firm base
    bounds it. Each wheel i carries a sinkage state z_i. Its equilibrium is Bekker's rigid-wheel
-   sinkage (Bekker 1969; Wong, Theory of Ground Vehicles, eq. 2.53) with the exponent growing
-   with slip as Ding et al. (2011) fit it:
+   sinkage (Bekker, Introduction to Terrain-Vehicle Systems, 1969; Wong, Theory of Ground
+   Vehicles, ch. 2), its exponent growing with slip as Ding et al. fit it ("Experimental study and
+   analysis on driving wheels' performance for planetary exploration rovers moving in deformable
+   soil", J. Terramechanics 48, 2011), at most the wheel's diameter:
        z_eq = (3 W_i / ((3 - n_s) (k_c + b k_phi) sqrt(D)))^(2 / (2 n_s + 1)),   n_s = n + n_1 s_i,
    for wheel load W_i, width b and diameter D. The soil is cut as the rim turns, so z_i goes to
    z_eq over one contact chord l = sqrt(D z) of rim travel, and a wheel spinning in place keeps
@@ -75,7 +77,6 @@ from services.sim.settings import SimSettings
 from services.sim.terrain import (CLASS_ID, GROUND_CLASSES, NO_CLASS, OBSTACLE_CLASSES, Scenario,
                                   make_scenario)
 
-GRAVITY = 9.81
 WHEELS = ("fl", "fr", "rl", "rr")
 ROLLING_SMOOTHING = 0.01  # m/s: below this the resistance fades out instead of chattering
 SLIP_SPEED_FLOOR = 0.05  # m/s: slip is measured against at least this speed

@@ -31,6 +31,18 @@ status = st.builds(m.GoalStatus, status=st.sampled_from(["idle", "active", "reac
 infos = st.builds(m.ModelInfo, name=text, kind=st.sampled_from(["builtin", "checkpoint"]),
                   card=st.dictionaries(text, st.integers(-2**63, 2**63 - 1) | text | finite, max_size=3))
 
+rounds = st.builds(m.LearnerRound, stamp=st.floats(0, 1e9), masked_mae=unit, parent_masked_mae=unit,
+                   frames=st.integers(0, 10**5), val_frames=st.integers(0, 10**5), pushed=st.none() | text,
+                   stopped=st.booleans())
+pushes = st.builds(m.LearnerPush, name=text, stamp=st.floats(0, 1e9), bytes=st.integers(0, 10**9), masked_mae=unit,
+                   parent_masked_mae=unit, parent=text)
+learner_status = st.builds(m.LearnerStatus, header=headers,
+                           state=st.sampled_from(["collecting", "training", "paused", "stopped"]), model=text,
+                           frames=st.integers(0, 10**5), val_frames=st.integers(0, 10**5),
+                           capacity=st.integers(0, 10**5), labelled=st.integers(0, 10**9),
+                           rounds=st.lists(rounds, max_size=3), pushes=st.lists(pushes, max_size=3),
+                           push_failures=st.integers(0, 100), detail=text)
+
 STRATEGIES = {
     m.GnssFix: st.builds(m.GnssFix, header=headers, position=arrays("float64", (3,)),
                          covariance=arrays("float64", (3, 3)), fix_quality=st.integers(0, 5)),
@@ -73,6 +85,11 @@ STRATEGIES = {
                               name=st.none() | text, checkpoint=st.none() | st.binary(max_size=64), client=text),
     m.ModelReply: st.builds(m.ModelReply, header=headers, ok=st.booleans(), error=text, active=st.none() | infos,
                             models=st.lists(infos, max_size=3)),
+    m.LearnerStatus: learner_status,
+    m.LearnerRequest: st.builds(m.LearnerRequest, header=headers,
+                                action=st.sampled_from(["status", "pause", "resume", "rollback"]), client=text),
+    m.LearnerReply: st.builds(m.LearnerReply, header=headers, ok=st.booleans(), error=text,
+                              status=st.none() | learner_status),
     m.Clock: st.builds(m.Clock, header=headers, time=st.floats(0, 1e9)),
     m.Diagnostics: st.builds(m.Diagnostics, header=headers, service=text,
                              status=st.sampled_from(["ok", "degraded", "error"]),
@@ -82,14 +99,15 @@ STRATEGIES = {
     m.TruthPose: st.builds(m.TruthPose, header=headers, pose=poses, v=finite, omega=finite),
     m.TruthTraction: st.builds(m.TruthTraction, header=headers, mu=unit, nu=unit, commanded_v=finite,
                                commanded_omega=finite),
-    m.TruthTerrain: st.builds(m.TruthTerrain, header=headers, terrain=text),
+    m.TruthTerrain: st.builds(m.TruthTerrain, header=headers, terrain=text, sinkage=st.floats(0, 1),
+                              trapped=st.booleans()),
     m.EpisodeRequest: st.builds(m.EpisodeRequest, header=headers, action=st.sampled_from(["reset", "status"]),
                                 scenario=st.none() | text, seed=st.none() | st.integers(0, 10**6),
                                 start=st.none() | poses, goal_x=st.none() | finite, goal_y=st.none() | finite),
     m.EpisodeReply: st.builds(m.EpisodeReply, header=headers, ok=st.booleans(), error=text, scenario=text,
                               seed=st.integers(0, 10**6), sim_time=st.floats(0, 1e6), start=st.none() | poses,
                               goal_x=st.none() | finite, goal_y=st.none() | finite, collisions=st.integers(0, 100),
-                              stuck=st.booleans(), world_size=st.floats(0, 1e3)),
+                              stuck=st.booleans(), trapped=st.booleans(), world_size=st.floats(0, 1e3)),
     m.SimFault: st.builds(m.SimFault, header=headers, kind=st.sampled_from(list(get_args(m.SimFaultKind))),
                           duration_s=st.floats(0, 3600), magnitude=st.none() | st.floats(0.01, 1000)),
     m.SimFaultReply: st.builds(m.SimFaultReply, header=headers, ok=st.booleans(), error=text,

@@ -1,0 +1,262 @@
+"""The learner service: TravNet learns while the robot drives, and the better model goes live.
+
+`sensors/rgbd` and `state` feed online.OnlineLabeler on a labelling thread; each labelled frame goes
+into the buffer on disk (online.FrameBuffer). Frames past `queue_frames` waiting for that thread are
+dropped and counted: the learner never holds the robot's inputs back. A training thread runs a round
+(finetune.finetune_round) once the buffer holds enough frames, and new ones since the last round, at
+the service's CPU budget (common/cpu.py: one thread, nice 19 on 2 to 7 cores, so the robot's own
+services keep their cores). A candidate that beats the running model by `min_improvement` on the
+held-back frames is pushed through `perception/model`: perception checks it and swaps it in one step,
+or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
+
+`learner/status` (every status_period_s and on every change) says what it does, with the recent
+rounds (the validation curve) and the pushes; `learner/control` takes status, pause (no new round,
+and a round under way stops), resume and rollback (push again the model before the last push, or the
+start model).
+"""
+from __future__ import annotations
+
+import queue
+import threading
+from collections import deque
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from common import cpu
+from common import keys as K
+from common.messages import (LearnerPush, LearnerReply, LearnerRequest, LearnerRound, LearnerStatus, ModelReply,
+                             ModelRequest, RgbdFrame, State)
+from common.node import Node, QueryError
+from common.traversability import checkpoint as ckpt
+from common.traversability.models import checkpoint_path
+from services.learner.finetune import finetune_round
+from services.learner.online import FrameBuffer, OnlineLabeler
+from services.learner.settings import LearnerSettings
+
+ROUNDS_SHOWN = 50  # rounds kept in the status: the validation curve the operator sees
+STATE_QUEUE = 2000  # states waiting for the labelling thread (50 Hz: 40 s) before new ones are dropped
+
+
+class LearnerService:
+    def __init__(self, node: Node):
+        self.node = node
+        s: LearnerSettings = node.settings
+        self.s = s
+        folder = Path(s.buffer_dir).expanduser()
+        self.buffer = FrameBuffer(folder / "buffer", s.buffer_frames, s.val_every, s.dataset)
+        self.models_dir = folder / "models"
+        self.models_dir.mkdir(parents=True, exist_ok=True)
+        self.labeler = OnlineLabeler(s.dataset)
+        start = checkpoint_path(s.model)
+        self._start = (ckpt.read(start), "default" if s.model == "default" else start.stem)
+        ckpt.load_bytes(self._start[0], source=str(start))  # a start model that cannot be used stops the service here
+        self._lock = threading.Lock()
+        self._parent = self._start
+        self._generation = 0  # bumped by every push and rollback: a round from an older parent is not pushed
+        self._pushes: list[LearnerPush] = []
+        self._rounds: deque[LearnerRound] = deque(maxlen=ROUNDS_SHOWN)
+        self._paused = s.start_paused
+        self._state = "paused" if self._paused else "collecting"
+        self._push_failures, self._detail = 0, ""
+        self._last_round_at = -1
+        self._queue: queue.Queue = queue.Queue()
+        self._frames_waiting = 0
+        self._perception_up = threading.Event()
+        self._pub = node.publisher(K.LEARNER_STATUS, LearnerStatus)
+        node.subscribe(K.RGBD, RgbdFrame, self._on_frame)
+        node.subscribe(K.STATE, State, self._on_state)
+        node.queryable(K.LEARNER_CONTROL, LearnerRequest, self._on_control)
+        node.watch_health("perception", lambda up: self._perception_up.set() if up else self._perception_up.clear())
+        node.thread(self._label_loop, name="label")
+        node.thread(self._train_loop, name="train")
+        node.every(s.status_period_s, self._publish, name="status", wall=True)
+
+    # ------------------------------------------------------------------ inputs
+    def _on_frame(self, frame: RgbdFrame) -> None:
+        with self._lock:
+            if self._frames_waiting >= self.s.queue_frames:
+                self.node.stats.count("frames/dropped")
+                return
+            self._frames_waiting += 1
+        self._queue.put(frame)
+
+    def _on_state(self, state: State) -> None:
+        if self._queue.qsize() >= STATE_QUEUE:
+            self.node.stats.count("states/dropped")
+            return
+        self._queue.put(state)
+
+    def _label_loop(self) -> None:
+        while not self.node.stopping.is_set():
+            try:
+                msg = self._queue.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            try:
+                if isinstance(msg, RgbdFrame):
+                    with self._lock:
+                        self._frames_waiting -= 1
+                    self.labeler.add_frame(msg)
+                    continue
+                for item in self.labeler.add_state(msg):
+                    self.buffer.add(item)
+                    self.node.stats.count("frames/labelled")
+            except Exception as exc:  # one frame that cannot be labelled or written loses only itself
+                self.node.stats.count("errors/label")
+                self.node.log.exception("labelling failed")
+                self._detail = f"labelling failed: {exc}"
+
+    # ------------------------------------------------------------------ training
+    def _train_loop(self) -> None:
+        torch.set_num_threads(cpu.budget_of("learner", self.s).threads)
+        seed = 0
+        while not self.node.stopping.wait(self.s.round_period_s):
+            if self._paused or not self._due():
+                continue
+            with self._lock:
+                parent, parent_name = self._parent
+                generation = self._generation
+            self._set_state("training")
+            try:
+                with self.buffer.pinned() as entries:
+                    self._last_round_at = self.buffer.added
+                    replay = Path(self.s.replay).expanduser() if self.s.replay else None
+                    result = finetune_round(parent, parent_name, self.buffer.folder, entries, self.s.train, replay,
+                                            should_stop=lambda: self._paused or self.node.stopping.is_set(),
+                                            seed=seed)
+            except Exception as exc:  # a round that fails (a corrupt buffer frame, a bad replay) loses only itself
+                self.node.stats.count("errors/round")
+                self.node.log.exception("round failed")
+                self._detail = f"round failed: {exc}"
+                self._set_state("paused" if self._paused else "collecting")
+                continue
+            seed += 1
+            now = self.node.clock.now()
+            if result is None:
+                self._rounds.append(LearnerRound(stamp=now, masked_mae=float("nan"), parent_masked_mae=float("nan"),
+                                                 frames=0, val_frames=0, stopped=True))
+            else:
+                pushed = None
+                if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
+                    pushed = self._push_candidate(result.checkpoint, result, generation)
+                train_frames = sum(e["split"] == "train" for e in entries)
+                self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae,
+                                                 parent_masked_mae=result.parent_masked_mae, frames=train_frames,
+                                                 val_frames=result.val_frames, pushed=pushed))
+                self.node.log.info("round: candidate %.4f, running %.4f on %d held-back frames%s", result.masked_mae,
+                                   result.parent_masked_mae, result.val_frames, f": pushed {pushed}" if pushed else "")
+            self._set_state("paused" if self._paused else "collecting")
+
+    def _due(self) -> bool:
+        train, val = len(self.buffer.split("train")), len(self.buffer.split("val"))
+        fresh = self.buffer.added - self._last_round_at >= self.s.new_frames_per_round
+        return train >= self.s.min_train_frames and val >= self.s.min_val_frames and fresh
+
+    def _push_candidate(self, data: bytes, result, generation: int) -> Optional[str]:
+        with self._lock:
+            if generation != self._generation:  # rolled back while training: this one's parent is gone
+                return None
+            name = f"online-{len(self._pushes) + 1:03d}-{self.buffer.added}"
+            parent_name = self._parent[1]
+        path = self.models_dir / f"{name}.pt"
+        path.write_bytes(data)
+        if not self._swap(name, data):
+            path.unlink(missing_ok=True)
+            return None
+        with self._lock:
+            self._parent = (data, name)
+            self._generation += 1
+            self._pushes.append(LearnerPush(name=name, stamp=self.node.clock.now(), bytes=len(data),
+                                            masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
+                                            parent=parent_name))
+            for old in self._pushes[:-self.s.keep_models]:
+                (self.models_dir / f"{old.name}.pt").unlink(missing_ok=True)
+        self._publish()
+        return name
+
+    def _swap(self, name: str, data: bytes) -> bool:
+        """Ask perception to serve `data`; False (and the reason kept) when it does not: the old model serves on.
+        A reply that does not come in time is checked against what perception serves: a swap that landed
+        late is a push that worked."""
+        if not self._perception_up.is_set():
+            reply = ModelReply(ok=False, error="perception is not running")
+        else:
+            request = ModelRequest(action="swap", name=name, checkpoint=data, client="learner")
+            try:
+                reply = self.node.query(K.PERCEPTION_MODEL, request, ModelReply, timeout=self.s.push_timeout_s)
+            except QueryError as exc:
+                reply = ModelReply(ok=self._serving() == name, error=str(exc))
+        if reply.ok:
+            self.node.stats.count("pushes")
+            return True
+        self._push_failures += 1
+        self._detail = f"push of {name} failed: {reply.error}"
+        self.node.log.warning(self._detail)
+        self.node.stats.count("pushes/failed")
+        return False
+
+    def _serving(self) -> Optional[str]:
+        try:
+            reply = self.node.query(K.PERCEPTION_MODEL, ModelRequest(action="get", client="learner"), ModelReply,
+                                    timeout=self.s.push_timeout_s)
+        except QueryError:
+            return None
+        return reply.active.name if reply.ok and reply.active else None
+
+    # ------------------------------------------------------------------ control and status
+    def _on_control(self, req: LearnerRequest) -> LearnerReply:
+        if req.action == "pause":
+            self._paused = True
+            self._set_state("paused")
+        elif req.action == "resume":
+            self._paused = False
+            self._set_state("collecting")
+        elif req.action == "rollback":
+            error = self._rollback()
+            if error:
+                return LearnerReply(ok=False, error=error, status=self.status())
+        return LearnerReply(ok=True, status=self.status())
+
+    def _rollback(self) -> str:
+        with self._lock:
+            if not self._pushes:
+                return "nothing to roll back: the learner has pushed no model"
+            before = self._pushes[-2].name if len(self._pushes) > 1 else None
+        if before is None:
+            data, name = self._start
+        else:
+            name = before
+            try:
+                data = (self.models_dir / f"{name}.pt").read_bytes()
+            except OSError as exc:
+                return f"cannot read {name} to roll back to: {exc}"
+        if not self._swap(name, data):
+            return self._detail
+        with self._lock:
+            self._pushes.pop()
+            self._parent = (data, name)
+            self._generation += 1
+        self._publish()
+        return ""
+
+    def status(self) -> LearnerStatus:
+        with self._lock:
+            return LearnerStatus(state=self._state, model=self._parent[1], frames=len(self.buffer.split("train")),
+                                 val_frames=len(self.buffer.split("val")), capacity=self.buffer.capacity,
+                                 labelled=self.buffer.added, rounds=list(self._rounds), pushes=list(self._pushes),
+                                 push_failures=self._push_failures, detail=self._detail)
+
+    def _set_state(self, state: str) -> None:
+        changed = state != self._state
+        self._state = state
+        if changed:
+            self._publish()
+
+    def _publish(self) -> None:
+        self._pub.put(self.status(), stamp=self.node.clock.now())
+
+
+def build(node: Node) -> LearnerService:
+    return LearnerService(node)

@@ -1,0 +1,167 @@
+"""The learner service over real Zenoh on loopback, pushing to the real perception service: frames and
+states from a synthetic drive are labelled online, rounds of fine-tuning run, a candidate that beats the
+running model goes live and one that does not never does; pause, resume, rollback; a failed push keeps
+the old model."""
+import time
+
+import pytest
+import torch
+
+from common import keys as K
+from common.config import ServiceSettings
+from common.messages import LearnerReply, LearnerRequest, LearnerStatus, ModelReply, ModelRequest
+from common.node import Node
+from common.testing import connect_zenoh, free_port, listen_zenoh
+from common.traversability import checkpoint as ckpt
+from common.traversability.travnet import TravNet
+from services.learner.node import build as build_learner
+from services.learner.settings import DatasetSettings, LearnerSettings, OnlineTrainSettings
+from services.perception.node import build as build_perception
+from services.perception.settings import PerceptionSettings
+from training_synthetic import Scene, frame, state
+
+
+def wait_for(cond, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.fixture
+def field(tmp_path):
+    """(start learner(**settings), start perception(), client node); everything closed after."""
+    port = free_port()
+    nodes = []
+    torch.manual_seed(0)
+    start_model = tmp_path / "start.pt"
+    ckpt.save(TravNet("rgbd", 1), start_model)
+
+    def learner(**overrides):
+        values = dict(zenoh=connect_zenoh(port), model=str(start_model), buffer_dir=str(tmp_path / "learner"),
+                      dataset=DatasetSettings(min_labeled_pixels=10), min_train_frames=6, min_val_frames=2,
+                      new_frames_per_round=2, round_period_s=0.3, status_period_s=0.2,
+                      train=OnlineTrainSettings(steps=8, batch_size=2, lr=1e-3, width=48, height=32, half=False))
+        settings = LearnerSettings(**(values | overrides))
+        node = Node("learner", settings)
+        nodes.append(node)
+        return build_learner(node), node
+
+    def perception():
+        node = Node("perception", PerceptionSettings(zenoh=connect_zenoh(port), model="geometric", device="cpu",
+                                                     onnx_cache_dir=str(tmp_path / "onnx")))
+        nodes.append(node)
+        return build_perception(node), node
+
+    router = Node("router-stand-in", ServiceSettings(zenoh=listen_zenoh(port)))
+    nodes.append(router)
+    try:
+        yield learner, perception, router
+    finally:
+        for node in reversed(nodes):
+            node.close()
+
+
+def drive(client: Node, seconds: float, t0: float = 0.0):
+    """A straight run at 0.5 m/s over flat ground: states at 50 Hz, frames at 4 Hz."""
+    from common.messages import RgbdFrame, State
+
+    scene = Scene(width=96, height=64)
+    states, frames = client.publisher(K.STATE, State), client.publisher(K.RGBD, RgbdFrame)
+    for i in range(int(seconds * 50)):
+        t = t0 + i / 50
+        if i % 12 == 0:
+            frames.put(frame(scene, t, 0.5 * t), stamp=t)
+            time.sleep(0.01)
+        states.put(state(t, 0.5 * t, 0.3 if int(t) % 4 == 0 else 1.0), stamp=t)
+        if i % 25 == 0:
+            time.sleep(0.005)
+
+
+def control(client: Node, action: str) -> LearnerReply:
+    return client.query(K.LEARNER_CONTROL, LearnerRequest(action=action, client="test"), LearnerReply, timeout=90)
+
+
+def active_model(client: Node) -> str:
+    return client.query(K.PERCEPTION_MODEL, ModelRequest(action="get"), ModelReply, timeout=30).active.name
+
+
+def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field):
+    learner, perception, client = field
+    app, _ = learner()
+    perception()
+    statuses = []
+    client.subscribe(K.LEARNER_STATUS, LearnerStatus, statuses.append)
+    drive(client, 20.0)
+    assert wait_for(lambda: app.status().pushes, timeout=120), app.status()
+    pushed = app.status().pushes[0]
+    assert wait_for(lambda: active_model(client) == pushed.name)
+    assert pushed.masked_mae < pushed.parent_masked_mae and pushed.parent == "start"
+    card = client.query(K.PERCEPTION_MODEL, ModelRequest(action="get"), ModelReply).active.card
+    assert card["training_data"]["parent"]["name"] == "start" and card["training_data"]["online"]
+    status = control(client, "status").status
+    assert status.labelled >= 8 and status.frames + status.val_frames <= status.capacity
+    assert any(s.pushes for s in statuses) and statuses[-1].rounds
+
+    assert control(client, "pause").status.state == "paused"
+    rounds = len(app.status().rounds)
+    drive(client, 6.0, t0=20.0)
+    time.sleep(1.5)
+    assert len(app.status().rounds) <= rounds + 1  # at most the one that was under way, stopped
+    assert control(client, "resume").status.state in ("collecting", "training")
+
+    control(client, "pause")
+    reply = control(client, "rollback")
+    assert reply.ok, reply.error
+    assert active_model(client) == "start" and reply.status.model == "start" and not reply.status.pushes
+    again = control(client, "rollback")
+    assert not again.ok and "nothing to roll back" in again.error
+
+
+def trained_model(tmp_path) -> str:
+    """A start model already fitted to the drive's frames, so that large steps can only make it worse."""
+    from services.learner.finetune import finetune_round
+    from services.learner.online import FrameBuffer, OnlineLabeler
+
+    scene, labeler = Scene(width=96, height=64), OnlineLabeler(DatasetSettings(min_labeled_pixels=10))
+    buffer = FrameBuffer(tmp_path / "fit", capacity=100)
+    for i in range(20 * 50):
+        t = i / 50
+        if i % 12 == 0:
+            labeler.add_frame(frame(scene, t, 0.5 * t))
+        for item in labeler.add_state(state(t, 0.5 * t, 0.3 if int(t) % 4 == 0 else 1.0)):
+            buffer.add(item)
+    fit = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", buffer.folder, buffer.entries,
+                         OnlineTrainSettings(steps=40, batch_size=4, lr=1e-3, width=48, height=32, half=False))
+    path = tmp_path / "fitted.pt"
+    path.write_bytes(fit.checkpoint)
+    return str(path)
+
+
+def test_a_candidate_worse_on_validation_is_never_pushed(field, tmp_path):
+    learner, perception, client = field
+    app, _ = learner(model=trained_model(tmp_path),
+                     train=OnlineTrainSettings(steps=4, batch_size=2, lr=0.5, width=48, height=32, half=False))
+    perception()
+    drive(client, 20.0)
+    assert wait_for(lambda: len([r for r in app.status().rounds if not r.stopped]) >= 2, timeout=120)
+    rounds = [r for r in app.status().rounds if not r.stopped]
+    assert all(r.masked_mae > r.parent_masked_mae for r in rounds)
+    assert not app.status().pushes and active_model(client) == "geometric"
+
+
+def test_a_push_that_fails_leaves_the_running_model_and_the_learner_says_why(field):
+    learner, perception, client = field
+    app, _ = learner()  # no perception service: nobody takes the push
+    drive(client, 20.0)
+    assert wait_for(lambda: app.status().push_failures >= 1, timeout=120)
+    status = app.status()
+    assert status.model == "start" and not status.pushes
+    assert "push of online-001" in status.detail and "perception is not running" in status.detail
+    assert not list((app.models_dir).glob("*.pt"))
+    perception()
+    drive(client, 4.0, t0=20.0)  # new frames: the next round
+    assert wait_for(lambda: app.status().pushes, timeout=120)
+    assert active_model(client) == app.status().pushes[-1].name

@@ -1,0 +1,129 @@
+"""Learning while driving, without Zenoh: frames labelled as the robot drives past what they see, and
+the bounded buffer they are kept in."""
+import numpy as np
+import pytest
+
+from services.learner import dataset, recording
+from services.learner.online import FrameBuffer, Labelled, OnlineLabeler
+from services.learner.settings import DatasetSettings
+from services.learner.train import FrameDataset
+from training_synthetic import Box, Scene, write_recording
+from services.learner.recording import RecordingWriter
+
+
+def wall_run(x: float) -> float:
+    return 1.0 if x < 2.2 else 0.0  # drives, then pushes against the wall at x = 2.6
+
+
+def online_labels(path, settings: DatasetSettings) -> list[Labelled]:
+    """The recording's frames and states fed in log-time order, as a subscriber gets them."""
+    frames, states = recording.load(path)
+    labeler, out = OnlineLabeler(settings), []
+    for _, _, msg in sorted([(t, 0, m) for t, m in frames] + [(t, 1, m) for t, m in states], key=lambda e: e[:2]):
+        if msg.__class__.__name__ == "RgbdFrame":
+            labeler.add_frame(msg)
+        else:
+            out += labeler.add_state(msg)
+    return out + labeler.flush()
+
+
+def test_online_labels_equal_the_offline_pipelines_on_the_same_recording(tmp_path):
+    """A run into a wall (the face rule), then a reset (clock back, pose jump) and a run over a low-mu
+    patch: `dataset build` and the online labeler give the same frames with the same labels."""
+    scene = Scene(width=96, height=64, boxes=[Box((2.6, -1.0, 0.0), (2.8, 1.0, 0.6))])
+    path = tmp_path / "run.mcap"
+    with RecordingWriter(path) as writer:
+        write_recording(path, scene, wall_run, duration=10.0, writer=writer)
+        write_recording(path, Scene(width=96, height=64), lambda x: 0.3 if 12.0 < x < 13.0 else 1.0, duration=8.0,
+                        x0=10.0, writer=writer, log_offset_ns=int(20e9))
+    settings = DatasetSettings(min_labeled_pixels=10, preview_frames=0)
+    manifest = dataset.build([path], tmp_path / "data", settings, progress=False)
+    online = online_labels(path, settings)
+    assert len(online) == len(manifest["frames"]) >= 20
+    assert [o.frame.stamp for o in online] == [e["stamp"] for e in manifest["frames"]]
+    assert any(e["mu_min"] < 0.1 for e in manifest["frames"])  # the wall's face is in it
+    for item, entry in zip(online, manifest["frames"]):
+        offline = dataset.read_frame(tmp_path / "data", entry["id"])
+        assert np.array_equal(item.label.mask, offline["mask"])
+        assert np.array_equal(item.label.mu.astype(np.float16).astype(np.float32), offline["mu"])
+        assert item.label.pose == pytest.approx(entry["pose"])
+
+
+def test_the_labeler_keeps_only_the_states_its_frames_need():
+    scene = Scene(width=48, height=32)
+    from training_synthetic import frame, state
+
+    labeler = OnlineLabeler(DatasetSettings(min_labeled_pixels=1))
+    labelled = 0
+    for i in range(50 * 120):  # two minutes of driving at 50 Hz, a frame every 0.5 s
+        t = i / 50
+        if i % 25 == 0:
+            labeler.add_frame(frame(scene, t, 0.5 * t))
+        labelled += len(labeler.add_state(state(t, 0.5 * t, 1.0)))
+        assert len(labeler._states) <= 50 * (labeler.settings.labels.horizon_s + 2)
+    assert labelled >= 2 * 120 - 2 * labeler.settings.labels.horizon_s - 1
+
+
+def labelled_items(n: int) -> list[Labelled]:
+    from training_synthetic import frame, state
+    from services.learner.labels import Track, label_frame
+
+    scene = Scene(width=48, height=32)
+    states = [state(t, 0.5 * t, 1.0) for t in np.arange(0, 12, 0.02)]
+    track = Track.from_states(states)
+    item = Labelled(frame(scene, 1.0, 0.5), label_frame(frame(scene, 1.0, 0.5), track, DatasetSettings().labels))
+    return [item] * n
+
+
+def test_the_buffer_stays_within_its_bound_and_holds_recent_frames_back_for_validation(tmp_path):
+    buffer = FrameBuffer(tmp_path / "buffer", capacity=10, val_every=5)
+    ids = [buffer.add(item) for item in labelled_items(40)]
+    assert len(buffer) == 10 and len(buffer.split("val")) == 2 and len(buffer.split("train")) == 8
+    assert [e["id"] for e in buffer.split("train")] == [i for n, i in enumerate(ids) if n % 5 != 4][-8:]
+    assert [e["id"] for e in buffer.split("val")] == [ids[34], ids[39]]
+    assert len(list((tmp_path / "buffer" / "frames").iterdir())) == 2 * 10  # evicted frames leave the disk
+    # training reads it as it reads any dataset
+    manifest = dataset.load_manifest(tmp_path / "buffer")
+    rgb, depth, target, mask = FrameDataset(tmp_path / "buffer", manifest["frames"], 48, 32)[0]
+    assert rgb.shape == (3, 32, 48) and float(mask.sum()) == manifest["frames"][0]["labeled_pixels"]
+    again = FrameBuffer(tmp_path / "buffer", capacity=10, val_every=5)  # a restart keeps what was there
+    assert again.entries == buffer.entries and again.add(labelled_items(1)[0]) == f"{40:07d}"
+    with again.pinned() as entries:  # a reader holds the files of what is evicted meanwhile
+        for item in labelled_items(10):
+            again.add(item)
+        assert all((tmp_path / "buffer" / "frames" / f"{e['id']}.npz").exists() for e in entries)
+    assert len(list((tmp_path / "buffer" / "frames").iterdir())) == 2 * 10
+    (tmp_path / "buffer" / "manifest.json").write_text("{not json")
+    fresh = FrameBuffer(tmp_path / "buffer", capacity=10, val_every=5)
+    assert len(fresh) == 0 and not list((tmp_path / "buffer" / "frames").iterdir())
+    with pytest.raises(ValueError):
+        FrameBuffer(tmp_path / "other", capacity=1)
+
+
+def test_a_round_of_finetuning_scores_candidate_and_parent_on_the_same_held_back_frames(tmp_path):
+    import torch
+
+    from common.traversability import checkpoint as ckpt
+    from common.traversability.travnet import TravNet
+    from services.learner.finetune import finetune_round, sha256
+    from services.learner.settings import OnlineTrainSettings
+
+    torch.manual_seed(0)
+    buffer = FrameBuffer(tmp_path / "buffer", capacity=20, val_every=4)
+    for item in labelled_items(12):
+        buffer.add(item)
+    parent = ckpt.to_bytes(TravNet("rgbd", 1))
+    s = OnlineTrainSettings(steps=8, batch_size=2, replay_share=0.5, lr=1e-3, width=48, height=32, half=False)
+    first = finetune_round(parent, "scratch", buffer.folder, buffer.entries, s)
+    assert first.val_frames == 3 and first.better and first.masked_mae < 0.8 * first.parent_masked_mae
+    net, card = ckpt.load_bytes(first.checkpoint)
+    data = card["training_data"]
+    assert data["parent"] == {"name": "scratch", "sha256": sha256(parent)} and data["generation"] == 1
+    assert data["origin"] == data["parent"] and data["frames"] == 9
+    assert card["validation"]["parent_masked_mae"] == pytest.approx(first.parent_masked_mae)
+    second = finetune_round(first.checkpoint, "online-1", buffer.folder, buffer.entries, s.model_copy(update={"steps": 1}),
+                            replay=tmp_path / "buffer")
+    card2 = ckpt.load_bytes(second.checkpoint)[1]["training_data"]
+    assert card2["generation"] == 2 and card2["origin"] == data["parent"] and card2["replay_per_batch"] == 1
+    assert second.parent_masked_mae == pytest.approx(first.masked_mae, rel=1e-3)  # the same frames, the same model
+    assert finetune_round(parent, "scratch", buffer.folder, buffer.entries, s, should_stop=lambda: True) is None
