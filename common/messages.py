@@ -318,12 +318,12 @@ class LearnerRound(Strict):
     held-back recent frames, and whether the candidate was pushed."""
 
     stamp: float
-    masked_mae: float
-    parent_masked_mae: float
-    frames: int
-    val_frames: int
+    masked_mae: Optional[float] = None  # None: stopped midway (paused or shut down), no candidate
+    parent_masked_mae: Optional[float] = None
+    frames: int = 0
+    val_frames: int = 0
     pushed: Optional[str] = None  # the name it was pushed under
-    stopped: bool = False  # paused or shut down midway: no candidate
+    stopped: bool = False
 
 
 class LearnerPush(Strict):

@@ -38,8 +38,8 @@ from aiohttp import WSMsgType, web
 from common import keys as K
 from common.colours import mu_rgb, mu_stops
 from common.memory import trim_heap
-from common.messages import (Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, ModelReply, ModelRequest,
-                             OperatorImage, OperatorMap, Plan, RgbdFrame, State, TraversabilityMap)
+from common.messages import (Diagnostics, Estop, GoalReply, GoalRequest, GoalStatus, LearnerStatus, ModelReply,
+                             ModelRequest, OperatorImage, OperatorMap, Plan, RgbdFrame, State, TraversabilityMap)
 from common.node import Node, QueryError
 from services.gateway.auth import CLIENT, Auth, resolve_token
 from services.gateway.history import GroundMosaic, Trail
@@ -104,6 +104,19 @@ def goal_status_json(g: GoalStatus) -> dict:
             "distance": g.distance, "detail": g.detail}
 
 
+def learner_json(m: LearnerStatus) -> dict:
+    """The online learner for the page: its state, buffer, the validation curve (each round's candidate
+    against the running model on the same held-back frames) and what it pushed."""
+    finite = lambda v: None if v is None else round(v, 4)  # noqa: E731
+    return {"type": "learner", "stamp": m.header.stamp, "state": m.state, "model": m.model, "frames": m.frames,
+            "val_frames": m.val_frames, "capacity": m.capacity, "labelled": m.labelled,
+            "rounds": [{"stamp": r.stamp, "candidate": finite(r.masked_mae), "running": finite(r.parent_masked_mae),
+                        "pushed": r.pushed, "stopped": r.stopped} for r in m.rounds],
+            "pushes": [{"name": p.name, "stamp": p.stamp, "bytes": p.bytes, "masked_mae": finite(p.masked_mae),
+                        "parent_masked_mae": finite(p.parent_masked_mae), "parent": p.parent} for p in m.pushes],
+            "push_failures": m.push_failures, "detail": m.detail}
+
+
 class Topic:
     """The newest message of one key, its version, and when it arrived (wall time)."""
 
@@ -126,7 +139,7 @@ class Gateway:
         self.auth = Auth(self.token, settings.session_ttl_s)
 
         self.topics = {name: Topic() for name in ("state", "plan", "goal_status", "traversability", "camera",
-                                                  "operator_image", "estop", "trail", "ground")}
+                                                  "operator_image", "estop", "trail", "ground", "learner")}
         t = self.topics
         node.every(settings.trim_heap_period_s, trim_heap, name="trim_heap", wall=True)
         self.trail = Trail(settings.trail_spacing, settings.trail_chunk, settings.trail_max_points)
@@ -148,6 +161,7 @@ class Gateway:
         # The e-stop as the controller latched it (what the robot does), not the last press anyone sent.
         self.estop_state = node.latest(K.ESTOP_STATE, Estop, t["estop"].bump)
         self._estop_pub = node.publisher(K.ESTOP, Estop, priority=zenoh.Priority.REAL_TIME, express=True)
+        self.learner = node.latest(K.LEARNER_STATUS, LearnerStatus, t["learner"].bump)
 
         self._health_lock = threading.Lock()
         self.alive: dict[str, bool] = {}
@@ -519,6 +533,8 @@ class Gateway:
             return {name: json.dumps(goal_status_json(m))}
         if name == "estop" and (m := self._estop_json()) is not None:
             return {name: json.dumps(m)}
+        if name == "learner" and (m := self.learner.get()) is not None:
+            return {name: json.dumps(learner_json(m))}
         if name == "trail":
             first = self.trail.first
             return {f"trail:{k}": json.dumps({"type": "trail", "chunk": k, "first": first, "points": points})

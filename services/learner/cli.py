@@ -209,7 +209,7 @@ def print_learner(st) -> None:
     if st.detail:
         print(f"  last problem: {st.detail}")
     for r in st.rounds[-10:]:
-        if r.stopped:
+        if r.stopped or r.masked_mae is None:
             print(f"  round at {r.stamp:9.1f} s: stopped before it ended")
         else:
             print(f"  round at {r.stamp:9.1f} s: candidate {r.masked_mae:.4f} against {r.parent_masked_mae:.4f} "

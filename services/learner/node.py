@@ -115,39 +115,37 @@ class LearnerService:
         while not self.node.stopping.wait(self.s.round_period_s):
             if self._paused or not self._due():
                 continue
-            with self._lock:
-                parent, parent_name = self._parent
-                generation = self._generation
             self._set_state("training")
             try:
-                with self.buffer.pinned() as entries:
-                    self._last_round_at = self.buffer.added
-                    replay = Path(self.s.replay).expanduser() if self.s.replay else None
-                    result = finetune_round(parent, parent_name, self.buffer.folder, entries, self.s.train, replay,
-                                            should_stop=lambda: self._paused or self.node.stopping.is_set(),
-                                            seed=seed)
+                self._round(seed)
             except Exception as exc:  # a round that fails (a corrupt buffer frame, a bad replay) loses only itself
                 self.node.stats.count("errors/round")
                 self.node.log.exception("round failed")
                 self._detail = f"round failed: {exc}"
-                self._set_state("paused" if self._paused else "collecting")
-                continue
             seed += 1
-            now = self.node.clock.now()
-            if result is None:
-                self._rounds.append(LearnerRound(stamp=now, masked_mae=float("nan"), parent_masked_mae=float("nan"),
-                                                 frames=0, val_frames=0, stopped=True))
-            else:
-                pushed = None
-                if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
-                    pushed = self._push_candidate(result.checkpoint, result, generation)
-                train_frames = sum(e["split"] == "train" for e in entries)
-                self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae,
-                                                 parent_masked_mae=result.parent_masked_mae, frames=train_frames,
-                                                 val_frames=result.val_frames, pushed=pushed))
-                self.node.log.info("round: candidate %.4f, running %.4f on %d held-back frames%s", result.masked_mae,
-                                   result.parent_masked_mae, result.val_frames, f": pushed {pushed}" if pushed else "")
             self._set_state("paused" if self._paused else "collecting")
+
+    def _round(self, seed: int) -> None:
+        with self._lock:
+            parent, parent_name = self._parent
+            generation = self._generation
+        with self.buffer.pinned() as entries:
+            self._last_round_at = self.buffer.added
+            replay = Path(self.s.replay).expanduser() if self.s.replay else None
+            result = finetune_round(parent, parent_name, self.buffer.folder, entries, self.s.train, replay,
+                                    should_stop=lambda: self._paused or self.node.stopping.is_set(), seed=seed)
+        now = self.node.clock.now()
+        if result is None:
+            self._rounds.append(LearnerRound(stamp=now, stopped=True))
+            return
+        pushed = None
+        if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
+            pushed = self._push_candidate(result.checkpoint, result, generation)
+        self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
+                                         frames=sum(e["split"] == "train" for e in entries),
+                                         val_frames=result.val_frames, pushed=pushed))
+        self.node.log.info("round: candidate %.4f, running %.4f on %d held-back frames%s", result.masked_mae,
+                           result.parent_masked_mae, result.val_frames, f": pushed {pushed}" if pushed else "")
 
     def _due(self) -> bool:
         train, val = len(self.buffer.split("train")), len(self.buffer.split("val"))

@@ -31,7 +31,8 @@ status = st.builds(m.GoalStatus, status=st.sampled_from(["idle", "active", "reac
 infos = st.builds(m.ModelInfo, name=text, kind=st.sampled_from(["builtin", "checkpoint"]),
                   card=st.dictionaries(text, st.integers(-2**63, 2**63 - 1) | text | finite, max_size=3))
 
-rounds = st.builds(m.LearnerRound, stamp=st.floats(0, 1e9), masked_mae=unit, parent_masked_mae=unit,
+rounds = st.builds(m.LearnerRound, stamp=st.floats(0, 1e9), masked_mae=st.none() | unit,
+                   parent_masked_mae=st.none() | unit,
                    frames=st.integers(0, 10**5), val_frames=st.integers(0, 10**5), pushed=st.none() | text,
                    stopped=st.booleans())
 pushes = st.builds(m.LearnerPush, name=text, stamp=st.floats(0, 1e9), bytes=st.integers(0, 10**9), masked_mae=unit,

@@ -447,3 +447,27 @@ def test_a_reconnecting_page_is_sent_only_the_history_that_changed(robot, connec
                     assert not hello["resumed"] and sorted(set(chunks)) == [0, 1, 2, 3, 4], query
 
         run(go())
+
+
+def test_the_learners_status_reaches_the_page(gateway, robot):
+    from common import keys as K
+    from common.messages import LearnerRound, LearnerStatus
+
+    pub = robot.node.publisher(K.LEARNER_STATUS, LearnerStatus)
+    rounds = [LearnerRound(stamp=5.0, masked_mae=0.12, parent_masked_mae=0.15, frames=40, val_frames=10, pushed="online-001"),
+              LearnerRound(stamp=9.0, stopped=True)]
+
+    async def go():
+        async with aiohttp.ClientSession(headers=BEARER) as http:
+            async with http.ws_connect(base(gateway) + "/ws") as ws:
+                deadline = time.monotonic() + 10
+                while time.monotonic() < deadline:
+                    pub.put(LearnerStatus(state="collecting", model="online-001", frames=40, val_frames=10,
+                                          capacity=1000, labelled=50, rounds=rounds))
+                    if (m := await next_message(ws)) is not None and m[0] == "learner":
+                        return m[1]
+
+    got = run(go())
+    assert got["state"] == "collecting" and got["model"] == "online-001" and got["frames"] == 40
+    assert got["rounds"][0] == {"stamp": 5.0, "candidate": 0.12, "running": 0.15, "pushed": "online-001", "stopped": False}
+    assert got["rounds"][1]["candidate"] is None and got["rounds"][1]["stopped"]

@@ -430,3 +430,44 @@ def test_screenshots_of_each_size_are_taken_once_the_page_holds_ground_and_trail
         with Image.open(out / f"operator-{name}.png") as image:
             assert image.size == (round(width * scale), round(height * scale)), name
             assert image.mode == "P" and len(image.getcolors(256) or []) > 16, name  # a palette, and a page on it
+
+
+def test_the_learner_panel_shows_its_state_validation_curve_and_pushes(browser, driving, connect, tmp_path):
+    """Hidden while no learner speaks; then its state, the curve of candidate against running model per
+    round (orange against blue), and each push."""
+    from common import keys as K
+    from common.messages import LearnerPush, LearnerRound, LearnerStatus
+
+    robot, _ = driving
+    pub = robot.node.publisher(K.LEARNER_STATUS, LearnerStatus)
+    rounds = [LearnerRound(stamp=10.0 * i, masked_mae=0.2 - 0.03 * i, parent_masked_mae=0.15, frames=40 + 10 * i,
+                           val_frames=10, pushed="online-001-70" if i == 3 else None) for i in range(5)]
+    rounds.append(LearnerRound(stamp=60.0, stopped=True))  # paused midway: not on the curve
+    status = LearnerStatus(state="training", model="online-001-70", frames=90, val_frames=20, capacity=1000,
+                           labelled=110, rounds=rounds, push_failures=1, detail="push of online-002 failed: refused",
+                           pushes=[LearnerPush(name="online-001-70", stamp=30.0, bytes=22_500_000, masked_mae=0.11,
+                                               parent_masked_mae=0.15, parent="default")])
+    with running_gateway(connect, tmp_path) as gw:
+        page, errors = watched_page(browser)
+        page.goto(f"http://127.0.0.1:{gw.port}/?token={TOKEN}")
+        page.wait_for_function("document.getElementById('link').textContent === 'connected'", timeout=10_000)
+        assert not page.is_visible("#learner")
+        pub.put(status)
+        page.wait_for_selector("#learner-state[data-state=training]", timeout=10_000)
+        text = page.text_content("#learner-state")
+        assert "fine-tuning from online-001-70" in text and "90 + 20 held back of 1000" in text
+        assert "1 push(es) failed" in text and "refused" in text
+        assert page.get_attribute("#learner-curve", "data-rounds") == "5"
+        assert page.text_content("#learner-pushes li") == "online-001-70: 0.110 against 0.150 for default, 22.5 MB"
+        colours = page.evaluate("""() => {
+            const c = document.getElementById('learner-curve'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let orange = 0, blue = 0;
+            for (let i = 0; i < d.length; i += 4) {
+                if (d[i + 3] < 200) continue;
+                if (d[i] > 200 && d[i + 1] > 90 && d[i + 1] < 140 && d[i + 2] < 60) orange++;
+                if (d[i] < 80 && d[i + 1] > 90 && d[i + 1] < 130 && d[i + 2] > 150) blue++;
+            }
+            return {orange, blue};
+        }""")
+        assert colours["orange"] > 100 and colours["blue"] > 100, colours
+        assert not errors

@@ -111,11 +111,17 @@ def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field
     time.sleep(1.5)
     assert len(app.status().rounds) <= rounds + 1  # at most the one that was under way, stopped
     assert control(client, "resume").status.state in ("collecting", "training")
+    done = len([r for r in app.status().rounds if not r.stopped])
+    drive(client, 4.0, t0=26.0)
+    assert wait_for(lambda: len([r for r in app.status().rounds if not r.stopped]) > done)  # it trains again
 
     control(client, "pause")
-    reply = control(client, "rollback")
-    assert reply.ok, reply.error
-    assert active_model(client) == "start" and reply.status.model == "start" and not reply.status.pushes
+    pushes = [p.name for p in control(client, "status").status.pushes]
+    for before in reversed(["start"] + pushes[:-1]):  # each rollback serves the model before the last push
+        reply = control(client, "rollback")
+        assert reply.ok, reply.error
+        assert active_model(client) == before and reply.status.model == before
+    assert not reply.status.pushes
     again = control(client, "rollback")
     assert not again.ok and "nothing to roll back" in again.error
 

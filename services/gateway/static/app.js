@@ -511,7 +511,37 @@ function onText(text) {
       break;
     }
     case "meta": showMeta(m); break;
+    case "learner": showLearner(m); break;
   }
+}
+
+// The online learner: its state, and its validation curve (candidate against running model on the
+// same held-back frames, one point per round; a filled dot where the candidate was pushed).
+const LEARNER_CANDIDATE = "#e8720c", LEARNER_RUNNING = "#2b6cb0";
+function showLearner(m) {
+  $("learner").classList.remove("hidden");
+  const failed = m.push_failures ? `, ${m.push_failures} push(es) failed` : "";
+  $("learner-state").textContent = `${m.state}, fine-tuning from ${m.model}; buffer ${m.frames} + ${m.val_frames} held back of ${m.capacity}, ${m.labelled} labelled${failed}${m.detail ? " – " + m.detail : ""}`;
+  $("learner-state").dataset.state = m.state;
+  const canvas = $("learner-curve"), ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  const rounds = m.rounds.filter((r) => !r.stopped && r.candidate !== null && r.running !== null);
+  const top = Math.max(0.05, ...rounds.flatMap((r) => [r.candidate, r.running])) * 1.1;
+  const px = (i) => rounds.length < 2 ? canvas.width / 2 : 6 + (canvas.width - 12) * i / (rounds.length - 1);
+  const py = (v) => canvas.height - 4 - (canvas.height - 8) * v / top;
+  for (const [key, colour] of [["running", LEARNER_RUNNING], ["candidate", LEARNER_CANDIDATE]]) {
+    ctx.strokeStyle = colour; ctx.lineWidth = 2; ctx.beginPath();
+    rounds.forEach((r, i) => (i ? ctx.lineTo(px(i), py(r[key])) : ctx.moveTo(px(i), py(r[key]))));
+    ctx.stroke();
+  }
+  ctx.fillStyle = LEARNER_CANDIDATE;
+  rounds.forEach((r, i) => { if (r.pushed) { ctx.beginPath(); ctx.arc(px(i), py(r.candidate), 4, 0, 2 * Math.PI); ctx.fill(); } });
+  canvas.dataset.rounds = rounds.length;
+  $("learner-pushes").replaceChildren(...m.pushes.map((p) => {
+    const li = document.createElement("li");
+    li.textContent = `${p.name}: ${fmt(p.masked_mae, 3)} against ${fmt(p.parent_masked_mae, 3)} for ${p.parent}, ${fmt(p.bytes / 1e6, 1)} MB`;
+    return li;
+  }));
 }
 
 // The plan's solve time against the control period (the controller's `solve` budget).
