@@ -28,8 +28,8 @@ def register(commands, benches) -> None:
     status.add_argument("--json", dest="json_path", help="also write the status as JSON")
     status.set_defaults(func=cmd_status)
 
-    from deploy import (bench_faults, bench_fuzz, bench_link, bench_nav, bench_ros2, bench_soak, bench_stack, certs,
-                        fuzz_coverage)
+    from deploy import (bench_faults, bench_fuzz, bench_link, bench_nav, bench_online, bench_ros2, bench_soak,
+                        bench_stack, certs, fuzz_coverage)
 
     certs.register(commands)
     bench_nav.register(benches)
@@ -40,6 +40,7 @@ def register(commands, benches) -> None:
     bench_fuzz.register(benches)
     fuzz_coverage.register(benches)
     bench_soak.register(benches)
+    bench_online.register(benches)
 
     transport = benches.add_parser("transport", help="codec vs raw Zenoh latency and throughput between "
                                    "processes; camera frames through TCP and through shared memory")

@@ -305,7 +305,7 @@ def stack_on_free_port(profile: str, out: Path, services: Optional[list[str]] = 
     """The profile's stack, each service its own process under the launcher, on a free loopback port
     (so it never meets another stack on the machine), `sections` updating per-service settings and
     the logs in `out`. Yields (launcher, session, keys) once every service is up and perception (when
-    it runs) answers; stops it all on the way out."""
+    it runs) answers; stops it all on the way out. `launcher.client_settings` reaches the stack."""
     from deploy.launcher import Launcher, profile_on_port
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -314,6 +314,7 @@ def stack_on_free_port(profile: str, out: Path, services: Optional[list[str]] = 
         log = open(out / "services.log", "w")
         launcher = Launcher(str(path), services=names, overrides=list(overrides), log_dir=out / "logs", console=log)
         settings = client_settings(argparse.Namespace(profile=str(path), connect=None, robot=None))
+        launcher.client_settings = settings
         launcher.start()
         session = open_session(settings.zenoh)
         keys = K.Keys(settings.robot)

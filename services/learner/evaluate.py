@@ -147,10 +147,12 @@ class SimFrames:
     source: Iterable[tuple]
 
 
-def evaluate_sim(models: dict[str, Model], sim: SimFrames, progress: bool = True,
-                 examples: int = 3) -> tuple[dict, list]:
-    """{model name: {terrain class: mean predicted mu}} over pixels with a depth return."""
+def evaluate_sim(models: dict[str, Model], sim: SimFrames, progress: bool = True, examples: int = 3,
+                 true_mu: Optional[dict[str, float]] = None) -> tuple[dict, list]:
+    """{"means": {model name: {terrain class: mean predicted mu}}, "pixels": {class: count}} over pixels with
+    a depth return; with `true_mu` (the sim's mu per class) also "mae": {model: {class: mean |mu - true|}}."""
     sums = {name: {} for name in models}
+    errors = {name: {} for name in models}
     counts: dict[str, int] = {}
     shown = []
     bar = tqdm(total=sim.frames, desc=f"sim {sim.scenario} seed {sim.seed}", unit="frame", disable=not progress)
@@ -172,12 +174,18 @@ def evaluate_sim(models: dict[str, Model], sim: SimFrames, progress: bool = True
             counts[names[cid]] = counts.get(names[cid], 0) + int(sel.sum())
             for name, mu in preds.items():
                 sums[name][names[cid]] = sums[name].get(names[cid], 0.0) + float(mu[sel].sum())
+                if true_mu is not None and names[cid] in true_mu:
+                    error = float(np.abs(mu[sel] - true_mu[names[cid]]).sum())
+                    errors[name][names[cid]] = errors[name].get(names[cid], 0.0) + error
         if len(shown) < examples:
             shown.append((f"sim {i}", np.asarray(frame.rgb), classes, preds))
         bar.update()
     bar.close()
     means = {name: {c: round(s / counts[c], 4) for c, s in by.items()} for name, by in sums.items()}
-    return {"means": means, "pixels": counts}, shown
+    result = {"means": means, "pixels": counts}
+    if true_mu is not None:
+        result["mae"] = {name: {c: round(e / counts[c], 4) for c, e in by.items()} for name, by in errors.items()}
+    return result, shown
 
 
 def acceptance(result: dict) -> dict:

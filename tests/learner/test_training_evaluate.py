@@ -90,3 +90,20 @@ def test_mean_mu_per_terrain_class_on_a_sim_world():
     assert means and all(0.0 <= v <= 1.0 for v in means.values())
     assert "grass" in means or "dirt" in means
     assert len(examples) == 2
+
+
+def test_per_class_error_against_the_sims_true_mu():
+    """Blind pursuit predicts 1 where the ray meets the ground in range and 0 elsewhere: on a class of
+    true mu t a share p of ones has error p (1 - t) + (1 - p) t, which for deep snow (t = 0) is its mean."""
+    pytest.importorskip("services.sim.world")
+    from deploy.learn import sim_frames
+    from services.sim.terrain import NOMINAL_MU
+
+    result, _ = evaluate_sim({"blind": builtin("blind")}, sim_frames("drifts", 103, 3), progress=False,
+                             examples=0, true_mu=NOMINAL_MU)
+    mae, means = result["mae"]["blind"], result["means"]["blind"]
+    assert {"deepsnow", "snow", "grass"} <= set(mae)
+    for cls, error in mae.items():
+        t, p = NOMINAL_MU[cls], means[cls]
+        assert error == pytest.approx(p * (1 - t) + (1 - p) * t, abs=2e-4), cls
+    assert mae["deepsnow"] == pytest.approx(means["deepsnow"], abs=2e-4)
