@@ -31,8 +31,8 @@ import zenoh
 from common import keys as K
 from common.codec import DecodeError, decode, decode_any, encode, encoding_for
 from common.keys import Keys
-from common.messages import (REGISTRY, Clock, Diagnostics, EpisodeReply, EpisodeRequest, Estop, GoalRequest, Message,
-                             ModelRequest, Plan, SimFault, WheelSpeeds)
+from common.messages import (REGISTRY, Clock, Diagnostics, EpisodeReply, EpisodeRequest, Estop, GoalRequest,
+                             LearnerStatus, Message, ModelRequest, Plan, SimFault, WheelSpeeds)
 from common.node import query
 from common.testing import free_port
 from deploy import fuzz_ros2 as fuzz_ros2_lib
@@ -46,7 +46,9 @@ BUILT = {Estop: lambda: Estop(engaged=False, source="fuzz"), GoalRequest: lambda
          SimFault: lambda: SimFault(kind="gnss_loss", duration_s=0.0),
          WheelSpeeds: lambda: WheelSpeeds(commanded=np.zeros(4), measured=np.zeros(4)),
          Plan: lambda: Plan(trajectory=np.zeros((31, 3), np.float32), controls=np.zeros((31, 2), np.float32),
-                            rollouts=np.zeros((4, 31, 3), np.float32), rollout_costs=np.zeros(4, np.float32))}
+                            rollouts=np.zeros((4, 31, 3), np.float32), rollout_costs=np.zeros(4, np.float32)),
+         # the gateway listens for a learner, which the sim stack does not run
+         LearnerStatus: lambda: LearnerStatus(state="collecting", model="default")}
 # A request each queryable must still answer after its fuzzing (else it hangs).
 PROBES = {"goal": GoalRequest(action="get"), "perception/model": ModelRequest(action="get"),
           "sim/episode": EpisodeRequest(action="status"), "sim/fault": SimFault(kind="gnss_loss", duration_s=0.0)}
