@@ -89,8 +89,9 @@ def run(args: argparse.Namespace) -> int:
     print("measuring the shipped model ...", flush=True)
     before_figures = class_figures(shipped, "default", args.scenario, args.seed, args.frames)
     learner = {"buffer_dir": str((out / "learner").resolve()), "start_paused": True}
-    with stack_on_free_port(args.profile, out, STACK, [f"sim.scenario={args.scenario}", f"sim.seed={args.seed}"],
-                            learner=learner) as (launcher, session, keys):
+    # The sim's own pace is the learning drive's (collect's resets name none); each mission names its own.
+    overrides = [f"sim.scenario={args.scenario}", f"sim.seed={args.seed}", f"sim.realtime_factor={args.learn_rtf}"]
+    with stack_on_free_port(args.profile, out, STACK, overrides, learner=learner) as (launcher, session, keys):
         before = summary(before_figures, new, missions(session, keys, args.scenario, seeds, "default",
                                                        args.time_limit, args.rtf))
         print(f"before: {json.dumps(before)}", flush=True)
