@@ -31,10 +31,6 @@ class Round:
     steps: int
     val_frames: int
 
-    @property
-    def better(self) -> bool:
-        return self.masked_mae < self.parent_masked_mae
-
 
 def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()

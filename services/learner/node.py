@@ -31,7 +31,7 @@ from common.messages import (LearnerPush, LearnerReply, LearnerRequest, LearnerR
 from common.node import Node, QueryError
 from common.traversability import checkpoint as ckpt
 from common.traversability.models import checkpoint_path
-from services.learner.finetune import finetune_round
+from services.learner.finetune import Round, finetune_round
 from services.learner.online import FrameBuffer, OnlineLabeler
 from services.learner.settings import LearnerSettings
 
@@ -140,7 +140,7 @@ class LearnerService:
             return
         pushed = None
         if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
-            pushed = self._push_candidate(result.checkpoint, result, generation)
+            pushed = self._push_candidate(result, generation)
         self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
                                          frames=sum(e["split"] == "train" for e in entries),
                                          val_frames=result.val_frames, pushed=pushed))
@@ -152,7 +152,8 @@ class LearnerService:
         fresh = self.buffer.added - self._last_round_at >= self.s.new_frames_per_round
         return train >= self.s.min_train_frames and val >= self.s.min_val_frames and fresh
 
-    def _push_candidate(self, data: bytes, result, generation: int) -> Optional[str]:
+    def _push_candidate(self, result: Round, generation: int) -> Optional[str]:
+        data = result.checkpoint
         with self._lock:
             if generation != self._generation:  # rolled back while training: this one's parent is gone
                 return None

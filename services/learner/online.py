@@ -22,8 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional
 
-import numpy as np
-
 from common.messages import RgbdFrame, State
 from services.learner import dataset
 from services.learner.labels import FrameLabel, Track, label_frame

@@ -299,8 +299,11 @@ class SimWorld:
             friction[i] = phys[0] * mobilized * share
             if pz < radius + 0.02:  # in contact with the ground
                 resistance = load * phys[2]
-                sinkage[i], rut = self._sink(self._deep[cls], sinkage[i], load, min(slip, 1.0), abs(surface), speed, dt)
-                scale = -(resistance + rut) / (speed + ROLLING_SMOOTHING)
+                deep = self._deep[cls]
+                if deep is not None or sinkage[i] > 0.0:  # firm ground with no rut: nothing to integrate
+                    sinkage[i], rut = self._sink(deep, sinkage[i], load, min(slip, 1.0), abs(surface), speed, dt)
+                    resistance += rut
+                scale = -resistance / (speed + ROLLING_SMOOTHING)
                 forces[i] = [vx * scale, vy * scale]
         self.model.geom_friction[self._wheel_geoms, 0] = friction
         d.xfrc_applied[self._wheel_bodies, 0:2] = forces
@@ -322,8 +325,6 @@ class SimWorld:
             n_s = deep.n + deep.slip_exponent * slip
             bk = deep.k_c + rob.wheel_width * deep.k_phi
             z_eq = min(diameter, (3.0 * load / ((3.0 - n_s) * bk * math.sqrt(diameter))) ** (2.0 / (2.0 * n_s + 1.0)))
-        elif z == 0.0:
-            return 0.0, 0.0
         chord = math.sqrt(diameter * max(z, z_eq, MIN_CHORD_SINKAGE))
         rate = rim_speed if z_eq > z else speed
         z += (z_eq - z) * min(1.0, rate * dt / chord)

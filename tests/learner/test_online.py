@@ -115,7 +115,7 @@ def test_a_round_of_finetuning_scores_candidate_and_parent_on_the_same_held_back
     parent = ckpt.to_bytes(TravNet("rgbd", 1))
     s = OnlineTrainSettings(steps=8, batch_size=2, replay_share=0.5, lr=1e-3, width=48, height=32, half=False)
     first = finetune_round(parent, "scratch", buffer.folder, buffer.entries, s)
-    assert first.val_frames == 3 and first.better and first.masked_mae < 0.8 * first.parent_masked_mae
+    assert first.val_frames == 3 and first.masked_mae < 0.8 * first.parent_masked_mae
     net, card = ckpt.load_bytes(first.checkpoint)
     data = card["training_data"]
     assert data["parent"] == {"name": "scratch", "sha256": sha256(parent)} and data["generation"] == 1
