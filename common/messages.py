@@ -301,6 +301,8 @@ class ModelRequest(Message):
     action: Literal["list", "get", "swap"]
     name: Optional[str] = None
     checkpoint: Optional[bytes] = None
+    # A swap by difference: the served checkpoint plus this (common/traversability/checkpoint.py, apply_patch)
+    patch: Optional[bytes] = None
     client: str = ""
 
 
@@ -329,7 +331,8 @@ class LearnerRound(Strict):
 class LearnerPush(Strict):
     name: str
     stamp: float
-    bytes: int
+    bytes: int  # sent to perception for this push: a patch on the model it served, or the whole file
+    checkpoint_bytes: int  # the whole file's size
     masked_mae: float
     parent_masked_mae: float
     parent: str

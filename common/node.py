@@ -298,8 +298,9 @@ class Node:
         self._declared.append(q)
         return q
 
-    def query(self, relative: str, request: Message, reply_cls: type[R], timeout: float = 5.0) -> R:
-        return query(self.session, self.keys(relative), request, reply_cls, timeout)
+    def query(self, relative: str, request: Message, reply_cls: type[R], timeout: float = 5.0,
+              priority: Optional[zenoh.Priority] = None) -> R:
+        return query(self.session, self.keys(relative), request, reply_cls, timeout, priority)
 
     # ------------------------------------------------------------------ timers and lifetime
     def every(self, period: float, fn: Callable[[], None], *, name: str = "timer", wall: bool = False) -> None:
@@ -411,9 +412,13 @@ class QueryError(RuntimeError):
     """A query that got no reply, an error reply, or an undecodable reply."""
 
 
-def query(session: zenoh.Session, key: str, request: Message, reply_cls: type[R], timeout: float = 5.0) -> R:
+def query(session: zenoh.Session, key: str, request: Message, reply_cls: type[R], timeout: float = 5.0,
+          priority: Optional[zenoh.Priority] = None) -> R:
+    """One request, its reply. `priority` for a bulky request (a model push) that must not hold back on the
+    link what goes at the default priority or above (goals, the e-stop)."""
+    extra = {"priority": priority} if priority is not None else {}
     replies = session.get(key, payload=encode(request), encoding=zenoh.Encoding(encoding_for(type(request))),
-                          timeout=timeout)
+                          timeout=timeout, **extra)
     for reply in replies:
         if reply.ok is not None:
             try:

@@ -10,7 +10,11 @@ a probe on the laptop counts what arrives. Figures:
   bytes of each view and map;
 - link_bytes_per_s: bytes per second both ways on the robot's link (interface counters);
 - capped: the same with the link limited by tc tbf (`--cap`, 2 Mbit/s by default): the operator
-  view, sent droppable and at low priority, gives way while state keeps flowing.
+  view, sent droppable and at low priority, gives way while state keeps flowing;
+- push: on the capped link, the laptop pushes a model as the online learner does (`wayfast model push
+  --on`): the shipped TravNet with every decoder weight moved, as a learner's round moves them, sent as a
+  patch on what the robot serves; then (`--whole-push`) the same model as a whole file. Each: bytes sent,
+  seconds until perception serves it, and meanwhile state's rate at the laptop and goal round trips.
 Needs root (namespaces, tc).
 """
 from __future__ import annotations
@@ -45,6 +49,53 @@ def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
             "image_bytes": size(IMAGE), "map_bytes": size(MAP)}
 
 
+def decoder_round(base: bytes) -> bytes:
+    """`base` with every decoder and head weight moved by about a learner round's step."""
+    import torch
+
+    from common.traversability import checkpoint as ckpt
+
+    net, card = ckpt.load_bytes(base)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in [*net.decoder.parameters(), *net.head.parameters()]:
+            p.add_(1e-3 * p.abs().mean() * torch.randn(p.shape, generator=g))
+    return ckpt.to_bytes(net, {"online": True, "bench": "link"}, half=card["dtype"] == "float16")
+
+
+def model_pushes(rig: FieldRig, probe: Probe, out: Path, whole: bool, round_trips: int) -> dict:
+    """{"patch": {...}, "whole": {...}}: a model pushed from the laptop as a patch on the shipped model
+    the robot serves, then whole: bytes sent, seconds to serve it, and meanwhile state's rate at the
+    laptop and goal round trips from it (the push goes at background priority, behind goals)."""
+    import threading
+
+    from common.traversability.models import DEFAULT_CHECKPOINT
+
+    model = out / "rig" / "pushed.pt"
+    model.write_bytes(decoder_round(DEFAULT_CHECKPOINT.read_bytes()))
+    figures = {}
+    rig.cli("laptop", "model", "use", "default", "--timeout", "120", timeout=150)  # the base the patch is made on
+    for kind, extra in (("patch", ["--on", str(DEFAULT_CHECKPOINT)]), ("whole", []))[:2 if whole else 1]:
+        print(f"pushing a model across the capped link ({kind}) ...", flush=True)
+        first, started, done = probe.latest(), time.monotonic(), []
+        push = threading.Thread(target=lambda: done.append(rig.cli(
+            "laptop", "model", "push", str(model), "--name", f"pushed-{kind}", *extra, "--timeout", "600", timeout=660)))
+        push.start()
+        time.sleep(1.0)  # the push is on the link
+        rtts = rig.probe("laptop", "--goal-rtt", str(round_trips), "--seconds", "0").stop(timeout=120.0, let_finish=True)
+        push.join()
+        seconds, last = time.monotonic() - started, probe.latest()
+        if done[0].returncode != 0:
+            raise SystemExit(f"the {kind} push failed: {done[0].stdout}{done[0].stderr}")
+        rtt_ms = next((r["goal_rtt_ms"] for r in rtts if "goal_rtt_ms" in r), [])
+        figures[kind] = {"bytes": float(done[0].stderr.split("sending ")[1].split(" MB")[0]) * 1e6, "seconds": seconds,
+                         "state_hz_at_laptop": (last["counts"][STATE] - first["counts"][STATE]) / max(last["t"] - first["t"], 1e-9),
+                         "goal_rtt_ms_p50": statistics.median(rtt_ms) if rtt_ms else None,
+                         "goal_rtt_ms_max": max(rtt_ms) if rtt_ms else None}
+        rig.cli("laptop", "model", "use", "default", "--timeout", "120", timeout=150)
+    return figures
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     shutil.rmtree(out / "rig", ignore_errors=True)
@@ -74,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         rig.net.cap("robot", args.cap)
         time.sleep(3.0)  # queues settle at the new rate
         capped = window(rig, laptop, args.seconds)
+        pushes = model_pushes(rig, laptop, out, args.whole_push, args.round_trips)
         rig.net.cap("robot", None)
         laptop.stop()
     report = {
@@ -84,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         "map_hz_at_laptop": open_link["map_hz_at_laptop"],
         "link_bytes_per_s": open_link["link_bytes_per_s"],
         "capped": {"rate": args.cap, **capped},
+        "push": pushes,
         "open": open_link,
     }
     print_table(report)
@@ -108,6 +161,10 @@ def print_table(r: dict) -> None:
     print(f"goal round trip from the laptop CLI: p50 {'-' if rtt is None else format(rtt, '.1f')} ms "
           f"over {r['goal_round_trips']}")
     print(f"link budget: {o['link_bytes_per_s'] / 1e6:.3f} MB/s on the open link (target < 2 MB/s)")
+    for kind, p in r["push"].items():
+        rtt = "-" if p["goal_rtt_ms_p50"] is None else f"{p['goal_rtt_ms_p50']:.1f} (max {p['goal_rtt_ms_max']:.0f})"
+        print(f"model push capped at {c['rate']}, {kind}: {p['bytes'] / 1e6:.2f} MB in {p['seconds']:.1f} s; meanwhile "
+              f"state {p['state_hz_at_laptop']:.1f} Hz at the laptop, goal round trip p50 {rtt} ms")
 
 
 def register(benches) -> None:
@@ -120,6 +177,8 @@ def register(benches) -> None:
     p.add_argument("--view-hz", type=float, help="perception.operator_view_hz (default: the profile's)")
     p.add_argument("--view-width", type=int, help="perception.operator_view_width (default: the profile's)")
     p.add_argument("--view-quality", type=int, help="perception.operator_jpeg_quality (default: the profile's)")
+    p.add_argument("--whole-push", action=argparse.BooleanOptionalAction, default=True,
+                   help="after the patch, push the same model as a whole file (about 2 minutes at 2 Mbit/s)")
     p.add_argument("--out", default="out/bench-link")
     p.add_argument("--json", dest="json_path")
     p.set_defaults(func=run)

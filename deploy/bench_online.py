@@ -10,8 +10,9 @@ it (true mu 0). The bench
 3. drives `--minutes` sim minutes with the learner on, as collect's teleop does (errands, and straight
    across deep snow or into obstacles, a reset after a trap), noting the minutes driven at each push;
 4. measures every model the learner pushed (the curve) and drives the same missions with the last one.
-JSON: {"before": {...}, "after": {...}, "pushes", "push_bytes", "minutes", "curve", ...}; a PNG of the
-new class's MAE against minutes driven.
+JSON: {"before": {...}, "after": {...}, "pushes", "push_bytes" (sent to perception: patches on the model
+it served), "push_checkpoint_bytes" (the whole files), "minutes", "curve", ...}; a PNG of the new class's
+MAE against minutes driven.
 """
 from __future__ import annotations
 
@@ -111,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
             driven = max(driven + 1.0, float(bar.n))  # the bar counts the sim seconds driven; an episode may run past the chunk
             status = control(session, keys, "status").status
             for push in status.pushes[pushes_seen:]:
-                curve.append({"minutes": driven / 60, "name": push.name, "bytes": push.bytes})
+                curve.append({"minutes": driven / 60, "name": push.name, "bytes": push.bytes,
+                              "checkpoint_bytes": push.checkpoint_bytes})
             pushes_seen = len(status.pushes)
         bar.close()
         status = control(session, keys, "pause").status
@@ -130,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
               "wall_s": time.monotonic() - started,
               "before": before, "after": summary(after_figures, new, after_missions), "model_after": last,
               "pushes": len(status.pushes), "push_bytes": int(sum(p.bytes for p in status.pushes)),
+              "push_checkpoint_bytes": int(sum(p.checkpoint_bytes for p in status.pushes)),
               "labelled": status.labelled, "rounds": [r.model_dump(mode="json") for r in status.rounds],
               "curve": [{k: v for k, v in p.items() if k != "pixels"} for p in curve]}
     print(json.dumps({k: report[k] for k in ("before", "after", "pushes", "push_bytes", "minutes")}, indent=1))

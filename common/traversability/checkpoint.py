@@ -13,11 +13,19 @@ A checkpoint may also carry an int8 ONNX model of the same network (`wayfast qua
 "int8_onnx" holds its bytes as a uint8 tensor and the card's optional "int8" section says how it was
 calibrated and validated, with the sha256 of those bytes. It travels inside the one file, so a live
 model swap still takes one file and a robot needs no calibration data.
+
+A patch carries one checkpoint as the difference from another: the new card and only the weights that
+changed, lzma-compressed, with both files' sha256 (format "wayfast.travnet-patch"). The online learner
+fine-tunes the decoder alone, so its pushes across the field link are a few per cent of a whole file.
+A patch names its base's sha256 and is refused on any other; xz's own check refuses a damaged one.
+Applying it gives the same bytes on every machine (the same unpickled dict saved again), so the learner
+keeps what perception rebuilds, byte for byte, and the next patch's base is the file both hold.
 """
 from __future__ import annotations
 
 import hashlib
 import io
+import lzma
 import math
 import os
 from datetime import datetime, timezone
@@ -37,6 +45,7 @@ CARD_FIELDS = {
 }
 NORMALIZATION_FIELDS = ("rgb_mean", "rgb_std", "depth_mean", "depth_std", "max_depth")
 INT8_KEY = "int8_onnx"
+PATCH_FORMAT = "wayfast.travnet-patch"
 INT8_FIELDS = {"onnx_sha256": str, "masked_mae_float32": float, "masked_mae_int8": float, "mae_delta": float,
                "probe_difference": float, "calibration": dict, "validation": dict, "quantization": str}
 
@@ -73,9 +82,7 @@ def to_bytes(model: TravNet, training_data: Optional[dict] = None, validation: O
             raise CheckpointError(f"weight {k} is not finite{' in float16: save in float32' if half else ''}")
     blob = {"format": FORMAT, "format_version": FORMAT_VERSION,
             "card": make_card(model, training_data, validation, dtype), "state_dict": state}
-    buf = io.BytesIO()
-    torch.save(blob, buf)
-    return buf.getvalue()
+    return _dumps(blob)
 
 
 def save(model: TravNet, path: str | os.PathLike, training_data: Optional[dict] = None,
@@ -181,6 +188,62 @@ def _blob(data: bytes) -> dict:
     return blob
 
 
+def _dumps(blob: dict) -> bytes:
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    return buf.getvalue()
+
+
+def make_patch(base: bytes, new: bytes) -> tuple[bytes, bytes]:
+    """(`new` as a patch on `base`: its card and the weights that differ; the checkpoint bytes the patch
+    rebuilds from base, which hold new's card and weights)."""
+    old_state, blob = _blob(base)["state_dict"], _blob(new)
+    state = blob["state_dict"]
+    if list(state) != list(old_state):
+        raise CheckpointError("the two checkpoints do not hold the same weights")
+    changed = {}
+    for k, v in state.items():
+        if v.shape != old_state[k].shape or v.dtype != old_state[k].dtype:
+            raise CheckpointError(f"weight {k} is {v.dtype} {tuple(v.shape)} in one checkpoint and "
+                                  f"{old_state[k].dtype} {tuple(old_state[k].shape)} in the other")
+        if not torch.equal(v, old_state[k]):
+            changed[k] = v
+    patch = lzma.compress(_dumps({"format": PATCH_FORMAT, "format_version": FORMAT_VERSION, "card": blob["card"],
+                                  "base_sha256": hashlib.sha256(base).hexdigest(), "state_dict": changed}))
+    rebuilt = apply_patch(base, patch)
+    again = _blob(rebuilt)
+    if again["card"] != blob["card"] or not all(torch.equal(again["state_dict"][k], v) for k, v in state.items()):
+        raise CheckpointError("the patch does not rebuild the checkpoint it was made from")
+    return patch, rebuilt
+
+
+def apply_patch(base: bytes, patch: bytes) -> bytes:
+    """The checkpoint bytes a patch rebuilds from `base` (not checked as a model: load them to be sure);
+    CheckpointError if it is not a patch, is damaged or is for another base. Decompression stops at twice base's
+    size, so a crafted patch cannot exhaust memory."""
+    limit = 2 * len(base) + 2**20
+    try:
+        decompressor = lzma.LZMADecompressor()
+        raw = decompressor.decompress(patch, max_length=limit)
+        if not decompressor.eof:
+            raise CheckpointError(f"the patch is truncated or expands past {limit} bytes")
+        blob = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
+    except CheckpointError:
+        raise
+    except Exception as exc:
+        raise CheckpointError(f"not a readable patch ({type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:200]})") from exc
+    if not isinstance(blob, dict) or blob.get("format") != PATCH_FORMAT:
+        raise CheckpointError(f"not a {PATCH_FORMAT} (no 'format': {PATCH_FORMAT!r} entry)")
+    if blob.get("base_sha256") != hashlib.sha256(base).hexdigest():
+        raise CheckpointError(f"the patch is for the checkpoint {str(blob.get('base_sha256'))[:12]}, not "
+                              f"{hashlib.sha256(base).hexdigest()[:12]}: send the whole checkpoint")
+    state, changed = _blob(base)["state_dict"], blob.get("state_dict")
+    if not isinstance(changed, dict) or not all(k in state and isinstance(v, torch.Tensor) for k, v in changed.items()):
+        raise CheckpointError("the patch's weights are not weights of its base")
+    return _dumps({"format": FORMAT, "format_version": FORMAT_VERSION, "card": blob.get("card"),
+                   "state_dict": {k: changed.get(k, v) for k, v in state.items()}})
+
+
 def with_int8(data: bytes, onnx: bytes, record: dict) -> bytes:
     """Checkpoint bytes with `onnx` (an int8 model of the same weights) inside and `record` as the
     card's int8 section (INT8_FIELDS but onnx_sha256, which is filled in here)."""
@@ -188,9 +251,7 @@ def with_int8(data: bytes, onnx: bytes, record: dict) -> bytes:
     blob["card"] = {**blob["card"], "int8": {**record, "onnx_sha256": hashlib.sha256(onnx).hexdigest()}}
     _check_card(blob["card"])
     blob[INT8_KEY] = torch.frombuffer(bytearray(onnx), dtype=torch.uint8)
-    buf = io.BytesIO()
-    torch.save(blob, buf)
-    return buf.getvalue()
+    return _dumps(blob)
 
 
 def int8_onnx(data: bytes) -> Optional[bytes]:

@@ -28,6 +28,8 @@ BUILTINS = ("geometric", "blind")
 
 # The TravNet the project ships, made by its own pipeline (`wayfast learn --preset quick --ship`).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "travnet_default.pt"
+# Frames like those it was trained on (`wayfast dataset sample`), which the online learner mixes into its rounds.
+DEFAULT_REPLAY = DEFAULT_CHECKPOINT.with_suffix(".replay")
 
 
 def checkpoint_path(name: str) -> Path:

@@ -112,7 +112,8 @@ def learner_json(m: LearnerStatus) -> dict:
             "val_frames": m.val_frames, "capacity": m.capacity, "labelled": m.labelled,
             "rounds": [{"stamp": r.stamp, "candidate": finite(r.masked_mae), "running": finite(r.parent_masked_mae),
                         "pushed": r.pushed, "stopped": r.stopped} for r in m.rounds],
-            "pushes": [{"name": p.name, "stamp": p.stamp, "bytes": p.bytes, "masked_mae": finite(p.masked_mae),
+            "pushes": [{"name": p.name, "stamp": p.stamp, "bytes": p.bytes, "checkpoint_bytes": p.checkpoint_bytes,
+                        "masked_mae": finite(p.masked_mae),
                         "parent_masked_mae": finite(p.parent_masked_mae), "parent": p.parent} for p in m.pushes],
             "push_failures": m.push_failures, "detail": m.detail}
 

@@ -24,8 +24,9 @@ def _wait_matching(entity, timeout: float) -> bool:
     return True
 
 
-def ask(session: zenoh.Session, key: str, request: Message, reply_cls, timeout: float):
-    querier = session.declare_querier(key, timeout=timeout)
+def ask(session: zenoh.Session, key: str, request: Message, reply_cls, timeout: float,
+        priority: zenoh.Priority = zenoh.Priority.DATA):
+    querier = session.declare_querier(key, timeout=timeout, priority=priority)
     try:
         if not _wait_matching(querier, timeout):
             raise QueryError(f"nothing serves {key} (is the robot's service up and reachable?)")
@@ -46,7 +47,10 @@ def goal(session: zenoh.Session, robot: str, request: GoalRequest, timeout: floa
 
 
 def model(session: zenoh.Session, robot: str, request: ModelRequest, timeout: float = 10.0) -> ModelReply:
-    return ask(session, K.Keys(robot).perception_model, request, ModelReply, timeout)
+    """A model upload goes at background priority: megabytes that must not hold goals back on the link."""
+    bulky = request.checkpoint is not None or request.patch is not None
+    return ask(session, K.Keys(robot).perception_model, request, ModelReply, timeout,
+               zenoh.Priority.BACKGROUND if bulky else zenoh.Priority.DATA)
 
 
 def estop(session: zenoh.Session, robot: str, engaged: bool, source: str, reason: str = "",

@@ -25,6 +25,15 @@ def register(commands, benches) -> None:
     build.add_argument("--quiet", action="store_true")
     build.set_defaults(func=cmd_dataset_build, load=None)
 
+    sample = actions.add_parser("sample", help="a small dataset of frames spread over a large one, at a smaller size: "
+                                "the replay sample the online learner mixes in so as not to forget")
+    sample.add_argument("data")
+    sample.add_argument("-o", "--out", required=True)
+    sample.add_argument("--frames", type=int, default=120)
+    sample.add_argument("--width", type=int, default=212)
+    sample.add_argument("--height", type=int, default=120)
+    sample.set_defaults(func=cmd_dataset_sample)
+
     train = commands.add_parser("train", help="train TravNet on a dataset; writes a checkpoint with its model card")
     train.add_argument("data")
     train.add_argument("-o", "--out", default="model.pt")
@@ -82,6 +91,19 @@ def expand(patterns: list[str]) -> list[str]:
         matches = sorted(glob.glob(p))
         out.extend(matches or [p])
     return out
+
+
+def cmd_dataset_sample(args) -> int:
+    from services.learner.dataset import sample
+
+    try:
+        manifest = sample(args.data, args.out, args.frames, args.width, args.height)
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
+        return 1
+    print(f"{args.out}: {len(manifest['frames'])} frames of {manifest['sampled_from']['frames']} at "
+          f"{args.width}x{args.height}, mu histogram {manifest['mu_histogram']}")
+    return 0
 
 
 def cmd_dataset_build(args) -> int:

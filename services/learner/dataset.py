@@ -97,6 +97,53 @@ def frame_camera(entry: dict) -> tuple[PinholeCamera, np.ndarray]:
     return camera_of(CameraInfo(**entry["camera"])), np.asarray(entry["T_base_camera"], np.float64)
 
 
+def resize_sample(sample: dict, width: int, height: int) -> dict:
+    h, w = sample["mask"].shape
+    if (w, h) == (width, height):
+        return sample
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(int), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(int), w - 1)
+    pick = np.ix_(rows, cols)  # nearest: depth holes, labels and the mask keep their values
+    interp = cv2.INTER_AREA if w > width else cv2.INTER_LINEAR
+    return {"rgb": cv2.resize(sample["rgb"], (width, height), interpolation=interp),
+            **{k: sample[k][pick] for k in ("depth_m", "mu", "nu", "mask")}}
+
+
+def sample(source: str | os.PathLike, out: str | os.PathLike, frames: int, width: int, height: int) -> dict:
+    """A small dataset from a large one: `frames` frames spread evenly over its entries (so over its
+    recordings and their ground), stored at width x height (training's resize: area-averaged colour,
+    nearest depth and labels). The online learner mixes such a sample of a model's training data into
+    every batch, so that learning new ground does not unlearn the old (the shipped one is
+    common/traversability/weights/travnet_default.replay)."""
+    src, out = Path(source), Path(out)
+    manifest = load_manifest(src)
+    entries = manifest["frames"]
+    if not entries:
+        raise ValueError(f"{src}: no frames to sample")
+    picked = [entries[int(i)] for i in np.unique(np.linspace(0, len(entries) - 1, min(frames, len(entries))).round())]
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    kept = []
+    for e in picked:
+        s = resize_sample(read_frame(src, e["id"]), width, height)
+        cv2.imwrite(str(out / "frames" / f"{e['id']}.png"), cv2.cvtColor(s["rgb"], cv2.COLOR_RGB2BGR))
+        np.savez_compressed(out / "frames" / f"{e['id']}.npz", depth=np.round(s["depth_m"] * 1000).astype(np.uint16),
+                            mu=s["mu"].astype(np.float16), nu=s["nu"].astype(np.float16), mask=s["mask"],
+                            depth_scale=np.float64(1e-3))
+        values = s["mu"][s["mask"]]
+        camera = dict(e["camera"])
+        sx, sy = width / camera["width"], height / camera["height"]
+        camera.update(width=width, height=height, fx=camera["fx"] * sx, fy=camera["fy"] * sy,  # pixel centres at
+                      cx=(camera["cx"] + 0.5) * sx - 0.5, cy=(camera["cy"] + 0.5) * sy - 0.5)  # integer coordinates
+        kept.append({**e, "camera": camera, "labeled_pixels": int(values.size),
+                     "mu_histogram": [int(v) for v in np.histogram(values, bins=5, range=(0.0, 1.0))[0]]})
+    result = {**manifest, "frames": kept, "recordings": sorted({e["recording"] for e in kept}),
+              "mu_histogram": np.sum([e["mu_histogram"] for e in kept], axis=0).tolist(),
+              "labeled_pixels": int(sum(e["labeled_pixels"] for e in kept)),
+              "sampled_from": {"dataset": str(src), "frames": len(entries), "size": [width, height]}}
+    (out / MANIFEST).write_text(json.dumps(result))
+    return result
+
+
 def load_manifest(folder: str | os.PathLike) -> dict:
     path = Path(folder) / MANIFEST
     try:

@@ -66,7 +66,12 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
 
     rng = np.random.default_rng(seed)
     n_replay = int(round(s.batch_size * s.replay_share)) if replay_set is not None and len(replay_set) else 0
-    optimizer = torch.optim.Adam(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    trained = [p for name, part in net.named_children() if name in s.trainable for p in part.parameters()]
+    for p in net.parameters():
+        p.requires_grad_(False)
+    for p in trained:
+        p.requires_grad_(True)
+    optimizer = torch.optim.Adam(trained, lr=s.lr, weight_decay=s.weight_decay)
     net.train()
     for module in net.modules():  # a few small batches would pull the normalization statistics off the model's
         if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
@@ -90,7 +95,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],
         "replay": {"dataset": str(replay), "frames": len(replay_set)} if replay_set is not None else None,
-        "steps": s.steps, "batch_size": s.batch_size, "replay_per_batch": n_replay, "lr": s.lr,
+        "trained": list(s.trainable), "steps": s.steps, "batch_size": s.batch_size, "replay_per_batch": n_replay, "lr": s.lr,
         "resolution": [s.width, s.height], "lds_weights": [round(float(w), 4) for w in weights],
     }
     parent_data = card.get("training_data", {})

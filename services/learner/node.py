@@ -6,8 +6,10 @@ dropped and counted: the learner never holds the robot's inputs back. A training
 (finetune.finetune_round) once the buffer holds enough frames, and new ones since the last round, at
 the service's CPU budget (common/cpu.py: one thread, nice 19 on 2 to 7 cores, so the robot's own
 services keep their cores). A candidate that beats the running model by `min_improvement` on the
-held-back frames is pushed through `perception/model`: perception checks it and swaps it in one step,
-or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
+held-back frames is pushed through `perception/model` as a patch on the model perception serves (only
+the weights that changed, compressed: the decoder's, a few per cent of the file, so a push fits the
+field link): perception rebuilds the file, checks it and swaps it in one step, or refuses and goes on
+serving the old one. The learner then fine-tunes from what it pushed.
 
 `learner/status` (every status_period_s and on every change) says what it does, with the recent
 rounds (the validation curve) and the pushes; `learner/control` takes status, pause (no new round,
@@ -23,6 +25,7 @@ from pathlib import Path
 from typing import Optional
 
 import torch
+import zenoh
 
 from common import cpu
 from common import keys as K
@@ -30,7 +33,8 @@ from common.messages import (LearnerPush, LearnerReply, LearnerRequest, LearnerR
                              ModelRequest, RgbdFrame, State)
 from common.node import Node, QueryError
 from common.traversability import checkpoint as ckpt
-from common.traversability.models import checkpoint_path
+from common.traversability.models import DEFAULT_REPLAY, checkpoint_path
+from services.learner.dataset import load_manifest
 from services.learner.finetune import Round, finetune_round
 from services.learner.online import FrameBuffer, OnlineLabeler
 from services.learner.settings import LearnerSettings
@@ -51,6 +55,9 @@ class LearnerService:
         self.labeler = OnlineLabeler(s.dataset)
         start = checkpoint_path(s.model)
         self._start = (ckpt.read(start), "default" if s.model == "default" else start.stem)
+        self._replay = DEFAULT_REPLAY if s.replay == "default" else Path(s.replay).expanduser() if s.replay else None
+        if self._replay is not None:
+            load_manifest(self._replay)  # a replay that cannot be read stops the service here, not every round
         ckpt.load_bytes(self._start[0], source=str(start))  # a start model that cannot be used stops the service here
         self._lock = threading.Lock()
         self._parent = self._start
@@ -131,7 +138,7 @@ class LearnerService:
             generation = self._generation
         with self.buffer.pinned() as entries:
             self._last_round_at = self.buffer.added
-            replay = Path(self.s.replay).expanduser() if self.s.replay else None
+            replay = self._replay
             result = finetune_round(parent, parent_name, self.buffer.folder, entries, self.s.train, replay,
                                     should_stop=lambda: self._paused or self.node.stopping.is_set(), seed=seed)
         now = self.node.clock.now()
@@ -153,21 +160,19 @@ class LearnerService:
         return train >= self.s.min_train_frames and val >= self.s.min_val_frames and fresh
 
     def _push_candidate(self, result: Round, generation: int) -> Optional[str]:
-        data = result.checkpoint
         with self._lock:
             if generation != self._generation:  # rolled back while training: this one's parent is gone
                 return None
             name = f"online-{len(self._pushes) + 1:03d}-{self.buffer.added}"
-            parent_name = self._parent[1]
-        path = self.models_dir / f"{name}.pt"
-        path.write_bytes(data)
-        if not self._swap(name, data):
-            path.unlink(missing_ok=True)
+            parent, parent_name = self._parent
+        sent, data = self._swap(name, result.checkpoint, base=parent)
+        if sent is None:
             return None
+        (self.models_dir / f"{name}.pt").write_bytes(data)
         with self._lock:
             self._parent = (data, name)
             self._generation += 1
-            self._pushes.append(LearnerPush(name=name, stamp=self.node.clock.now(), bytes=len(data),
+            self._pushes.append(LearnerPush(name=name, stamp=self.node.clock.now(), bytes=sent, checkpoint_bytes=len(data),
                                             masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
                                             parent=parent_name))
             for old in self._pushes[:-self.s.keep_models]:
@@ -175,26 +180,41 @@ class LearnerService:
         self._publish()
         return name
 
-    def _swap(self, name: str, data: bytes) -> bool:
-        """Ask perception to serve `data`; False (and the reason kept) when it does not: the old model serves on.
-        A reply that does not come in time is checked against what perception serves: a swap that landed
-        late is a push that worked."""
-        if not self._perception_up.is_set():
-            reply = ModelReply(ok=False, error="perception is not running")
-        else:
-            request = ModelRequest(action="swap", name=name, checkpoint=data, client="learner")
+    def _swap(self, name: str, data: bytes, base: Optional[bytes] = None) -> tuple[Optional[int], bytes]:
+        """Ask perception to serve `data`: (the bytes sent, or None and the reason kept when it does not
+        serve it and the old model serves on; the checkpoint bytes perception serves). With `base` (the
+        model perception should be serving) only the difference crosses the link, and perception serves
+        the file the patch rebuilds (data's weights and card); the whole file follows if perception
+        refuses the patch (it serves another model). A reply that does not come in time is checked
+        against what perception serves: a swap that landed late is a push that worked."""
+        sent = 0
+        requests = [(ModelRequest(action="swap", name=name, checkpoint=data, client="learner"), data)]
+        if base is not None:
             try:
-                reply = self.node.query(K.PERCEPTION_MODEL, request, ModelReply, timeout=self.s.push_timeout_s)
+                patch, rebuilt = ckpt.make_patch(base, data)
+                requests.insert(0, (ModelRequest(action="swap", name=name, patch=patch, client="learner"), rebuilt))
+            except ckpt.CheckpointError as exc:
+                self.node.log.warning("%s goes whole: %s", name, exc)
+        for request, served in requests:
+            if not self._perception_up.is_set():
+                reply = ModelReply(ok=False, error="perception is not running")
+                break
+            sent += len(request.patch or request.checkpoint)
+            try:
+                reply = self.node.query(K.PERCEPTION_MODEL, request, ModelReply, timeout=self.s.push_timeout_s,
+                                        priority=zenoh.Priority.BACKGROUND)  # behind goals and the e-stop on the link
             except QueryError as exc:
                 reply = ModelReply(ok=self._serving() == name, error=str(exc))
-        if reply.ok:
-            self.node.stats.count("pushes")
-            return True
+            if reply.ok:
+                self.node.stats.count("pushes")
+                return sent, served
+            if request.patch is not None:
+                self.node.log.warning("patch for %s refused (%s); sending it whole", name, reply.error)
         self._push_failures += 1
         self._detail = f"push of {name} failed: {reply.error}"
         self.node.log.warning(self._detail)
         self.node.stats.count("pushes/failed")
-        return False
+        return None, data
 
     def _serving(self) -> Optional[str]:
         try:
@@ -223,6 +243,7 @@ class LearnerService:
             if not self._pushes:
                 return "nothing to roll back: the learner has pushed no model"
             before = self._pushes[-2].name if len(self._pushes) > 1 else None
+            serving = self._parent[0]
         if before is None:
             data, name = self._start
         else:
@@ -231,7 +252,8 @@ class LearnerService:
                 data = (self.models_dir / f"{name}.pt").read_bytes()
             except OSError as exc:
                 return f"cannot read {name} to roll back to: {exc}"
-        if not self._swap(name, data):
+        sent, data = self._swap(name, data, base=serving)
+        if sent is None:
             return self._detail
         with self._lock:
             self._pushes.pop()

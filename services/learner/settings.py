@@ -62,12 +62,16 @@ class TrainSettings(BaseModel):
 
 class OnlineTrainSettings(BaseModel):
     """One round of the learner's fine-tuning (services/learner/finetune.py): a few steps, small frames,
-    so a round fits beside the stack on the robot's CPU."""
+    so a round fits beside the stack on the robot's CPU. Only the `trainable` parts of TravNet learn: the
+    encoder's features stay those of the shipped model, a round back-propagates through the decoder alone,
+    and a push carries only the weights that changed (common/traversability/checkpoint.py, make_patch)."""
 
+    trainable: list[Literal["encoder", "depth", "bottleneck", "decoder", "head"]] = Field(
+        default_factory=lambda: ["decoder", "head"], min_length=1)
     steps: int = Field(20, ge=1)
     batch_size: int = Field(8, ge=1)
     replay_share: float = Field(0.25, ge=0, lt=1)  # of each batch, from the replay dataset when there is one
-    lr: float = Field(3e-5, gt=0)
+    lr: float = Field(1e-4, gt=0)
     weight_decay: float = Field(1e-5, ge=0)
     width: int = Field(212, ge=16)
     height: int = Field(120, ge=16)
@@ -104,7 +108,9 @@ class LearnerSettings(ServiceSettings):
     buffer_dir: str = "~/.local/share/wayfast/learner"  # labelled frames and pushed models; kept across runs
     buffer_frames: int = Field(1000, ge=10)  # at most this many labelled frames on disk
     val_every: int = Field(5, ge=2)  # every this many frames is held back for validation
-    replay: Optional[str] = None  # a dataset folder like the start model's training data, mixed into each batch
+    # A dataset folder like the start model's training data, mixed into each batch; "default": the sample
+    # shipped beside the default model (common/traversability/weights/travnet_default.replay).
+    replay: Optional[str] = "default"
     dataset: DatasetSettings = Field(default_factory=DatasetSettings)  # labels and frame rate, as `dataset build`
     train: OnlineTrainSettings = Field(default_factory=OnlineTrainSettings)
     min_train_frames: int = Field(40, ge=1)  # no round before the buffer holds this many

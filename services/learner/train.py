@@ -32,7 +32,7 @@ from tqdm import tqdm
 from common.traversability import checkpoint as ckpt
 from common.traversability.resnet import load_imagenet_file
 from common.traversability.travnet import TravNet
-from services.learner.dataset import load_manifest, read_frame
+from services.learner.dataset import load_manifest, read_frame, resize_sample
 from services.learner.settings import TrainSettings
 
 
@@ -77,18 +77,6 @@ def split_by_recording(manifest: dict, val_fraction: float, seed: int) -> tuple[
     n_val = min(len(recordings) - 1, max(1, int(round(val_fraction * len(recordings)))))
     val = {recordings[i] for i in order[:n_val]}
     return [f for f in frames if f["recording"] not in val], [f for f in frames if f["recording"] in val]
-
-
-def resize_sample(sample: dict, width: int, height: int) -> dict:
-    h, w = sample["mask"].shape
-    if (w, h) == (width, height):
-        return sample
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(int), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(int), w - 1)
-    pick = np.ix_(rows, cols)  # nearest: depth holes, labels and the mask keep their values
-    interp = cv2.INTER_AREA if w > width else cv2.INTER_LINEAR
-    return {"rgb": cv2.resize(sample["rgb"], (width, height), interpolation=interp),
-            **{k: sample[k][pick] for k in ("depth_m", "mu", "nu", "mask")}}
 
 
 class FrameDataset(Dataset):

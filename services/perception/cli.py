@@ -24,6 +24,8 @@ def register(commands, benches) -> None:
     push = actions.add_parser("push", help="upload a TravNet checkpoint file and switch to it")
     push.add_argument("file", type=Path)
     push.add_argument("--name", help="name to register it under (default: the file's stem)")
+    push.add_argument("--on", type=Path, metavar="BASE",
+                      help="the checkpoint the robot serves now: send only what FILE changed from it (compressed)")
     _common(push)
 
     snapshot = actions.add_parser("snapshot", help="write the next traversability map (with its camera image) as a PNG")
@@ -54,19 +56,25 @@ def _card_line(card: dict) -> str:
 def cmd_model(args: argparse.Namespace) -> int:
     from common import keys as K
     from common.messages import ModelReply, ModelRequest
+    import zenoh
+
     from common.node import QueryError, query
 
     client = f"{getpass.getuser()}@{socket.gethostname()}"
     if args.model_action == "push":
-        from common.traversability.checkpoint import CheckpointError, load_bytes
+        from common.traversability.checkpoint import CheckpointError, load_bytes, make_patch
 
         try:
             data = args.file.read_bytes()
             load_bytes(data)  # refuse a bad file here, before sending megabytes to the robot
+            patch = make_patch(args.on.read_bytes(), data)[0] if args.on else None
         except (OSError, CheckpointError) as exc:
             print(f"{args.file}: {exc}", file=sys.stderr)
             return 1
-        request = ModelRequest(action="swap", name=args.name or args.file.stem, checkpoint=data, client=client)
+        request = ModelRequest(action="swap", name=args.name or args.file.stem, client=client,
+                               **({"patch": patch} if patch is not None else {"checkpoint": data}))
+        print(f"sending {len(patch if patch is not None else data) / 1e6:.2f} MB"
+              f"{f' (what changed from {args.on.name})' if patch is not None else ''}", file=sys.stderr)
     elif args.model_action == "use":
         request = ModelRequest(action="swap", name=args.name, client=client)
     else:
@@ -74,7 +82,9 @@ def cmd_model(args: argparse.Namespace) -> int:
 
     session, keys, _ = open_client(args)
     try:
-        reply = query(session, keys(K.PERCEPTION_MODEL), request, ModelReply, timeout=args.timeout)
+        # a file of megabytes goes behind goals and the e-stop on the field link
+        priority = zenoh.Priority.BACKGROUND if args.model_action == "push" else None
+        reply = query(session, keys(K.PERCEPTION_MODEL), request, ModelReply, timeout=args.timeout, priority=priority)
     except QueryError as exc:
         print(exc, file=sys.stderr)
         return 2

@@ -96,13 +96,26 @@ class ModelCatalog:
             return self.travnet(ckpt.read(files[name]), name, files[name].name)
         raise KeyError(f"no model named {name!r}; known: {', '.join(self.names())}")
 
-    def upload(self, data: bytes, name: Optional[str]) -> Model:
+    def checkpoint(self, name: str) -> Optional[bytes]:
+        """The checkpoint bytes the model `name` is built from; None for a built-in."""
+        if name in self.uploads:
+            return self.uploads[name]
+        files = self.files()
+        return ckpt.read(files[name]) if name in files else None
+
+    def upload(self, data: bytes, name: Optional[str], keep: str = "") -> Model:
+        """A model from uploaded bytes, kept under `name` for later swaps. At most `max_uploads` are
+        kept (the oldest go first, never `keep`, the one being served): a learner pushing for hours
+        would otherwise hold every one of them in memory."""
         name = name or f"upload-{hashlib.sha256(data).hexdigest()[:8]}"
         if name in BUILTINS:
             raise ValueError(f"{name!r} is a built-in model; push the checkpoint under another name")
         model = self.travnet(data, name)
         check_model(model)
+        self.uploads.pop(name, None)
         self.uploads[name] = data
+        for old in [n for n in self.uploads if n not in (name, keep)][:max(0, len(self.uploads) - self.settings.max_uploads)]:
+            del self.uploads[old]
         return model
 
 
@@ -252,15 +265,17 @@ class PerceptionApp:
 
     def swap(self, req: ModelRequest) -> ModelReply:
         limit = int(self.settings.max_upload_mb * 2**20)
-        if req.checkpoint is None and not req.name:
-            return self._refused("swap needs a model name or checkpoint bytes")
-        if req.checkpoint is not None and len(req.checkpoint) > limit:
-            return self._refused(f"checkpoint of {len(req.checkpoint)} bytes exceeds {limit}")
+        if req.checkpoint is None and req.patch is None and not req.name:
+            return self._refused("swap needs a model name, checkpoint bytes or a patch")
+        sent = req.patch if req.patch is not None else req.checkpoint
+        if sent is not None and len(sent) > limit:
+            return self._refused(f"{'patch' if req.patch is not None else 'checkpoint'} of {len(sent)} bytes exceeds {limit}")
         with self._swap_lock:
             try:
-                if req.checkpoint is not None:
-                    digest = hashlib.sha256(req.checkpoint).hexdigest()
-                    model = self.catalog.upload(req.checkpoint, req.name)
+                data = self._patched(req.patch) if req.patch is not None else req.checkpoint
+                if data is not None:
+                    digest = hashlib.sha256(data).hexdigest()
+                    model = self.catalog.upload(data, req.name, keep=self.active.name)
                 else:
                     digest = self.catalog.digest(req.name)
                     # Every mission asks for its model: rebuilding the one running (its ONNX session, its
@@ -279,6 +294,14 @@ class PerceptionApp:
         self.node.set_status("ok" if "pose" not in self.node.detail else "degraded", model=model.name)
         self.node.log.info("model %s -> %s (client %s)", previous.name, model.name, req.client or "?")
         return ModelReply(ok=True, active=info(model))
+
+    def _patched(self, patch: bytes) -> bytes:
+        """The checkpoint a patch makes of the one being served."""
+        base = self.catalog.checkpoint(self.active.name)
+        if base is None or hashlib.sha256(base).hexdigest() != self._active_digest:
+            raise ckpt.CheckpointError(f"a patch applies to the checkpoint being served, and {self.active.name!r} "
+                                       "is built in or its file changed since it was loaded: send the whole checkpoint")
+        return ckpt.apply_patch(base, patch)
 
     def _refused(self, reason: str) -> ModelReply:
         self.node.stats.count("model/rejected")

@@ -34,6 +34,7 @@ class PerceptionSettings(ServiceSettings):
     ground_band_m: float = Field(0.5, gt=0)
     discontinuity_ratio: float = Field(0.1, gt=0)
     max_upload_mb: float = Field(200.0, gt=0)
+    max_uploads: int = Field(6, ge=2)  # uploaded checkpoints kept in memory for swaps back (about 45 MB each)
     # The operator's view across the field link: downsampled JPEGs, made only while someone subscribes.
     operator_view_hz: float = Field(2.0, gt=0)
     operator_view_width: int = Field(212, ge=16)

@@ -35,7 +35,8 @@ rounds = st.builds(m.LearnerRound, stamp=st.floats(0, 1e9), masked_mae=st.none()
                    parent_masked_mae=st.none() | unit,
                    frames=st.integers(0, 10**5), val_frames=st.integers(0, 10**5), pushed=st.none() | text,
                    stopped=st.booleans())
-pushes = st.builds(m.LearnerPush, name=text, stamp=st.floats(0, 1e9), bytes=st.integers(0, 10**9), masked_mae=unit,
+pushes = st.builds(m.LearnerPush, name=text, stamp=st.floats(0, 1e9), bytes=st.integers(0, 10**9),
+                   checkpoint_bytes=st.integers(0, 10**9), masked_mae=unit,
                    parent_masked_mae=unit, parent=text)
 learner_status = st.builds(m.LearnerStatus, header=headers,
                            state=st.sampled_from(["collecting", "training", "paused", "stopped"]), model=text,
@@ -83,7 +84,8 @@ STRATEGIES = {
     m.GoalReply: st.builds(m.GoalReply, header=headers, accepted=st.booleans(), reason=text, status=status),
     m.Estop: st.builds(m.Estop, header=headers, engaged=st.booleans(), source=text, reason=text),
     m.ModelRequest: st.builds(m.ModelRequest, header=headers, action=st.sampled_from(["list", "get", "swap"]),
-                              name=st.none() | text, checkpoint=st.none() | st.binary(max_size=64), client=text),
+                              name=st.none() | text, checkpoint=st.none() | st.binary(max_size=64),
+                              patch=st.none() | st.binary(max_size=64), client=text),
     m.ModelReply: st.builds(m.ModelReply, header=headers, ok=st.booleans(), error=text, active=st.none() | infos,
                             models=st.lists(infos, max_size=3)),
     m.LearnerStatus: learner_status,

@@ -151,3 +151,36 @@ def test_travnet_model_predicts_at_network_size_from_any_input_size(good_bytes):
     assert pred.mu.shape == (240, 424) and pred.nu is None and pred.mu.dtype == np.float32
     assert (pred.camera.width, pred.camera.height) == (424, 240)
     assert np.isclose(pred.camera.fx, camera.fx) and np.isclose(pred.camera.cx, camera.cx)
+
+
+def decoder_tuned(data: bytes) -> bytes:
+    """`data` with only the decoder and head moved, as the online learner's rounds move them."""
+    net, card = ckpt.load_bytes(data)
+    with torch.no_grad():
+        for p in [*net.decoder.parameters(), *net.head.parameters()]:
+            p.add_(0.01)
+    return ckpt.to_bytes(net, {"online": True}, {"masked_mae": 0.1}, half=card["dtype"] == "float16")
+
+
+def test_a_patch_carries_only_the_weights_that_changed_and_rebuilds_the_file_exactly(good_bytes):
+    new = decoder_tuned(good_bytes)
+    patch, rebuilt = ckpt.make_patch(good_bytes, new)
+    assert ckpt.apply_patch(good_bytes, patch) == rebuilt  # what the other side rebuilds, byte for byte
+    (net, card), (want, want_card) = ckpt.load_bytes(rebuilt), ckpt.load_bytes(new)
+    assert card == want_card and card["training_data"] == {"online": True}
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), want.state_dict().values()))
+    decoder = sum(p.numel() for p in [*want.decoder.parameters(), *want.head.parameters()])
+    assert len(patch) < 2 * decoder * 1.05 < len(new) / 4  # float16, a little container, compressed
+
+
+@pytest.mark.parametrize("name,make,reason", [
+    ("another base", lambda base, patch: (decoder_tuned(base), patch), "patch is for the checkpoint"),
+    ("truncated", lambda base, patch: (base, patch[: len(patch) // 2]), "truncated"),
+    ("garbage", lambda base, patch: (base, b"\xfd7zXZ\x00" + bytes(500)), "not a readable patch"),
+    ("a checkpoint, not a patch", lambda base, patch: (base, __import__("lzma").compress(base)), "not a wayfast.travnet-patch"),
+    ("a bomb", lambda base, patch: (base, __import__("lzma").compress(bytes(3 * len(base) + 2**21))), "expands past"),
+])
+def test_a_patch_for_another_base_or_damaged_is_refused(good_bytes, name, make, reason):
+    base, patch = make(good_bytes, ckpt.make_patch(good_bytes, decoder_tuned(good_bytes))[0])
+    with pytest.raises(CheckpointError, match=reason):
+        ckpt.apply_patch(base, patch)

@@ -445,7 +445,8 @@ def test_the_learner_panel_shows_its_state_validation_curve_and_pushes(browser, 
     rounds.append(LearnerRound(stamp=60.0, stopped=True))  # paused midway: not on the curve
     status = LearnerStatus(state="training", model="online-001-70", frames=90, val_frames=20, capacity=1000,
                            labelled=110, rounds=rounds, push_failures=1, detail="push of online-002 failed: refused",
-                           pushes=[LearnerPush(name="online-001-70", stamp=30.0, bytes=22_500_000, masked_mae=0.11,
+                           pushes=[LearnerPush(name="online-001-70", stamp=30.0, bytes=1_440_000, checkpoint_bytes=31_000_000,
+                                               masked_mae=0.11,
                                                parent_masked_mae=0.15, parent="default")])
     with running_gateway(connect, tmp_path) as gw:
         page, errors = watched_page(browser)
@@ -458,7 +459,8 @@ def test_the_learner_panel_shows_its_state_validation_curve_and_pushes(browser, 
         assert "fine-tuning from online-001-70" in text and "90 + 20 held back of 1000" in text
         assert "1 push(es) failed" in text and "refused" in text
         assert page.get_attribute("#learner-curve", "data-rounds") == "5"
-        assert page.text_content("#learner-pushes li") == "online-001-70: 0.110 against 0.150 for default, 22.5 MB"
+        assert page.text_content("#learner-pushes li") == ("online-001-70: 0.110 against 0.150 for default, "
+                                                                  "1.4 MB sent for a 31.0 MB model")
         colours = page.evaluate("""() => {
             const c = document.getElementById('learner-curve'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
             let orange = 0, blue = 0;

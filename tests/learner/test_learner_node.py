@@ -49,9 +49,11 @@ def field(tmp_path):
         nodes.append(node)
         return build_learner(node), node
 
-    def perception():
-        node = Node("perception", PerceptionSettings(zenoh=connect_zenoh(port), model="geometric", device="cpu",
-                                                     onnx_cache_dir=str(tmp_path / "onnx")))
+    def perception(serving_start=False):
+        """Perception serving `geometric`, or the learner's start model."""
+        model = dict(model="travnet", checkpoint=str(start_model)) if serving_start else dict(model="geometric")
+        node = Node("perception", PerceptionSettings(zenoh=connect_zenoh(port), device="cpu",
+                                                     onnx_cache_dir=str(tmp_path / "onnx"), **model))
         nodes.append(node)
         return build_perception(node), node
 
@@ -91,7 +93,7 @@ def active_model(client: Node) -> str:
 def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field):
     learner, perception, client = field
     app, _ = learner()
-    perception()
+    perception(serving_start=True)
     statuses = []
     client.subscribe(K.LEARNER_STATUS, LearnerStatus, statuses.append)
     drive(client, 20.0)
@@ -99,6 +101,8 @@ def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field
     pushed = app.status().pushes[0]
     assert wait_for(lambda: active_model(client) == pushed.name)
     assert pushed.masked_mae < pushed.parent_masked_mae and pushed.parent == "start"
+    # only the decoder learns, so only its weights crossed: a patch on the model perception served
+    assert pushed.bytes < pushed.checkpoint_bytes / 4, pushed
     card = client.query(K.PERCEPTION_MODEL, ModelRequest(action="get"), ModelReply).active.card
     assert card["training_data"]["parent"]["name"] == "start" and card["training_data"]["online"]
     status = control(client, "status").status
@@ -170,4 +174,7 @@ def test_a_push_that_fails_leaves_the_running_model_and_the_learner_says_why(fie
     perception()
     drive(client, 4.0, t0=20.0)  # new frames: the next round
     assert wait_for(lambda: app.status().pushes, timeout=120)
-    assert active_model(client) == app.status().pushes[-1].name
+    pushed = app.status().pushes[-1]
+    assert active_model(client) == pushed.name
+    # perception serves a built-in model, which no patch applies to: the whole file followed the refused patch
+    assert pushed.bytes > pushed.checkpoint_bytes, pushed

@@ -127,3 +127,23 @@ def test_a_round_of_finetuning_scores_candidate_and_parent_on_the_same_held_back
     assert card2["generation"] == 2 and card2["origin"] == data["parent"] and card2["replay_per_batch"] == 1
     assert second.parent_masked_mae == pytest.approx(first.masked_mae, rel=1e-3)  # the same frames, the same model
     assert finetune_round(parent, "scratch", buffer.folder, buffer.entries, s, should_stop=lambda: True) is None
+    before, after = ckpt.load_bytes(parent)[0].state_dict(), net.state_dict()
+    moved = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert moved == {"decoder", "head"} and data["trained"] == ["decoder", "head"]  # the settings' default
+
+
+def test_a_replay_sample_spreads_over_its_dataset_at_the_size_training_reads(tmp_path):
+    buffer = FrameBuffer(tmp_path / "data", capacity=40, val_every=5)
+    for item in labelled_items(30):
+        buffer.add(item)
+    manifest = dataset.sample(tmp_path / "data", tmp_path / "replay", frames=7, width=24, height=16)
+    source = dataset.load_manifest(tmp_path / "data")["frames"]
+    index = [[e["id"] for e in source].index(e["id"]) for e in manifest["frames"]]
+    assert len(index) == 7 and index[0] == 0 and index[-1] == 29 and max(np.diff(index)) <= 5  # first to last, evenly
+    assert dataset.load_manifest(tmp_path / "replay") == manifest and manifest["sampled_from"]["frames"] == 30
+    first = dataset.read_frame(tmp_path / "replay", manifest["frames"][0]["id"])
+    assert first["rgb"].shape == (16, 24, 3) and manifest["frames"][0]["camera"]["width"] == 24
+    assert manifest["frames"][0]["labeled_pixels"] == int(first["mask"].sum())
+    assert sum(manifest["mu_histogram"]) == manifest["labeled_pixels"] > 0
+    rgb, depth, target, mask = FrameDataset(tmp_path / "replay", manifest["frames"], 48, 32)[0]
+    assert rgb.shape == (3, 32, 48) and float(mask.sum()) > 0

@@ -66,6 +66,20 @@ def test_model_commands_over_the_network(service):
     out = wayfast("model", "push", str(tmp_path / "new.ckpt"), *swap, timeout=120)
     assert out.returncode == 0 and "active: new" in out.stdout, out.stderr
 
+    net_new, card = ckpt.load(tmp_path / "new.ckpt")
+    with torch.no_grad():
+        net_new.head.bias.add_(0.25)
+    ckpt.save(net_new, tmp_path / "tuned.ckpt", training_data={"tuned": True})
+    out = wayfast("model", "push", str(tmp_path / "tuned.ckpt"), "--on", str(tmp_path / "new.ckpt"), *swap, timeout=120)
+    assert out.returncode == 0 and "active: tuned" in out.stdout, out.stderr
+    sent = float(out.stderr.split("sending ")[1].split(" MB")[0])
+    assert sent < (tmp_path / "tuned.ckpt").stat().st_size / 1e6 / 20  # the head's weights, not the file
+    out = wayfast("model", "push", str(tmp_path / "new.ckpt"), "--on", str(tmp_path / "shipped.pt"), *swap)
+    assert out.returncode == 1 and "the two checkpoints do not hold the same weights" in out.stderr
+    out = wayfast("model", "push", str(tmp_path / "tuned.ckpt"), "--on", str(tmp_path / "new.ckpt"), *swap)
+    assert out.returncode == 1 and "patch is for the checkpoint" in out.stderr and "still running tuned" in out.stderr
+    out = wayfast("model", "use", "new", *swap, timeout=120)
+
     corrupt = tmp_path / "corrupt.ckpt"
     corrupt.write_bytes((tmp_path / "new.ckpt").read_bytes()[:5000])
     out = wayfast("model", "push", str(corrupt), *net)

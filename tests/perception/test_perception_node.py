@@ -213,6 +213,30 @@ def test_live_swap_to_a_good_checkpoint_and_a_corrupt_one(stack):
     assert query_model(client, action="swap", name="tiny").ok and server.stats.counters["model/unchanged"] == 2
 
 
+def test_a_swap_by_patch_rebuilds_on_the_model_served_and_refuses_any_other(stack):
+    app, server, client, maps = stack
+    assert wait_for(lambda: _reachable(client))
+    torch.manual_seed(0)
+    base = ckpt.to_bytes(TravNet("rgbd"), half=True)
+    net, _ = ckpt.load_bytes(base)
+    with torch.no_grad():
+        net.head.bias.add_(0.5)
+    patch, rebuilt = ckpt.make_patch(base, ckpt.to_bytes(net, {"online": True}, half=True))
+
+    reply = query_model(client, action="swap", name="tuned", patch=patch)
+    assert not reply.ok and "send the whole checkpoint" in reply.error and reply.active.name == "geometric"
+    assert query_model(client, action="swap", name="base", checkpoint=base).ok
+    reply = query_model(client, action="swap", name="tuned", patch=patch)
+    assert reply.ok, reply.error
+    assert reply.active.name == "tuned" and reply.active.card["training_data"] == {"online": True}
+    assert app.catalog.uploads["tuned"] == rebuilt  # the bytes the learner keeps as what perception serves
+
+    again = query_model(client, action="swap", name="again", patch=patch)  # its base is no longer served
+    assert not again.ok and "patch is for the checkpoint" in again.error and again.active.name == "tuned"
+    damaged = query_model(client, action="swap", name="damaged", patch=patch[:-40])
+    assert not damaged.ok and "patch" in damaged.error and damaged.active.name == "tuned"
+
+
 def _reachable(client):
     try:
         query_model(client, action="get")
@@ -312,3 +336,17 @@ def test_a_checkpoint_file_is_hashed_again_only_when_it_changed(tmp_path, monkey
     path.unlink()
     with pytest.raises(KeyError):
         catalog.digest("field")
+
+
+def test_uploads_kept_in_memory_are_bounded_and_the_served_one_is_never_dropped():
+    from common.traversability.geometric import GeometricParams
+    from services.perception.node import ModelCatalog
+
+    catalog = ModelCatalog(PerceptionSettings(runtime="torch", max_uploads=2), GeometricParams(), "cpu")
+    torch.manual_seed(0)
+    data = ckpt.to_bytes(TravNet("rgb"), half=True)
+    catalog.upload(data, "served")
+    for name in ("a", "b", "c"):
+        catalog.upload(data, name, keep="served")
+    assert list(catalog.uploads) == ["served", "c"]
+    assert catalog.checkpoint("served") == data and catalog.checkpoint("geometric") is None

@@ -539,7 +539,7 @@ function showLearner(m) {
   canvas.dataset.rounds = rounds.length;
   $("learner-pushes").replaceChildren(...m.pushes.map((p) => {
     const li = document.createElement("li");
-    li.textContent = `${p.name}: ${fmt(p.masked_mae, 3)} against ${fmt(p.parent_masked_mae, 3)} for ${p.parent}, ${fmt(p.bytes / 1e6, 1)} MB`;
+    li.textContent = `${p.name}: ${fmt(p.masked_mae, 3)} against ${fmt(p.parent_masked_mae, 3)} for ${p.parent}, ${fmt(p.bytes / 1e6, 1)} MB sent for a ${fmt(p.checkpoint_bytes / 1e6, 1)} MB model`;
     return li;
   }));
 }
