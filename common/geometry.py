@@ -118,6 +118,14 @@ class PinholeCamera:
         return self.rays() * depth_m[..., None]
 
 
+def nearest_pixels(h: int, w: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of an h x w image that a height x width nearest-neighbour resize takes: depth holes,
+    labels and masks keep their values."""
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(int), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(int), w - 1)
+    return rows, cols
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 

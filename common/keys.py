@@ -10,6 +10,9 @@ _ROBOT_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 GNSS = "sensors/gnss"
 IMU = "sensors/imu"
 RGBD = "sensors/rgbd"
+# perception: the camera at the label rate, small, JPEG and 16-bit PNG, made only while subscribed: what a
+# learner off the robot (on the laptop) labels and trains on, within the field link's budget
+RGBD_COMPRESSED = "sensors/rgbd/compressed"
 WHEELS = "sensors/wheels"
 STATE = "state"
 TRAVERSABILITY = "traversability"

@@ -108,6 +108,12 @@ class CameraInfo(Strict):
     width: int = Field(gt=0)
     height: int = Field(gt=0)
 
+    def scaled(self, width: int, height: int) -> "CameraInfo":
+        """The same camera for the image resized to width x height (pixel centres stay at integer coordinates)."""
+        sx, sy = width / self.width, height / self.height
+        return CameraInfo(fx=self.fx * sx, fy=self.fy * sy, cx=(self.cx + 0.5) * sx - 0.5,
+                          cy=(self.cy + 0.5) * sy - 0.5, width=width, height=height)
+
 
 class Pose3(Strict):
     """A 2.5-D pose in the world frame (ENU); angles in radians, ZYX order."""
@@ -144,6 +150,18 @@ class RgbdFrame(Message):
     rgb: nd("uint8", shape=(None, None, 3))
     depth: nd("uint16", ndim=2)  # millimetres, 0 = no return
     depth_scale: float = Field(0.001, gt=0)  # metres per depth unit
+    camera: CameraInfo
+    T_base_camera: nd("float64", shape=(4, 4))
+
+
+@message("wayfast.CompressedRgbd")
+class CompressedRgbd(Message):
+    """An RgbdFrame made small for the field link (common/compressed_frames.py): colour as JPEG, depth
+    as a 16-bit PNG (lossless: labels project every depth pixel), the camera scaled to their size."""
+
+    rgb_jpeg: bytes
+    depth_png: bytes
+    depth_scale: float = Field(0.001, gt=0)
     camera: CameraInfo
     T_base_camera: nd("float64", shape=(4, 4))
 

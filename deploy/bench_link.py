@@ -11,10 +11,13 @@ a probe on the laptop counts what arrives. Figures:
 - link_bytes_per_s: bytes per second both ways on the robot's link (interface counters);
 - capped: the same with the link limited by tc tbf (`--cap`, 2 Mbit/s by default): the operator
   view, sent droppable and at low priority, gives way while state keeps flowing;
+- learner_frames: still capped, a learner on the laptop subscribes to the small frames perception then
+  sends (`sensors/rgbd/compressed`, low priority, droppable): their rate and size, and state's rate;
 - push: on the capped link, the laptop pushes a model as the online learner does (`wayfast model push
   --on`): the shipped TravNet with every decoder weight moved, as a learner's round moves them, sent as a
   patch on what the robot serves; then (`--whole-push`) the same model as a whole file. Each: bytes sent,
-  seconds until perception serves it, and meanwhile state's rate at the laptop and goal round trips.
+  seconds until perception serves it (or the error), and meanwhile state's rate at the laptop and goal
+  round trips.
 Needs root (namespaces, tc).
 """
 from __future__ import annotations
@@ -28,7 +31,7 @@ from pathlib import Path
 
 from deploy.field_rig import FieldRig, Probe
 
-STATE, IMAGE, STATUS, MAP = "state", "operator/image", "goal/status", "operator/map"
+STATE, IMAGE, STATUS, MAP, FRAMES = "state", "operator/image", "goal/status", "operator/map", "sensors/rgbd/compressed"
 
 
 def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
@@ -44,9 +47,12 @@ def window(rig: FieldRig, probe: Probe, seconds: float) -> dict:
                            f"{rig.log_tails()}")
     rate = lambda key: (last["counts"][key] - first["counts"][key]) / dt
     size = lambda key: (last["bytes"][key] - first["bytes"][key]) / max(1, last["counts"][key] - first["counts"][key])
-    return {"state_hz_at_laptop": rate(STATE), "image_hz_at_laptop": rate(IMAGE), "goal_status_hz": rate(STATUS),
-            "map_hz_at_laptop": rate(MAP), "link_bytes_per_s": (rx1 - rx0 + tx1 - tx0) / seconds,
-            "image_bytes": size(IMAGE), "map_bytes": size(MAP)}
+    out = {"state_hz_at_laptop": rate(STATE), "image_hz_at_laptop": rate(IMAGE), "goal_status_hz": rate(STATUS),
+           "map_hz_at_laptop": rate(MAP), "link_bytes_per_s": (rx1 - rx0 + tx1 - tx0) / seconds,
+           "image_bytes": size(IMAGE), "map_bytes": size(MAP)}
+    if FRAMES in last["counts"]:
+        out |= {"learner_frames_hz": rate(FRAMES), "learner_frame_bytes": size(FRAMES)}
+    return out
 
 
 def decoder_round(base: bytes) -> bytes:
@@ -85,10 +91,10 @@ def model_pushes(rig: FieldRig, probe: Probe, out: Path, whole: bool, round_trip
         rtts = rig.probe("laptop", "--goal-rtt", str(round_trips), "--seconds", "0").stop(timeout=120.0, let_finish=True)
         push.join()
         seconds, last = time.monotonic() - started, probe.latest()
-        if done[0].returncode != 0:
-            raise SystemExit(f"the {kind} push failed: {done[0].stdout}{done[0].stderr}")
         rtt_ms = next((r["goal_rtt_ms"] for r in rtts if "goal_rtt_ms" in r), [])
-        figures[kind] = {"bytes": float(done[0].stderr.split("sending ")[1].split(" MB")[0]) * 1e6, "seconds": seconds,
+        sent = done[0].stderr.split("sending ")[1].split(" MB")[0] if "sending " in done[0].stderr else "nan"
+        figures[kind] = {"bytes": float(sent) * 1e6, "seconds": seconds,
+                         "error": None if done[0].returncode == 0 else done[0].stderr.strip().splitlines()[-1],
                          "state_hz_at_laptop": (last["counts"][STATE] - first["counts"][STATE]) / max(last["t"] - first["t"], 1e-9),
                          "goal_rtt_ms_p50": statistics.median(rtt_ms) if rtt_ms else None,
                          "goal_rtt_ms_max": max(rtt_ms) if rtt_ms else None}
@@ -125,6 +131,11 @@ def run(args: argparse.Namespace) -> int:
         rig.net.cap("robot", args.cap)
         time.sleep(3.0)  # queues settle at the new rate
         capped = window(rig, laptop, args.seconds)
+        print("a learner on the laptop takes the robot's small frames, still capped ...", flush=True)
+        learner = rig.probe("laptop", "--learner-frames")
+        rig.wait_for(learner, lambda r: r["counts"][FRAMES], 60.0, "the laptop gets the learner's frames")
+        learning = window(rig, learner, args.seconds)
+        learner.stop()
         pushes = model_pushes(rig, laptop, out, args.whole_push, args.round_trips)
         rig.net.cap("robot", None)
         laptop.stop()
@@ -136,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         "map_hz_at_laptop": open_link["map_hz_at_laptop"],
         "link_bytes_per_s": open_link["link_bytes_per_s"],
         "capped": {"rate": args.cap, **capped},
+        "learner_frames": learning,
         "push": pushes,
         "open": open_link,
     }
@@ -161,7 +173,14 @@ def print_table(r: dict) -> None:
     print(f"goal round trip from the laptop CLI: p50 {'-' if rtt is None else format(rtt, '.1f')} ms "
           f"over {r['goal_round_trips']}")
     print(f"link budget: {o['link_bytes_per_s'] / 1e6:.3f} MB/s on the open link (target < 2 MB/s)")
+    f = r["learner_frames"]
+    print(f"a learner's frames capped at {c['rate']}: {f['learner_frames_hz']:.2f} Hz of {f['learner_frame_bytes'] / 1e3:.1f} kB, "
+          f"state {f['state_hz_at_laptop']:.1f} Hz, link {f['link_bytes_per_s'] / 1e3:.1f} kB/s")
     for kind, p in r["push"].items():
+        if p["error"]:
+            print(f"model push capped at {c['rate']}, {kind}: {p['bytes'] / 1e6:.2f} MB failed after "
+                  f"{p['seconds']:.0f} s: {p['error']}")
+            continue
         rtt = "-" if p["goal_rtt_ms_p50"] is None else f"{p['goal_rtt_ms_p50']:.1f} (max {p['goal_rtt_ms_max']:.0f})"
         print(f"model push capped at {c['rate']}, {kind}: {p['bytes'] / 1e6:.2f} MB in {p['seconds']:.1f} s; meanwhile "
               f"state {p['state_hz_at_laptop']:.1f} Hz at the laptop, goal round trip p50 {rtt} ms")
@@ -177,8 +196,8 @@ def register(benches) -> None:
     p.add_argument("--view-hz", type=float, help="perception.operator_view_hz (default: the profile's)")
     p.add_argument("--view-width", type=int, help="perception.operator_view_width (default: the profile's)")
     p.add_argument("--view-quality", type=int, help="perception.operator_jpeg_quality (default: the profile's)")
-    p.add_argument("--whole-push", action=argparse.BooleanOptionalAction, default=True,
-                   help="after the patch, push the same model as a whole file (about 2 minutes at 2 Mbit/s)")
+    p.add_argument("--whole-push", action="store_true",
+                   help="after the patch, push the same model as a whole file (31 MB; up to 10 minutes)")
     p.add_argument("--out", default="out/bench-link")
     p.add_argument("--json", dest="json_path")
     p.set_defaults(func=run)

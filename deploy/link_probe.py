@@ -23,20 +23,23 @@ from typing import Optional
 from common import keys as K
 from common.codec import DecodeError, decode
 from common.config import ZenohSettings
-from common.messages import Diagnostics, Estop, GoalRequest, GoalStatus, OperatorImage, OperatorMap, State
+from common.messages import (CompressedRgbd, Diagnostics, Estop, GoalRequest, GoalStatus, OperatorImage, OperatorMap,
+                             State)
 from common.node import QueryError
 from common.session import open_session
 
 WATCHED = {K.STATE: State, K.OPERATOR_IMAGE: OperatorImage, K.GOAL_STATUS: GoalStatus, K.OPERATOR_MAP: OperatorMap,
            K.ESTOP_STATE: Estop}
+LEARNER = {K.RGBD_COMPRESSED: CompressedRgbd}  # what a learner on the laptop subscribes to (--learner-frames)
 
 
 class Timeline:
     """Counts and latest values of the watched keys (Zenoh callbacks only count and keep)."""
 
-    def __init__(self):
-        self.counts = {key: 0 for key in WATCHED}
-        self.bytes = {key: 0 for key in WATCHED}
+    def __init__(self, watched: dict = WATCHED):
+        self.watched = watched
+        self.counts = {key: 0 for key in watched}
+        self.bytes = {key: 0 for key in watched}
         self.state: Optional[State] = None
         self.goal: Optional[GoalStatus] = None
         self.services: dict[str, dict] = {}
@@ -51,7 +54,7 @@ class Timeline:
             self.services[msg.service] = {"status": msg.status, **msg.detail}
 
     def on(self, key: str):
-        cls = WATCHED[key]
+        cls = self.watched[key]
 
         def callback(sample) -> None:
             payload = sample.payload.to_bytes()
@@ -116,14 +119,16 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--period", type=float, default=0.25)
     p.add_argument("--seconds", type=float, default=3600.0)
     p.add_argument("--diagnostics", action="store_true", help="also keep each service's latest diagnostics")
+    p.add_argument("--learner-frames", action="store_true",
+                   help="also subscribe to the small frames perception sends a learner off the robot")
     args = p.parse_args(argv)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     session = open_session(ZenohSettings.model_validate_json(args.settings))
     keys = K.Keys(args.robot)
-    timeline = Timeline()
-    subs = [session.declare_subscriber(keys(key), timeline.on(key)) for key in WATCHED]
+    timeline = Timeline(WATCHED | LEARNER if args.learner_frames else WATCHED)
+    subs = [session.declare_subscriber(keys(key), timeline.on(key)) for key in timeline.watched]
     if args.diagnostics:
         subs.append(session.declare_subscriber(keys.diagnostics(), timeline.on_diagnostics))
     try:

@@ -19,3 +19,10 @@ gateway:
   port: 8080
   subscribe_rgbd: false  # across the field link: the robot's small operator/image, not full frames and maps
   record_keys: [state, plan, "goal/**", estop, estop/state, "operator/**", "diagnostics/**", "health/**"]
+# The online learner can run here rather than on the robot (`wayfast up --profile laptop --only
+# router,gateway,learner`): it labels the small frames perception sends at the label rate while it
+# subscribes (`sensors/rgbd/compressed`), and pushes its models back as patches (`wayfast bench link`).
+learner:
+  frames: compressed
+  model: default  # what the robot's perception serves at start: the learner's patches apply to it
+  buffer_dir: ~/.local/share/wayfast/learner

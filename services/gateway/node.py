@@ -270,7 +270,10 @@ class Gateway:
         if request.checkpoint is not None:
             what["checkpoint_bytes"] = len(request.checkpoint)
         try:
-            reply = self.node.query(K.PERCEPTION_MODEL, request, ModelReply, timeout=self.settings.model_timeout_s)
+            # an upload's megabytes go behind goals and the e-stop on the field link
+            priority = zenoh.Priority.BACKGROUND if request.checkpoint is not None else None
+            reply = self.node.query(K.PERCEPTION_MODEL, request, ModelReply, timeout=self.settings.model_timeout_s,
+                                    priority=priority)
         except QueryError as exc:
             if request.action == "swap":
                 self._command(client, "model/swap", f"error: {exc}", **what)

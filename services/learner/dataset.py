@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from common.geometry import PinholeCamera
+from common.geometry import PinholeCamera, nearest_pixels
 from common.messages import CameraInfo, RgbdFrame, State
 from services.learner import recording
 from services.learner.labels import FrameLabel, Track, camera_of, label_frame, split_tracks
@@ -101,9 +101,7 @@ def resize_sample(sample: dict, width: int, height: int) -> dict:
     h, w = sample["mask"].shape
     if (w, h) == (width, height):
         return sample
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(int), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(int), w - 1)
-    pick = np.ix_(rows, cols)  # nearest: depth holes, labels and the mask keep their values
+    pick = np.ix_(*nearest_pixels(h, w, height, width))
     interp = cv2.INTER_AREA if w > width else cv2.INTER_LINEAR
     return {"rgb": cv2.resize(sample["rgb"], (width, height), interpolation=interp),
             **{k: sample[k][pick] for k in ("depth_m", "mu", "nu", "mask")}}
@@ -130,10 +128,7 @@ def sample(source: str | os.PathLike, out: str | os.PathLike, frames: int, width
                             mu=s["mu"].astype(np.float16), nu=s["nu"].astype(np.float16), mask=s["mask"],
                             depth_scale=np.float64(1e-3))
         values = s["mu"][s["mask"]]
-        camera = dict(e["camera"])
-        sx, sy = width / camera["width"], height / camera["height"]
-        camera.update(width=width, height=height, fx=camera["fx"] * sx, fy=camera["fy"] * sy,  # pixel centres at
-                      cx=(camera["cx"] + 0.5) * sx - 0.5, cy=(camera["cy"] + 0.5) * sy - 0.5)  # integer coordinates
+        camera = CameraInfo(**e["camera"]).scaled(width, height).model_dump()
         kept.append({**e, "camera": camera, "labeled_pixels": int(values.size),
                      "mu_histogram": [int(v) for v in np.histogram(values, bins=5, range=(0.0, 1.0))[0]]})
     result = {**manifest, "frames": kept, "recordings": sorted({e["recording"] for e in kept}),

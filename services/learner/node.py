@@ -1,6 +1,6 @@
 """The learner service: TravNet learns while the robot drives, and the better model goes live.
 
-`sensors/rgbd` and `state` feed online.OnlineLabeler on a labelling thread; each labelled frame goes
+`sensors/rgbd` (or, off the robot, `sensors/rgbd/compressed`) and `state` feed online.OnlineLabeler on a labelling thread; each labelled frame goes
 into the buffer on disk (online.FrameBuffer). Frames past `queue_frames` waiting for that thread are
 dropped and counted: the learner never holds the robot's inputs back. A training thread runs a round
 (finetune.finetune_round) once the buffer holds enough frames, and new ones since the last round, at
@@ -27,10 +27,10 @@ from typing import Optional
 import torch
 import zenoh
 
-from common import cpu
+from common import compressed_frames, cpu
 from common import keys as K
-from common.messages import (LearnerPush, LearnerReply, LearnerRequest, LearnerRound, LearnerStatus, ModelReply,
-                             ModelRequest, RgbdFrame, State)
+from common.messages import (CompressedRgbd, LearnerPush, LearnerReply, LearnerRequest, LearnerRound, LearnerStatus,
+                             ModelReply, ModelRequest, RgbdFrame, State)
 from common.node import Node, QueryError
 from common.traversability import checkpoint as ckpt
 from common.traversability.models import DEFAULT_REPLAY, checkpoint_path
@@ -72,7 +72,10 @@ class LearnerService:
         self._frames_waiting = 0
         self._perception_up = threading.Event()
         self._pub = node.publisher(K.LEARNER_STATUS, LearnerStatus)
-        node.subscribe(K.RGBD, RgbdFrame, self._on_frame)
+        if s.frames == "compressed":
+            node.subscribe(K.RGBD_COMPRESSED, CompressedRgbd, self._on_frame)
+        else:
+            node.subscribe(K.RGBD, RgbdFrame, self._on_frame)
         node.subscribe(K.STATE, State, self._on_state)
         node.queryable(K.LEARNER_CONTROL, LearnerRequest, self._on_control)
         node.watch_health("perception", lambda up: self._perception_up.set() if up else self._perception_up.clear())
@@ -81,7 +84,7 @@ class LearnerService:
         node.every(s.status_period_s, self._publish, name="status", wall=True)
 
     # ------------------------------------------------------------------ inputs
-    def _on_frame(self, frame: RgbdFrame) -> None:
+    def _on_frame(self, frame: RgbdFrame | CompressedRgbd) -> None:
         with self._lock:
             if self._frames_waiting >= self.s.queue_frames:
                 self.node.stats.count("frames/dropped")
@@ -102,10 +105,10 @@ class LearnerService:
             except queue.Empty:
                 continue
             try:
-                if isinstance(msg, RgbdFrame):
+                if isinstance(msg, (RgbdFrame, CompressedRgbd)):
                     with self._lock:
                         self._frames_waiting -= 1
-                    self.labeler.add_frame(msg)
+                    self.labeler.add_frame(compressed_frames.decompress(msg) if isinstance(msg, CompressedRgbd) else msg)
                     continue
                 for item in self.labeler.add_state(msg):
                     self.buffer.add(item)

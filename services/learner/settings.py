@@ -105,6 +105,9 @@ class LearnerSettings(ServiceSettings):
     """The online learner service (services/learner/node.py)."""
 
     model: str = "default"  # the checkpoint it starts from: what perception serves at start
+    # raw: `sensors/rgbd`, on the robot beside the camera; compressed: `sensors/rgbd/compressed`, which
+    # perception makes small at the label rate, for a learner across the field link (on the laptop)
+    frames: Literal["raw", "compressed"] = "raw"
     buffer_dir: str = "~/.local/share/wayfast/learner"  # labelled frames and pushed models; kept across runs
     buffer_frames: int = Field(1000, ge=10)  # at most this many labelled frames on disk
     val_every: int = Field(5, ge=2)  # every this many frames is held back for validation

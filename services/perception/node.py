@@ -6,7 +6,9 @@ max_frame_age_s when its turn comes is dropped (`frames/stale`), so the map neve
 queue. The pose published with each map is the estimator's pose interpolated at the frame's
 stamp. A swap request loads and checks the new model on the query thread (a test forward pass
 with finite outputs in [0, 1]) and then replaces one reference, which the inference thread reads
-once per frame: frames run wholly on the old model or wholly on the new one.
+once per frame: frames run wholly on the old model or wholly on the new one. While someone
+subscribes to `sensors/rgbd/compressed` (a learner on the laptop), frames go there too, small and
+compressed, at the label rate.
 """
 from __future__ import annotations
 
@@ -21,11 +23,11 @@ import numpy as np
 import torch
 import zenoh
 
-from common import cpu
+from common import compressed_frames, cpu
 from common import keys as K
 from common.colours import mu_rgb
 from common.geometry import PinholeCamera
-from common.messages import (CameraInfo, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
+from common.messages import (CameraInfo, CompressedRgbd, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
                              TraversabilityMap)
 from common.node import Node
 from common.traversability import checkpoint as ckpt
@@ -142,6 +144,10 @@ class PerceptionApp:
         self.camera_health = CameraHealth(settings.frozen_after_s, settings.moving_speed, settings.moving_turn_rate)
         self._motion = (0.0, 0.0)  # the estimator's (v, omega), newest
         self._taken = self._received = 0
+        # a learner off the robot labels these; they give way first on a congested link
+        self.compressed = node.publisher(K.RGBD_COMPRESSED, CompressedRgbd, drop_when_congested=True,
+                                         priority=zenoh.Priority.DATA_LOW)
+        self._last_compressed = -float("inf")
         self.frames = node.latest(K.RGBD, RgbdFrame, on_update=self._on_frame)
         node.subscribe(K.STATE, State, self._on_state)
         self.maps = node.publisher(K.TRAVERSABILITY, TraversabilityMap, drop_when_congested=True)
@@ -173,8 +179,18 @@ class PerceptionApp:
         self.poses.add(s.stamp, s.pose)
         self._motion = (s.v, s.omega)
 
-    def _on_frame(self, _frame: RgbdFrame) -> None:
+    def _on_frame(self, frame: RgbdFrame) -> None:
         self._received += 1
+        since = frame.stamp - self._last_compressed
+        if 0 <= since < 1.0 / self.settings.compressed_frames_hz - 1e-6 or not self.compressed.has_subscribers():
+            return  # (a clock that went back, a sim reset, starts the rate afresh)
+        self._last_compressed = frame.stamp
+        try:
+            self.compressed.put(compressed_frames.compress(frame, self.settings.compressed_frames_width,
+                                                           self.settings.compressed_jpeg_quality), stamp=frame.stamp)
+        except (ValueError, RuntimeError, cv2.error) as exc:  # a malformed frame: the inference thread says why
+            self.node.stats.count("errors/compressed")
+            self.node.log.debug("no compressed frame: %s", exc)
 
     def _run(self) -> None:
         while not self.node.stopping.is_set():

@@ -35,6 +35,10 @@ class PerceptionSettings(ServiceSettings):
     discontinuity_ratio: float = Field(0.1, gt=0)
     max_upload_mb: float = Field(200.0, gt=0)
     max_uploads: int = Field(6, ge=2)  # uploaded checkpoints kept in memory for swaps back (about 45 MB each)
+    # `sensors/rgbd/compressed`, for a learner across the field link: made only while someone subscribes.
+    compressed_frames_hz: float = Field(2.0, gt=0)  # the paper's label rate
+    compressed_frames_width: int = Field(212, ge=16)  # the online learner trains at 212 x 120
+    compressed_jpeg_quality: int = Field(90, ge=10, le=100)
     # The operator's view across the field link: downsampled JPEGs, made only while someone subscribes.
     operator_view_hz: float = Field(2.0, gt=0)
     operator_view_width: int = Field(212, ge=16)

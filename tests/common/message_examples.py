@@ -53,6 +53,9 @@ STRATEGIES = {
     m.RgbdFrame: small_hw.flatmap(lambda hw: st.builds(
         m.RgbdFrame, header=headers, rgb=arrays("uint8", (*hw, 3)), depth=arrays("uint16", hw), camera=cameras,
         T_base_camera=arrays("float64", (4, 4)))),
+    m.CompressedRgbd: st.builds(m.CompressedRgbd, header=headers, rgb_jpeg=st.binary(max_size=64),
+                                depth_png=st.binary(max_size=64), depth_scale=st.floats(1e-4, 1), camera=cameras,
+                                T_base_camera=arrays("float64", (4, 4))),
     m.WheelSpeeds: st.builds(m.WheelSpeeds, header=headers, commanded=arrays("float64", (4,)),
                              measured=arrays("float64", (4,)), wheel_radius=st.floats(0.01, 1)),
     m.State: st.builds(m.State, header=headers, pose=poses, v=finite, omega=finite, mu=unit, nu=unit,

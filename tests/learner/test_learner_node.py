@@ -49,11 +49,11 @@ def field(tmp_path):
         nodes.append(node)
         return build_learner(node), node
 
-    def perception(serving_start=False):
+    def perception(serving_start=False, **overrides):
         """Perception serving `geometric`, or the learner's start model."""
         model = dict(model="travnet", checkpoint=str(start_model)) if serving_start else dict(model="geometric")
         node = Node("perception", PerceptionSettings(zenoh=connect_zenoh(port), device="cpu",
-                                                     onnx_cache_dir=str(tmp_path / "onnx"), **model))
+                                                     onnx_cache_dir=str(tmp_path / "onnx"), **model, **overrides))
         nodes.append(node)
         return build_perception(node), node
 
@@ -178,3 +178,19 @@ def test_a_push_that_fails_leaves_the_running_model_and_the_learner_says_why(fie
     assert active_model(client) == pushed.name
     # perception serves a built-in model, which no patch applies to: the whole file followed the refused patch
     assert pushed.bytes > pushed.checkpoint_bytes, pushed
+
+
+def test_a_learner_off_the_robot_labels_the_small_frames_perception_sends_while_it_listens(field):
+    learner, perception, client = field
+    _, perception_node = perception(serving_start=True, compressed_frames_width=48)
+    drive(client, 3.0)
+    assert not perception_node.stats.counters.get("published/sensors/rgbd/compressed")  # nobody listens: none made
+    app, _ = learner(frames="compressed", start_paused=True)
+    time.sleep(1.0)
+    drive(client, 14.0, t0=3.0)
+    assert wait_for(lambda: app.status().labelled >= 6), app.status()
+    entries = app.buffer.entries
+    assert {e["camera"]["width"] for e in entries} == {48}  # labelled at the size that crossed the link
+    assert max(e["stamp"] for e in entries) - min(e["stamp"] for e in entries) >= 0.5 * (len(entries) - 1) - 1e-6
+    sent = perception_node.stats.counters["published/sensors/rgbd/compressed"]
+    assert 6 <= sent <= 2 * 14 + 1  # at the label rate (2 Hz), not the camera's 4

@@ -17,7 +17,7 @@ def test_link_budget_and_degradation_under_a_cap(tmp_path):
     out = tmp_path / "link.json"
     proc = subprocess.run([sys.executable, "-m", "deploy.cli", "bench", "link", "--model", "geometric",
                            "--view-hz", "10", "--view-width", "424", "--view-quality", "95", "--cap", "512kbit",
-                           "--seconds", "10", "--no-whole-push", "--out", str(tmp_path / "bench"), "--json", str(out)],
+                           "--seconds", "10", "--out", str(tmp_path / "bench"), "--json", str(out)],
                           capture_output=True, text=True, timeout=600)
     # All of stderr: the error (which wait ran out) comes before the service logs' tails.
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr
@@ -33,7 +33,9 @@ def test_link_budget_and_degradation_under_a_cap(tmp_path):
     assert capped["goal_status_hz"] > 0.3, r
     from common.traversability.models import DEFAULT_CHECKPOINT
 
+    frames = r["learner_frames"]  # a learner on the laptop: its frames come, and state keeps flowing
+    assert frames["learner_frames_hz"] > 0 and frames["state_hz_at_laptop"] > 0.8 * r["state_hz_at_laptop"], frames
     push = r["push"]["patch"]  # a learner's decoder round, pushed across the capped link as a patch
     assert push["bytes"] < DEFAULT_CHECKPOINT.stat().st_size / 10, push
     assert push["state_hz_at_laptop"] > 0.8 * r["state_hz_at_laptop"], push  # state keeps flowing meanwhile
-    assert push["goal_rtt_ms_p50"] is not None, push  # and goals get through
+    assert push["error"] is None and push["goal_rtt_ms_p50"] is not None, push  # it landed, and goals got through
