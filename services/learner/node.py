@@ -1,15 +1,15 @@
 """The learner service: TravNet learns while the robot drives, and the better model goes live.
 
-`sensors/rgbd` (or, off the robot, `sensors/rgbd/compressed`) and `state` feed online.OnlineLabeler on a labelling thread; each labelled frame goes
-into the buffer on disk (online.FrameBuffer). Frames past `queue_frames` waiting for that thread are
-dropped and counted: the learner never holds the robot's inputs back. A training thread runs a round
-(finetune.finetune_round) once the buffer holds enough frames, and new ones since the last round, at
-the service's CPU budget (common/cpu.py: one thread, nice 19 on 2 to 7 cores, so the robot's own
-services keep their cores). A candidate that beats the running model by `min_improvement` on the
-held-back frames is pushed through `perception/model` as a patch on the model perception serves (only
-the weights that changed, compressed: the decoder's, a few per cent of the file, so a push fits the
-field link): perception rebuilds the file, checks it and swaps it in one step, or refuses and goes on
-serving the old one. The learner then fine-tunes from what it pushed.
+`sensors/rgbd` (or, off the robot, `sensors/rgbd/compressed`) and `state` feed online.OnlineLabeler on a
+labelling thread; each labelled frame goes into the buffer on disk (online.FrameBuffer). Frames past
+`queue_frames` waiting for that thread are dropped and counted: the learner never holds the robot's
+inputs back. A training thread runs a round (finetune.finetune_round) once the buffer holds enough
+frames, and new ones since the last round, at the service's CPU budget (common/cpu.py: one thread, nice
+19 on 2 to 7 cores, so the robot's own services keep their cores). A candidate that beats the running
+model by `min_improvement` on the held-back frames is pushed through `perception/model` as a patch on
+the model perception serves (only the weights that changed, compressed: the decoder's, a few per cent of
+the file, so a push fits the field link): perception rebuilds the file, checks it and swaps it in one
+step, or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
 
 `learner/status` (every status_period_s and on every change) says what it does, with the recent
 rounds (the validation curve) and the pushes; `learner/control` takes status, pause (no new round,
@@ -108,7 +108,8 @@ class LearnerService:
                 if isinstance(msg, (RgbdFrame, CompressedRgbd)):
                     with self._lock:
                         self._frames_waiting -= 1
-                    self.labeler.add_frame(compressed_frames.decompress(msg) if isinstance(msg, CompressedRgbd) else msg)
+                    frame = compressed_frames.decompress(msg) if isinstance(msg, CompressedRgbd) else msg
+                    self.labeler.add_frame(frame)
                     continue
                 for item in self.labeler.add_state(msg):
                     self.buffer.add(item)
@@ -175,8 +176,8 @@ class LearnerService:
         with self._lock:
             self._parent = (data, name)
             self._generation += 1
-            self._pushes.append(LearnerPush(name=name, stamp=self.node.clock.now(), bytes=sent, checkpoint_bytes=len(data),
-                                            masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
+            self._pushes.append(LearnerPush(name=name, stamp=self.node.clock.now(), bytes=sent,
+                                            checkpoint_bytes=len(data), masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
                                             parent=parent_name))
             for old in self._pushes[:-self.s.keep_models]:
                 (self.models_dir / f"{old.name}.pt").unlink(missing_ok=True)
