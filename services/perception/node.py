@@ -27,8 +27,8 @@ from common import compressed_frames, cpu
 from common import keys as K
 from common.colours import mu_rgb
 from common.geometry import PinholeCamera
-from common.messages import (CameraInfo, CompressedRgbd, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3, RgbdFrame, State,
-                             TraversabilityMap)
+from common.messages import (CameraInfo, CompressedRgbd, ModelInfo, ModelReply, ModelRequest, OperatorImage, Pose3,
+                             RgbdFrame, State, TraversabilityMap)
 from common.node import Node
 from common.traversability import checkpoint as ckpt
 from common.traversability.geometric import GeometricParams
@@ -116,7 +116,8 @@ class ModelCatalog:
         check_model(model)
         self.uploads.pop(name, None)
         self.uploads[name] = data
-        for old in [n for n in self.uploads if n not in (name, keep)][:max(0, len(self.uploads) - self.settings.max_uploads)]:
+        others = [n for n in self.uploads if n not in (name, keep)]
+        for old in others[:max(0, len(self.uploads) - self.settings.max_uploads)]:
             del self.uploads[old]
         return model
 
@@ -285,7 +286,8 @@ class PerceptionApp:
             return self._refused("swap needs a model name, checkpoint bytes or a patch")
         sent = req.patch if req.patch is not None else req.checkpoint
         if sent is not None and len(sent) > limit:
-            return self._refused(f"{'patch' if req.patch is not None else 'checkpoint'} of {len(sent)} bytes exceeds {limit}")
+            what = "patch" if req.patch is not None else "checkpoint"
+            return self._refused(f"{what} of {len(sent)} bytes exceeds {limit}")
         with self._swap_lock:
             try:
                 data = self._patched(req.patch) if req.patch is not None else req.checkpoint
