@@ -1,4 +1,4 @@
-"""`wayfast collect | eval | learn`: what drives the sim for learning, and the whole pipeline
+"""`wayfast collect | eval | audit-labels | learn`: what drives the sim for learning, and the whole pipeline
 (collect -> dataset -> train -> evaluate -> push) in one command.
 
 The learning library (services/learner: recordings, labels, dataset, train, evaluate)
@@ -233,6 +233,14 @@ def register(commands, benches) -> None:
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=cmd_eval)
 
+    audit = commands.add_parser("audit-labels", help="a dataset's labels on the ground, per the sim world's true "
+                                "class under them: how much of each class was labelled, and with what mu")
+    audit.add_argument("data", help="dataset folder (`dataset build`, or the online learner's buffer)")
+    audit.add_argument("--scenario", required=True, help="the sim world the frames were recorded in")
+    audit.add_argument("--seed", type=int, required=True)
+    audit.add_argument("--json", dest="json_path")
+    audit.set_defaults(func=cmd_audit_labels)
+
     learn = commands.add_parser("learn", help="collect, build, train, evaluate and push to the running perception")
     learn.add_argument("--preset", choices=("quick", "paper"), default="quick")
     learn.add_argument("--work", default="learn", help="folder for runs/, data/, the model and reports")
@@ -260,6 +268,57 @@ def cmd_collect(args) -> int:
     paths = collect(settings, args.out, log_dir=args.log_dir)
     print(f"{len(paths)} recording(s) in {args.out}")
     return 0 if paths else 1
+
+
+GROUND_TOLERANCE_M = 0.05  # a labelled point this close to the flat world's ground is ground, not a face
+
+
+def audit_labels(folder: str | Path, scenario) -> dict:
+    """{class: {"pixels", "mean", "histogram"}}: the labels of a dataset's frames that fall on the
+    ground (points within GROUND_TOLERANCE_M of z = 0; faces stand above it), sorted by the world's
+    true ground class under them, found through each frame's estimated pose. The sim's worlds are
+    flat; a pose error moves a label across a class edge, which the figures then show."""
+    import numpy as np
+
+    from common.geometry import pose_to_matrix, transform_points
+    from services.learner.dataset import frame_camera, load_manifest, read_frame
+    from services.sim.terrain import GROUND_CLASSES
+
+    values: dict[str, list] = {}
+    for entry in load_manifest(folder)["frames"]:
+        frame = read_frame(folder, entry["id"])
+        camera, T_base_camera = frame_camera(entry)
+        p = entry["pose"]
+        T_world_camera = pose_to_matrix(p["x"], p["y"], p["yaw"], p["z"], p["roll"], p["pitch"]) @ T_base_camera
+        points = transform_points(T_world_camera, camera.backproject(frame["depth_m"].astype(np.float64)))
+        on_ground = frame["mask"] & (frame["depth_m"] > 0) & (np.abs(points[..., 2]) < GROUND_TOLERANCE_M)
+        classes = scenario.terrain_index(points[..., 0], points[..., 1])
+        for c in np.unique(classes[on_ground]):
+            values.setdefault(GROUND_CLASSES[int(c)], []).append(frame["mu"][on_ground & (classes == c)])
+    out = {}
+    for name, parts in sorted(values.items()):
+        v = np.concatenate(parts)
+        out[name] = {"pixels": int(v.size), "mean": float(v.mean()),
+                     "histogram": np.histogram(v, bins=5, range=(0.0, 1.0))[0].tolist()}
+    return out
+
+
+def cmd_audit_labels(args) -> int:
+    from services.sim.terrain import NOMINAL_MU, make_scenario
+
+    try:
+        audit = audit_labels(args.data, make_scenario(args.scenario, args.seed))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"cannot audit: {exc}")
+        return 2
+    total = sum(a["pixels"] for a in audit.values()) or 1
+    print(f"{'class':<10} {'true mu':>7} {'share':>6} {'mean label':>10}  labels per mu bin of 0.2")
+    for name, a in audit.items():
+        print(f"{name:<10} {NOMINAL_MU.get(name, float('nan')):7.2f} {a['pixels'] / total:6.1%} {a['mean']:10.3f}  "
+              f"{a['histogram']}")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(audit, indent=1))
+    return 0
 
 
 def cmd_eval(args) -> int:
