@@ -84,17 +84,20 @@ def model_pushes(rig: FieldRig, probe: Probe, out: Path, whole: bool, round_trip
     for kind, extra in (("patch", ["--on", str(DEFAULT_CHECKPOINT)]), ("whole", []))[:2 if whole else 1]:
         print(f"pushing a model across the capped link ({kind}) ...", flush=True)
         first, started, done = probe.latest(), time.monotonic(), []
+        reply_path = out / "rig" / f"push-{kind}.json"
+        reply_path.unlink(missing_ok=True)
         push = threading.Thread(target=lambda: done.append(rig.cli(
-            "laptop", "model", "push", str(model), "--name", f"pushed-{kind}", *extra, "--timeout", "600", timeout=660)))
+            "laptop", "model", "push", str(model), "--name", f"pushed-{kind}", *extra, "--timeout", "600",
+            "--json", str(reply_path), timeout=660)))
         push.start()
         time.sleep(1.0)  # the push is on the link
         rtts = rig.probe("laptop", "--goal-rtt", str(round_trips), "--seconds", "0").stop(timeout=120.0, let_finish=True)
         push.join()
         seconds, last = time.monotonic() - started, probe.latest()
         rtt_ms = next((r["goal_rtt_ms"] for r in rtts if "goal_rtt_ms" in r), [])
-        sent = done[0].stderr.split("sending ")[1].split(" MB")[0] if "sending " in done[0].stderr else "nan"
-        figures[kind] = {"bytes": float(sent) * 1e6, "seconds": seconds,
-                         "error": None if done[0].returncode == 0 else done[0].stderr.strip().splitlines()[-1],
+        reply = json.loads(reply_path.read_text()) if reply_path.is_file() else {}
+        figures[kind] = {"bytes": reply.get("sent_bytes", float("nan")), "seconds": seconds,
+                         "error": None if done[0].returncode == 0 else reply.get("error") or done[0].stderr.strip(),
                          "state_hz_at_laptop": (last["counts"][STATE] - first["counts"][STATE]) / max(last["t"] - first["t"], 1e-9),
                          "goal_rtt_ms_p50": statistics.median(rtt_ms) if rtt_ms else None,
                          "goal_rtt_ms_max": max(rtt_ms) if rtt_ms else None}

@@ -7,6 +7,9 @@ driving are done. Meanwhile the benchmark listens as any client would:
 - every service's diagnostics: its main rate against the target it declares, its CPU use;
 - every `cmd_vel`: the stamp of the camera frame behind the map it was planned on, against the sim
   clock when it arrives: frame_to_cmd_ms_p50/p99 (camera frame -> traversability -> command);
+- where that time goes: each map's age when it arrives (frame_to_map_ms_p50), the frame's age when
+  perception's model takes it, its inference and the controller's solve as their diagnostics report them, and the rest, how long a
+  map is planned on until the next replaces it (map_to_cmd_ms_p50);
 - the controller's stops for a stale map and perception's frames dropped as too old (counters).
 Setting overrides (`perception.cpu.threads=2`) compare budgets on the same run.
 """
@@ -25,7 +28,7 @@ import numpy as np
 from common import keys as K
 from common.config import read_profile
 from common.keys import Keys
-from common.messages import Clock, CmdVel, Diagnostics
+from common.messages import Clock, CmdVel, Diagnostics, TraversabilityMap
 from deploy.commands import KEEPS_UP_SHARE
 from deploy.mission import decoding, run_mission, stack_on_free_port
 
@@ -43,11 +46,22 @@ class StackWatch:
         self.sim_time: Optional[float] = None
         self.recording = False
         self.latencies_ms: list[float] = []
+        self.map_ages_ms: dict[float, float] = {}  # source stamp -> the map's age when it arrived
+        self.held_ms: list[float] = []
         self.commands = self.planned_commands = 0
         self.diagnostics: dict[str, list[Diagnostics]] = defaultdict(list)
         self._subs = [session.declare_subscriber(keys(K.CLOCK), decoding(Clock, self._on_clock)),
                       session.declare_subscriber(keys(K.CMD_VEL), decoding(CmdVel, self._on_cmd)),
+                      session.declare_subscriber(keys(K.TRAVERSABILITY), decoding(TraversabilityMap, self._on_map)),
                       session.declare_subscriber(keys(K.diagnostics("*")), decoding(Diagnostics, self._on_diag))]
+
+    def _on_map(self, m: TraversabilityMap) -> None:
+        if not self.recording or self.sim_time is None:
+            return
+        age = self.sim_time - m.source_stamp
+        if 0.0 <= age < MAX_PLAUSIBLE_LATENCY_S:
+            with self.lock:
+                self.map_ages_ms[m.source_stamp] = 1e3 * age
 
     def _on_clock(self, m: Clock) -> None:
         self.sim_time = m.time
@@ -63,6 +77,8 @@ class StackWatch:
             age = self.sim_time - m.source_stamp  # on the sim clock, as the stack measures time
             if 0.0 <= age < MAX_PLAUSIBLE_LATENCY_S:
                 self.latencies_ms.append(1e3 * age)
+                if m.source_stamp in self.map_ages_ms:
+                    self.held_ms.append(1e3 * age - self.map_ages_ms[m.source_stamp])
 
     def _on_diag(self, m: Diagnostics) -> None:
         if self.recording:
@@ -98,9 +114,19 @@ def service_figures(reports: list[Diagnostics]) -> dict:
     return out
 
 
+def p50(values) -> Optional[float]:
+    return round(float(np.percentile(values, 50)), 1) if len(values) else None
+
+
+def reported_p50(reports: list[Diagnostics], latency: str) -> Optional[float]:
+    """The median of a service's per-period median of one latency."""
+    return p50([r.latencies_ms[latency] for r in reports if latency in r.latencies_ms])
+
+
 def figures(watch: StackWatch, driven_s: float, missions: list[dict]) -> dict:
     with watch.lock:
         lat = np.asarray(watch.latencies_ms)
+        map_ages, held = list(watch.map_ages_ms.values()), list(watch.held_ms)
         reports = {name: list(rs) for name, rs in watch.diagnostics.items()}
         commands, planned = watch.commands, watch.planned_commands
     services = {name: service_figures(rs) for name, rs in sorted(reports.items())}
@@ -112,6 +138,9 @@ def figures(watch: StackWatch, driven_s: float, missions: list[dict]) -> dict:
         "frame_to_cmd_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat.size else None,
         "frame_to_cmd_ms_p99": round(float(np.percentile(lat, 99)), 1) if lat.size else None,
         "frame_to_cmd_samples": int(lat.size), "commands": commands, "commands_planned_on_a_map": planned,
+        "frame_to_map_ms_p50": p50(map_ages), "frame_age_ms_p50": reported_p50(perception, "frame_age"),
+        "inference_ms_p50": reported_p50(perception, "inference"),
+        "map_to_cmd_ms_p50": p50(held), "solve_ms_p50": reported_p50(controller, "solve"),
         "stale_map_stops": counter_delta(controller, "stops/stale_map"),
         "dropped_frames": counter_delta(perception, "frames/stale"),
         "frames_overwritten": counter_delta(perception, "frames/overwritten"),
@@ -142,6 +171,9 @@ def print_table(r: dict) -> None:
     fmt = lambda v: "-" if v is None else f"{v:.0f}"
     print(f"  frame -> cmd: p50 {fmt(r['frame_to_cmd_ms_p50'])} ms, p99 {fmt(r['frame_to_cmd_ms_p99'])} ms "
           f"({r['frame_to_cmd_samples']} of {r['commands']} commands planned on a map)")
+    print(f"    of which frame -> map p50 {fmt(r['frame_to_map_ms_p50'])} ms (the frame waiting {fmt(r['frame_age_ms_p50'])}, "
+          f"inference {fmt(r['inference_ms_p50'])}), "
+          f"map -> cmd p50 {fmt(r['map_to_cmd_ms_p50'])} ms (solve {fmt(r['solve_ms_p50'])})")
     print(f"  stale-map stops {r['stale_map_stops']}, dropped frames (too old) {r['dropped_frames']}, "
           f"frames overwritten while the model ran {r['frames_overwritten']}")
     print("  targets: " + ", ".join(f"{k} {'met' if ok else 'MISSED'}" for k, ok in r["targets_met"].items()))

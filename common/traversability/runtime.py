@@ -26,7 +26,10 @@ sha256 of the checkpoint's bytes, the input size and the opset, so a model swap 
 checkpoint file and a checkpoint seen before loads without exporting again. Files are written
 to a temporary name and renamed into place, so two processes never read half a file. Every
 session is checked against torch on the probe frame before it serves; a cache entry that does
-not open or does not agree is exported again, never trusted.
+not open or does not agree is exported again, never trusted. The cache is bounded
+(`perception.onnx_cache_max_mb`): each export about 60 MB, a learner pushing all day would fill a
+Jetson's disk, so after an export the least recently used exports go until the rest fit, never the
+one about to serve (a use touches its file). TensorRT's engines are left to TensorRT.
 """
 from __future__ import annotations
 
@@ -160,7 +163,33 @@ def agreeing_session(path: Path, providers: list, threads: int, reference) -> tu
     return forward, ""
 
 
-def onnx_forward(net: TravNet, key: str, cache_dir: Path, device: str = "cpu", threads: int = 2) -> OnnxForward:
+def prune_cache(cache_dir: Path, max_bytes: int, keep: Path) -> list[Path]:
+    """Remove the least recently used exports until those left fit in `max_bytes`; never `keep`."""
+    entries = []
+    for path in cache_dir.glob("travnet-*.onnx"):
+        try:
+            st = path.stat()
+        except FileNotFoundError:  # another process pruned it meanwhile
+            continue
+        entries.append((st.st_mtime, st.st_size, path))
+    total = sum(size for _, size, _ in entries)
+    removed = []
+    for _, size, path in sorted(entries):
+        if total <= max_bytes:
+            break
+        if path == keep:
+            continue
+        path.unlink(missing_ok=True)
+        total -= size
+        removed.append(path)
+    if removed:
+        log.info("ONNX cache %s: removed %d least recently used exports to stay within %.0f MB", cache_dir,
+                 len(removed), max_bytes / 2**20)
+    return removed
+
+
+def onnx_forward(net: TravNet, key: str, cache_dir: Path, device: str = "cpu", threads: int = 2,
+                 cache_max_bytes: Optional[int] = None) -> OnnxForward:
     """The ONNX Runtime forward pass of `net` (eval mode), cached under `key` (its checkpoint's sha256) or exported now."""
     path = cache_file(cache_dir, key)
     providers = execution_providers(device, cache_dir)
@@ -168,10 +197,13 @@ def onnx_forward(net: TravNet, key: str, cache_dir: Path, device: str = "cpu", t
     if path.is_file():
         forward, _ = agreeing_session(path, providers, threads, reference)
         if forward is not None:
+            os.utime(path)  # used now: the last to be pruned
             return forward
     forward, why = agreeing_session(export_onnx(net, path), providers, threads, reference)
     if forward is None:
         raise RuntimeError(f"the ONNX export of this checkpoint cannot serve: {why} ({path})")
+    if cache_max_bytes is not None:
+        prune_cache(cache_dir, cache_max_bytes, keep=path)
     return forward
 
 
@@ -196,7 +228,8 @@ def int8_forward(onnx: bytes, threads: int, reference, recorded: float) -> tuple
 
 
 def travnet_model(data: bytes, name: str, device: str, runtime: Runtime, cache_dir: str | os.PathLike,
-                  threads: int, source: Optional[str] = None, int8: bool = True) -> TravNetModel:
+                  threads: int, source: Optional[str] = None, int8: bool = True,
+                  cache_max_bytes: Optional[int] = None) -> TravNetModel:
     """A served TravNet from checkpoint bytes, on the runtime the settings pick; CheckpointError if unusable."""
     net, card = ckpt.load_bytes(data, "cpu", source)
     if resolve_runtime(runtime, device) == "torch":
@@ -207,5 +240,6 @@ def travnet_model(data: bytes, name: str, device: str, runtime: Runtime, cache_d
         if forward is not None:
             return TravNetModel(net, card, name, device, forward=forward)
         log.warning("%s: its int8 model does not serve (%s); float32 serves instead", source or name, why)
-    forward = onnx_forward(net, hashlib.sha256(data).hexdigest(), Path(cache_dir).expanduser(), device, threads)
+    forward = onnx_forward(net, hashlib.sha256(data).hexdigest(), Path(cache_dir).expanduser(), device, threads,
+                           cache_max_bytes)
     return TravNetModel(net, card, name, device, forward=forward)

@@ -44,7 +44,8 @@ def register(commands, benches) -> None:
 def _common(parser: argparse.ArgumentParser) -> None:
     add_network_args(parser)
     parser.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the reply")
-    parser.add_argument("--json", dest="json_path", help="also write the reply as JSON")
+    parser.add_argument("--json", dest="json_path",
+                        help="also write the reply as JSON (a push adds what it sent: sent, sent_bytes, checkpoint_bytes)")
     parser.set_defaults(func=cmd_model)
 
 
@@ -61,6 +62,7 @@ def cmd_model(args: argparse.Namespace) -> int:
     from common.node import QueryError, query
 
     client = f"{getpass.getuser()}@{socket.gethostname()}"
+    sent: dict = {}  # what a push sent, for --json
     if args.model_action == "push":
         from common.traversability.checkpoint import CheckpointError, load_bytes, make_patch
 
@@ -73,7 +75,9 @@ def cmd_model(args: argparse.Namespace) -> int:
             return 1
         request = ModelRequest(action="swap", name=args.name or args.file.stem, client=client,
                                **({"patch": patch} if patch is not None else {"checkpoint": data}))
-        print(f"sending {len(patch if patch is not None else data) / 1e6:.2f} MB"
+        sent = {"sent": "patch" if patch is not None else "checkpoint",
+                "sent_bytes": len(patch if patch is not None else data), "checkpoint_bytes": len(data)}
+        print(f"sending {sent['sent_bytes'] / 1e6:.2f} MB"
               f"{f' (what changed from {args.on.name})' if patch is not None else ''}", file=sys.stderr)
     elif args.model_action == "use":
         request = ModelRequest(action="swap", name=args.name, client=client)
@@ -87,11 +91,13 @@ def cmd_model(args: argparse.Namespace) -> int:
         reply = query(session, keys(K.PERCEPTION_MODEL), request, ModelReply, timeout=args.timeout, priority=priority)
     except QueryError as exc:
         print(exc, file=sys.stderr)
+        if args.json_path:
+            Path(args.json_path).write_text(json.dumps({"ok": False, "error": str(exc), **sent}, indent=2))
         return 2
     finally:
         session.close()
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps(reply.model_dump(mode="json"), indent=2, default=str))
+        Path(args.json_path).write_text(json.dumps({**reply.model_dump(mode="json"), **sent}, indent=2, default=str))
     active = reply.active.name if reply.active else "?"
     if not reply.ok:
         print(f"refused: {reply.error} (still running {active})", file=sys.stderr)

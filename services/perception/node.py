@@ -61,7 +61,8 @@ class ModelCatalog:
     def travnet(self, data: bytes, name: str, source: Optional[str] = None) -> Model:
         s = self.settings
         threads = cpu.budget_of("perception", s).threads  # ONNX Runtime's pool is the service's CPU budget too
-        return travnet_model(data, name, self.device, s.runtime, s.onnx_cache_dir, threads, source, s.int8)
+        return travnet_model(data, name, self.device, s.runtime, s.onnx_cache_dir, threads, source, s.int8,
+                             int(s.onnx_cache_max_mb * 2**20))
 
     def digest(self, name: str) -> str:
         """What the model `name` would be built from: its checkpoint's sha256, or the built-in's name."""
@@ -210,9 +211,11 @@ class PerceptionApp:
 
     def process(self, frame: RgbdFrame) -> Optional[TraversabilityMap]:
         node, s = self.node, self.settings
-        if node.clock.now() - frame.stamp > s.max_frame_age_s:
+        age = node.clock.now() - frame.stamp
+        if age > s.max_frame_age_s:
             node.stats.count("frames/stale")
             return None
+        node.stats.event("frame_age", 1e3 * age)  # what a frame waited before the model took it
         pose = self.poses.at(frame.stamp)
         if pose is None:
             node.stats.count("frames/no_pose")

@@ -19,6 +19,7 @@ class PerceptionSettings(ServiceSettings):
     runtime: Literal["auto", "torch", "onnxruntime"] = "auto"
     int8: bool = True  # serve the checkpoint's int8 model (`wayfast quantize`) where it has one, on CPU ONNX Runtime
     onnx_cache_dir: str = "~/.cache/wayfast/onnx"  # ONNX exports (and TensorRT engines) by checkpoint hash
+    onnx_cache_max_mb: float = Field(1024.0, ge=0)  # exports beyond this go, least recently used first
     target_hz: float = Field(5.0, gt=0)  # maps per second it should keep up (`wayfast status` flags less)
     max_frame_age_s: float = Field(0.5, gt=0)  # frames older than this (node clock) are dropped, not run
     pose_history_s: float = Field(2.0, gt=0)  # state messages kept to interpolate the pose at a frame stamp

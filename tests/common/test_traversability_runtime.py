@@ -1,5 +1,6 @@
 """TravNet through ONNX Runtime: same maps as torch, the export cache, provider choice, bad input refused."""
 import hashlib
+import os
 from pathlib import Path
 
 import numpy as np
@@ -128,3 +129,27 @@ def test_an_export_that_does_not_reproduce_torch_is_refused(tmp_path, shipped, s
     monkeypatch.setattr(runtime, "export_onnx", lambda net, path: wrong)
     with pytest.raises(RuntimeError, match="cannot serve: differs from torch by"):
         served(small_checkpoint, "t", tmp_path)
+
+
+def test_the_export_cache_stays_within_its_bound_dropping_the_least_recently_used(tmp_path):
+    checkpoints = []
+    for seed in range(3):
+        torch.manual_seed(10 + seed)
+        checkpoints.append(ckpt.to_bytes(TravNet("rgb"), half=True))
+    paths = [cache_file(tmp_path, hashlib.sha256(c).hexdigest()) for c in checkpoints]
+    travnet_model(checkpoints[0], "a", "cpu", "auto", tmp_path, 1, cache_max_bytes=None)
+    size = paths[0].stat().st_size
+    bound = int(2.5 * size)  # room for two exports
+    travnet_model(checkpoints[1], "b", "cpu", "auto", tmp_path, 1, cache_max_bytes=bound)
+    old = paths[0].stat().st_mtime - 60
+    os.utime(paths[0], (old, old))
+    os.utime(paths[1], (old - 60, old - 60))  # b is older than a ...
+    travnet_model(checkpoints[0], "a again", "cpu", "auto", tmp_path, 1, cache_max_bytes=bound)  # ... until a is used
+    travnet_model(checkpoints[2], "c", "cpu", "auto", tmp_path, 1, cache_max_bytes=bound)
+    assert [p.is_file() for p in paths] == [True, False, True]
+    assert sum(p.stat().st_size for p in tmp_path.glob("*.onnx")) <= bound
+
+
+def test_the_export_about_to_serve_is_kept_even_past_the_bound(tmp_path, small_checkpoint):
+    travnet_model(small_checkpoint, "t", "cpu", "auto", tmp_path, 1, cache_max_bytes=0)
+    assert cache_file(tmp_path, hashlib.sha256(small_checkpoint).hexdigest()).is_file()

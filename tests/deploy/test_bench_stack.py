@@ -1,8 +1,10 @@
 """`wayfast bench stack`'s figures from what a client receives (the run itself is a benchmark, not a test)."""
 from types import SimpleNamespace
 
+import numpy as np
+
 from common.keys import Keys
-from common.messages import CmdVel, Diagnostics
+from common.messages import CmdVel, Diagnostics, TraversabilityMap
 from deploy.bench_stack import StackWatch, counter_delta, figures, service_figures
 
 
@@ -39,3 +41,17 @@ def test_frame_to_cmd_from_command_stamps_on_the_sim_clock():
     assert 100.0 <= report["frame_to_cmd_ms_p50"] <= 200.0
     assert report["stale_map_stops"] == 0 and report["perception_hz"] is None
     assert list(report["targets_met"].values()) == [False, True]  # no perception reports; 150 ms p50
+
+
+def test_where_frame_to_cmd_goes_maps_age_on_arrival_and_how_long_each_is_planned_on():
+    watch = StackWatch(FakeSession(), Keys("t"))
+    watch.recording, watch.sim_time = True, 10.3
+    watch._on_map(TraversabilityMap(kind="image", mu=np.zeros((2, 2), np.float32), source_stamp=10.0))
+    for now in (10.35, 10.45):  # planned on that map 50 and 150 ms after it arrived
+        watch.sim_time = now
+        watch._on_cmd(CmdVel(v=0.0, omega=0.0, source_stamp=10.0))
+    perception = Diagnostics(service="perception", latencies_ms={"inference": 180.0, "frame_age": 90.0})
+    watch._on_diag(perception)
+    report = figures(watch, 30.0, [])
+    assert abs(report["frame_to_map_ms_p50"] - 300.0) < 1e-6 and abs(report["map_to_cmd_ms_p50"] - 100.0) < 1e-6
+    assert report["inference_ms_p50"] == 180.0 and report["frame_age_ms_p50"] == 90.0 and report["solve_ms_p50"] is None

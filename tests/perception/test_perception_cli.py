@@ -1,4 +1,5 @@
 """The service as its own process, driven by `wayfast model ...` from another process over Zenoh."""
+import json
 import signal
 import subprocess
 import sys
@@ -70,10 +71,14 @@ def test_model_commands_over_the_network(service):
     with torch.no_grad():
         net_new.head.bias.add_(0.25)
     ckpt.save(net_new, tmp_path / "tuned.ckpt", training_data={"tuned": True})
-    out = wayfast("model", "push", str(tmp_path / "tuned.ckpt"), "--on", str(tmp_path / "new.ckpt"), *swap, timeout=120)
+    out = wayfast("model", "push", str(tmp_path / "tuned.ckpt"), "--on", str(tmp_path / "new.ckpt"), *swap,
+                  "--json", str(tmp_path / "push.json"), timeout=120)
     assert out.returncode == 0 and "active: tuned" in out.stdout, out.stderr
-    sent = float(out.stderr.split("sending ")[1].split(" MB")[0])
-    assert sent < (tmp_path / "tuned.ckpt").stat().st_size / 1e6 / 20  # the head's weights, not the file
+    reply = json.loads((tmp_path / "push.json").read_text())
+    file_bytes = (tmp_path / "tuned.ckpt").stat().st_size
+    assert reply["ok"] and reply["active"]["name"] == "tuned" and reply["sent"] == "patch"
+    assert reply["checkpoint_bytes"] == file_bytes and reply["sent_bytes"] < file_bytes / 20  # the head's weights
+    assert f"sending {reply['sent_bytes'] / 1e6:.2f} MB" in out.stderr
     out = wayfast("model", "push", str(tmp_path / "new.ckpt"), "--on", str(tmp_path / "shipped.pt"), *swap)
     assert out.returncode == 1 and "the two checkpoints do not hold the same weights" in out.stderr
     out = wayfast("model", "push", str(tmp_path / "tuned.ckpt"), "--on", str(tmp_path / "new.ckpt"), *swap)
