@@ -10,8 +10,11 @@ or got stuck against, tall grass it drove through) is labeled with the mu measur
 Where the robot was held in place (mu < STUCK_MU for stop_min_s, within stop_still_m) after driving
 there, the frame's own points at its front edge say why: a face standing there stopped it, and the
 face is labeled, not the ground at its foot; only ground there (it sank, or could not climb the
-slope) and the ground under the stopped robot is labeled with the mu it had, since that ground held
-it. Anything else labels the face band alone: a frame that sees neither, an estimate that sits low
+slope) and the ground under the leading half of the stopped robot is labeled with the mu it had,
+since that ground held it: a robot drives onto what stops it, so its trailing half stands on what
+it drove over to get there, which its moving poses have labeled already (labeling the whole
+footprint put six times as many low labels on the snow a drift traps the robot from:
+`wayfast audit-labels`). Anything else labels the face band alone: a frame that sees neither, an estimate that sits low
 where the robot stood still from the start (mu is unobservable until it moves), or one that dips
 while the robot crawls on (labeling the ground with such dips once read snow as an obstacle).
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
@@ -170,7 +173,7 @@ class SweptGrid:
 @dataclass
 class Stop:
     """Stuck poses in one place: the band about their front edge, where a face that stopped
-    the robot stands, and the ground under them, which held it if no face did."""
+    the robot stands, and the ground under their leading half, which held it if no face did."""
 
     face: SweptGrid
     ground: SweptGrid
@@ -196,7 +199,7 @@ class Swept:
 
 def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
     """Rasterize the path's poses: a moving pose labels its footprint; a stuck one (mu < STUCK_MU) the
-    band about its front edge and, apart, its footprint, for `label_frame` to choose between."""
+    band about its front edge and, apart, its footprint's leading half, for `label_frame` to choose between."""
     half_l, half_w = settings.footprint_length_m / 2, settings.footprint_width_m / 2
     reach_m = settings.obstacle_reach_m
     margin = math.hypot(half_l + reach_m, half_w) + 0.2
@@ -213,7 +216,7 @@ def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
             stop = stops[-1]
             stop.until, stop.strayed = float(t), max(stop.strayed, math.hypot(x - stop.x, y - stop.y))
             stop.face.add(x, y, z, yaw, mu, nu, half_l - reach_m, half_l + reach_m, half_w)
-            stop.ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
+            stop.ground.add(x, y, z, yaw, mu, nu, 0.0, half_l, half_w)
         else:
             ground.add(x, y, z, yaw, mu, nu, -half_l, half_l, half_w)
     return Swept(ground, stops)

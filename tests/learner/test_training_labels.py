@@ -116,16 +116,18 @@ def test_collision_face_gets_mu_near_zero_and_the_ground_at_its_foot_does_not():
 
 def test_a_robot_stopped_with_no_face_before_it_labels_the_ground_it_sank_in():
     """The same stop as against the wall (mu -> 0 at x = 2.0), on open ground: nothing stands at the
-    stopped robot's front edge in the frame, so the ground under it held it and gets the low mu."""
+    stopped robot's front edge in the frame, so the ground under its leading half held it and gets
+    the low mu; its trailing half stands on the ground it drove over to get there."""
     scene = Scene()
     run = straight_run(lambda x: 0.0 if x >= 2.0 else 1.0, duration=12.0)
     label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
-    (uv, vis) = ground_pixels(scene, [(1.0, 0.0), (2.1, 0.0), (2.4, 0.0)], 0.0)
-    (u0, v0), (u1, v1), (u2, v2) = np.round(uv).astype(int)
-    assert vis.all() and label.mask[v0, u0] and label.mask[v1, u1]
+    (uv, vis) = ground_pixels(scene, [(1.0, 0.0), (1.85, 0.0), (2.1, 0.0), (2.4, 0.0)], 0.0)
+    (u0, v0), (u1, v1), (u2, v2), (u3, v3) = np.round(uv).astype(int)
+    assert vis.all() and label.mask[v0, u0] and label.mask[v1, u1] and label.mask[v2, u2]
     assert label.mu[v0, u0] == pytest.approx(1.0, abs=0.05)  # driven over before it sank
-    assert label.mu[v1, u1] < 0.2  # where it stood sunk
-    assert not label.mask[v2, u2]  # beyond its front edge: never driven
+    assert label.mu[v1, u1] == pytest.approx(1.0, abs=0.05)  # under its trailing half: driven over too
+    assert label.mu[v2, u2] < 0.2  # under its leading half, where it sank
+    assert not label.mask[v3, u3]  # beyond its front edge: never driven
     # A low estimate where the robot stood still from the start is not ground that held it.
     standing = straight_run(lambda x: 0.0, duration=12.0)
     label = label_frame(frame(scene, 0.0, 0.0), track_of(*standing), LabelSettings(horizon_s=12.0))
