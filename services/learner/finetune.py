@@ -1,11 +1,6 @@
-"""One round of online fine-tuning: a few optimizer steps on the buffer's recent frames, mixed with a
-replay of frames like those it was trained on so it does not forget them, then the candidate and the
-running model scored on the same held-back recent frames. Plain torch, no Zenoh.
-
-Rounds go on from one another: a round trains the previous round's candidate (`working`, kept in
-float32 by the caller) and only the first starts from the running model. A round of 20 small steps
-moves a model too little to beat the one running on frames mostly of ground it knows; when each round
-started again from the running model, what 21 of 22 rounds learnt in a 10-minute run was thrown away.
+"""One round of online fine-tuning: a few optimizer steps from the running model on the buffer's recent
+frames, mixed with a replay of frames like those it was trained on so it does not forget them, then the
+candidate and the running model scored on the same held-back recent frames. Plain torch, no Zenoh.
 
 The loss and its label-distribution weights are training's (train.masked_l1, train.lds_weights), the
 score is masked MAE of mu (train.validate), and the candidate's model card names its parent (name and
@@ -23,7 +18,6 @@ import torch
 from torch.utils.data import DataLoader
 
 from common.traversability import checkpoint as ckpt
-from common.traversability.travnet import TravNet
 from services.learner.dataset import load_manifest
 from services.learner.settings import OnlineTrainSettings, TrainSettings
 from services.learner.train import FrameDataset, lds_weights, masked_l1, rebin, validate
@@ -36,8 +30,6 @@ class Round:
     parent_masked_mae: float  # the running model's, on the same frames
     steps: int
     val_frames: int
-    net: TravNet  # the candidate in float32, for the next round to go on from
-    rounds: int  # rounds of training since the running model
 
 
 def sha256(data: bytes) -> str:
@@ -46,11 +38,9 @@ def sha256(data: bytes) -> str:
 
 def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[dict], s: OnlineTrainSettings,
                    replay: Optional[Path] = None, should_stop: Callable[[], bool] = lambda: False,
-                   seed: int = 0, working: Optional[tuple[TravNet, int]] = None) -> Optional[Round]:
-    """A candidate trained on the "train" entries of the dataset folder, from `working` (the previous
-    round's net and its rounds since `parent`) or else from `parent` (the running model's checkpoint
-    bytes), and scored against `parent` on the "val" entries (online.FrameBuffer's splits); None when
-    told to stop midway."""
+                   seed: int = 0) -> Optional[Round]:
+    """A candidate from `parent` (checkpoint bytes), trained on the "train" entries of the dataset
+    folder and scored on its "val" ones (online.FrameBuffer's splits), or None when told to stop midway."""
     net, card = ckpt.load_bytes(parent, source=parent_name)
     if len(card["outputs"]) != 1:
         raise ValueError(f"{parent_name}: online fine-tuning trains mu only; this model has outputs {card['outputs']}")
@@ -73,10 +63,6 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     scoring = TrainSettings(variant=variant, outputs=1, width=s.width, height=s.height, n_bins=s.n_bins)
     val_loader = DataLoader(val_set, batch_size=s.batch_size)
     parent_mae = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)["masked_mae"]
-    if working is not None:
-        net, rounds = working[0], working[1] + 1
-    else:
-        rounds = 1
 
     rng = np.random.default_rng(seed)
     n_replay = int(round(s.batch_size * s.replay_share)) if replay_set is not None and len(replay_set) else 0
@@ -109,8 +95,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],
         "replay": {"dataset": str(replay), "frames": len(replay_set)} if replay_set is not None else None,
-        "trained": list(s.trainable), "steps": s.steps, "rounds": rounds, "batch_size": s.batch_size,
-        "replay_per_batch": n_replay, "lr": s.lr,
+        "trained": list(s.trainable), "steps": s.steps, "batch_size": s.batch_size, "replay_per_batch": n_replay, "lr": s.lr,
         "resolution": [s.width, s.height], "lds_weights": [round(float(w), 4) for w in weights],
     }
     parent_data = card.get("training_data", {})
@@ -119,4 +104,4 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     validation = {"masked_mae": mae, "parent_masked_mae": parent_mae, "val_frames": len(val_set),
                   "held_back": "every frame of the buffer's validation split (recent frames, never trained on)"}
     data = ckpt.to_bytes(net.eval(), training_data, validation, half=s.half)
-    return Round(data, mae, parent_mae, s.steps, len(val_set), net, rounds)
+    return Round(data, mae, parent_mae, s.steps, len(val_set))

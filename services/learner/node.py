@@ -9,10 +9,7 @@ frames, and new ones since the last round, at the service's CPU budget (common/c
 model by `min_improvement` on the held-back frames is pushed through `perception/model` as a patch on
 the model perception serves (only the weights that changed, compressed: the decoder's, a few per cent of
 the file, so a push fits the field link): perception rebuilds the file, checks it and swaps it in one
-step, or refuses and goes on serving the old one. Each round goes on training the last round's
-candidate (kept in float32: a round's steps are smaller than float16 resolves), pushed or not, until
-`restart_after_rounds` rounds pass without a push or a rollback changes the model served; the next
-round then starts from the model served.
+step, or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
 
 `learner/status` (every status_period_s and on every change) says what it does, with the recent
 rounds (the validation curve) and the pushes; `learner/control` takes status, pause (no new round,
@@ -37,7 +34,6 @@ from common.messages import (CompressedRgbd, LearnerPush, LearnerReply, LearnerR
 from common.node import Node, QueryError
 from common.traversability import checkpoint as ckpt
 from common.traversability.models import DEFAULT_REPLAY, checkpoint_path
-from common.traversability.travnet import TravNet
 from services.learner.dataset import load_manifest
 from services.learner.finetune import Round, finetune_round
 from services.learner.online import FrameBuffer, OnlineLabeler
@@ -66,7 +62,6 @@ class LearnerService:
         self._lock = threading.Lock()
         self._parent = self._start
         self._generation = 0  # bumped by every push and rollback: a round from an older parent is not pushed
-        self._working: Optional[tuple[TravNet, int]] = None  # the last candidate and its rounds since the parent
         self._pushes: list[LearnerPush] = []
         self._rounds: deque[LearnerRound] = deque(maxlen=ROUNDS_SHOWN)
         self._paused = s.start_paused
@@ -144,13 +139,12 @@ class LearnerService:
     def _round(self, seed: int) -> None:
         with self._lock:
             parent, parent_name = self._parent
-            generation, working = self._generation, self._working
+            generation = self._generation
         with self.buffer.pinned() as entries:
             self._last_round_at = self.buffer.added
             replay = self._replay
             result = finetune_round(parent, parent_name, self.buffer.folder, entries, self.s.train, replay,
-                                    should_stop=lambda: self._paused or self.node.stopping.is_set(), seed=seed,
-                                    working=working)
+                                    should_stop=lambda: self._paused or self.node.stopping.is_set(), seed=seed)
         now = self.node.clock.now()
         if result is None:
             self._rounds.append(LearnerRound(stamp=now, stopped=True))
@@ -158,10 +152,6 @@ class LearnerService:
         pushed = None
         if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
             pushed = self._push_candidate(result, generation)
-        with self._lock:  # go on from this candidate unless it wandered off or a rollback came meanwhile
-            unchanged = self._generation == generation + (pushed is not None)
-            keep = unchanged and (pushed is not None or result.rounds < self.s.restart_after_rounds)
-            self._working = (result.net, 0 if pushed else result.rounds) if keep else None
         self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
                                          frames=sum(e["split"] == "train" for e in entries),
                                          val_frames=result.val_frames, pushed=pushed))
@@ -273,7 +263,6 @@ class LearnerService:
             self._pushes.pop()
             self._parent = (data, name)
             self._generation += 1
-            self._working = None
         self._publish()
         return ""
 

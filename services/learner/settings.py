@@ -120,9 +120,6 @@ class LearnerSettings(ServiceSettings):
     min_val_frames: int = Field(10, ge=1)
     new_frames_per_round: int = Field(10, ge=1)  # a round waits for this many new frames since the last
     min_improvement: float = Field(0.002, ge=0)  # masked MAE a candidate must gain over the running model
-    # Rounds go on from the last candidate; one that has not beaten the running model in this many
-    # rounds has wandered off, and the next round starts again from the running model.
-    restart_after_rounds: int = Field(20, ge=1)
     round_period_s: float = Field(5.0, gt=0)  # wall seconds between checks for a round
     push_timeout_s: float = Field(60.0, gt=0)
     keep_models: int = Field(5, ge=1)  # pushed models kept on disk for rollback

@@ -130,37 +130,6 @@ def test_a_round_of_finetuning_scores_candidate_and_parent_on_the_same_held_back
     before, after = ckpt.load_bytes(parent)[0].state_dict(), net.state_dict()
     moved = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
     assert moved == {"decoder", "head"} and data["trained"] == ["decoder", "head"]  # the settings' default
-    assert first.rounds == 1 and data["rounds"] == 1
-
-
-def test_a_round_goes_on_from_the_last_candidate_in_float32_scored_against_the_running_model(tmp_path):
-    import copy
-
-    import torch
-
-    from common.traversability import checkpoint as ckpt
-    from common.traversability.travnet import TravNet
-    from services.learner.finetune import finetune_round
-    from services.learner.settings import OnlineTrainSettings
-
-    torch.manual_seed(0)
-    buffer = FrameBuffer(tmp_path / "buffer", capacity=20, val_every=4)
-    for item in labelled_items(12):
-        buffer.add(item)
-    parent = ckpt.to_bytes(TravNet("rgbd", 1))
-    s = OnlineTrainSettings(steps=4, batch_size=2, lr=1e-3, width=48, height=32, half=True)
-    first = finetune_round(parent, "scratch", buffer.folder, buffer.entries, s)
-    trained_from = copy.deepcopy(first.net.state_dict())
-    second = finetune_round(parent, "scratch", buffer.folder, buffer.entries, s, working=(first.net, first.rounds))
-    assert second.net is first.net and second.rounds == 2
-    assert ckpt.load_bytes(second.checkpoint)[1]["training_data"]["rounds"] == 2
-    assert second.parent_masked_mae == pytest.approx(first.parent_masked_mae)  # still judged against the running model
-    after = second.net.state_dict()
-    assert next(iter(after.values())).dtype == torch.float32  # not the float16 of the file
-    moved = {k.split(".")[0] for k in after if not torch.equal(trained_from[k], after[k])}
-    assert moved == {"decoder", "head"}  # it trained on from the first candidate's weights, not the file's
-    again = finetune_round(parent, "scratch", buffer.folder, buffer.entries, s.model_copy(update={"steps": 1}))
-    assert again.rounds == 1
 
 
 def test_a_replay_sample_spreads_over_its_dataset_at_the_size_training_reads(tmp_path):
