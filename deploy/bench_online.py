@@ -158,7 +158,8 @@ def plot_curve(report: dict, path: Path) -> None:
         ax.plot(xs, [v] + [p["mae"].get(c) for p in report["curve"] if "mae" in p], ".--", alpha=0.5, label=c)
     ax.set_xlabel("sim minutes driven with the learner")
     ax.set_ylabel("masked MAE")
-    ax.set_title(f"online learning in {report['scenario']} {report['seed']}: {report['pushes']} pushes")
+    pushes = report["pushes"]
+    ax.set_title(f"online learning in {report['scenario']} {report['seed']}: {pushes} push{'' if pushes == 1 else 'es'}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
