@@ -97,7 +97,7 @@ def model_pushes(rig: FieldRig, probe: Probe, out: Path, whole: bool, round_trip
         rtt_ms = next((r["goal_rtt_ms"] for r in rtts if "goal_rtt_ms" in r), [])
         reply = json.loads(reply_path.read_text()) if reply_path.is_file() else {}
         figures[kind] = {"bytes": reply.get("sent_bytes", float("nan")), "seconds": seconds,
-                         "error": None if done[0].returncode == 0 else reply.get("error") or done[0].stderr.strip(),
+                         "error": None if done[0].returncode == 0 else reply.get("error") or (done[0].stderr.strip().splitlines() or [""])[-1],
                          "state_hz_at_laptop": (last["counts"][STATE] - first["counts"][STATE]) / max(last["t"] - first["t"], 1e-9),
                          "goal_rtt_ms_p50": statistics.median(rtt_ms) if rtt_ms else None,
                          "goal_rtt_ms_max": max(rtt_ms) if rtt_ms else None}

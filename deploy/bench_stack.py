@@ -7,9 +7,9 @@ driving are done. Meanwhile the benchmark listens as any client would:
 - every service's diagnostics: its main rate against the target it declares, its CPU use;
 - every `cmd_vel`: the stamp of the camera frame behind the map it was planned on, against the sim
   clock when it arrives: frame_to_cmd_ms_p50/p99 (camera frame -> traversability -> command);
-- where that time goes: each map's age when it arrives (frame_to_map_ms_p50), the frame's age when
-  perception's model takes it, its inference and the controller's solve as their diagnostics report them, and the rest, how long a
-  map is planned on until the next replaces it (map_to_cmd_ms_p50);
+- where that time goes: each map's age when it arrives (frame_to_map_ms_p50); the frame's age when
+  perception's model takes it, its inference and the controller's solve, as their diagnostics report
+  them; and how long a map is planned on until the next replaces it (map_to_cmd_ms_p50);
 - the controller's stops for a stale map and perception's frames dropped as too old (counters).
 Setting overrides (`perception.cpu.threads=2`) compare budgets on the same run.
 """

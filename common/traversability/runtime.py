@@ -179,7 +179,11 @@ def prune_cache(cache_dir: Path, max_bytes: int, keep: Path) -> list[Path]:
             break
         if path == keep:
             continue
-        path.unlink(missing_ok=True)
+        try:
+            path.unlink(missing_ok=True)
+        except OSError as exc:  # another user's file: the bound is kept as far as this process may
+            log.warning("ONNX cache: cannot remove %s: %s", path, exc)
+            continue
         total -= size
         removed.append(path)
     if removed:
@@ -197,7 +201,10 @@ def onnx_forward(net: TravNet, key: str, cache_dir: Path, device: str = "cpu", t
     if path.is_file():
         forward, _ = agreeing_session(path, providers, threads, reference)
         if forward is not None:
-            os.utime(path)  # used now: the last to be pruned
+            try:
+                os.utime(path)  # used now: the last to be pruned
+            except OSError:  # a cache it may read but not write (another user's, read-only) still serves
+                pass
             return forward
     forward, why = agreeing_session(export_onnx(net, path), providers, threads, reference)
     if forward is None:
