@@ -166,9 +166,11 @@ class FieldRig:
             return None
 
     def down(self) -> None:
-        for proc in reversed(self.procs):
-            self.stop(proc)
-        self.net.down()
+        try:
+            for proc in reversed(self.procs):
+                self.stop(proc)
+        finally:  # a second interrupt while the stacks stop must still take the namespaces down
+            self.net.down()
 
     def __enter__(self) -> "FieldRig":
         return self.up()
