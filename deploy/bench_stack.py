@@ -135,7 +135,7 @@ def figures(watch: StackWatch, driven_s: float, missions: list[dict]) -> dict:
     maps_hz = services.get("perception", {}).get("rates", {}).get(f"pub/{K.TRAVERSABILITY}", {}).get("hz")
     report = {
         "driven_s": round(driven_s, 1), "missions": missions, "services": services,
-        "frame_to_cmd_ms_p50": round(float(np.percentile(lat, 50)), 1) if lat.size else None,
+        "frame_to_cmd_ms_p50": p50(lat),
         "frame_to_cmd_ms_p99": round(float(np.percentile(lat, 99)), 1) if lat.size else None,
         "frame_to_cmd_samples": int(lat.size), "commands": commands, "commands_planned_on_a_map": planned,
         "frame_to_map_ms_p50": p50(map_ages), "frame_age_ms_p50": reported_p50(perception, "frame_age"),

@@ -14,9 +14,9 @@ slope) and the ground under the leading half of the stopped robot is labeled wit
 since that ground held it: a robot drives onto what stops it, so its trailing half stands on what
 it drove over to get there, which its moving poses have labeled already (labeling the whole
 footprint put six times as many low labels on the snow a drift traps the robot from:
-`wayfast audit-labels`). Anything else labels the face band alone: a frame that sees neither, an estimate that sits low
-where the robot stood still from the start (mu is unobservable until it moves), or one that dips
-while the robot crawls on (labeling the ground with such dips once read snow as an obstacle).
+`wayfast audit-labels`). Anything else labels the face band alone: a frame that sees neither, an
+estimate that sits low where the robot stood still from the start (mu is unobservable until it
+moves), or one that dips while the robot crawls on (labeling the ground with such dips once read snow as an obstacle).
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
 from that ground point (the path keeps going where the depth camera no longer reaches).
 Only `state` (the estimator) is used; never truth.
