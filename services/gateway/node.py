@@ -203,7 +203,8 @@ class Gateway:
             self._history_reset = True
             self.topics["ground"].bump()
         self._last_state_stamp = msg.header.stamp
-        if self.trail.add(msg.pose.x, msg.pose.y, msg.mu):
+        # An estimator still waiting for its first fix publishes a pose that is no place the robot drove.
+        if msg.status != "initializing" and self.trail.add(msg.pose.x, msg.pose.y, msg.mu):
             self.topics["trail"].bump()
         self.topics["state"].bump()
 

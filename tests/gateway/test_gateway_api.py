@@ -373,6 +373,8 @@ def test_ground_history_survives_bad_maps_and_starts_over_on_a_new_episode(gatew
 
     async def go():
         async with aiohttp.ClientSession(headers=BEARER) as http:
+            waiting = make_state(x=0.0, y=7.0).model_copy(update={"status": "initializing"})
+            robot.state_pub.put(waiting, stamp=99.9)  # no fix yet: not a place the robot drove
             for i in range(30):
                 robot.state_pub.put(make_state(x=0.2 * i), stamp=100.0 + 0.1 * i)
             pub.put(ground(b"not a png"), stamp=103.0)  # counted and dropped; the gateway keeps serving
@@ -385,6 +387,7 @@ def test_ground_history_survives_bad_maps_and_starts_over_on_a_new_episode(gatew
             assert got["ground"]["route"] == [[0.0, 0.0], [1.0, 1.0]]
             assert got["ground"]["avoided"] == [[2.5, 0.5, 1.25]]  # where the robot got entrapped
             assert got["trail"]["points"][-1][0] == pytest.approx(5.8)
+            assert [y for chunk in gateway.trail.chunks() for _, y, _ in chunk] == [0.0] * 30  # no (0, 7)
             # A new sim episode: the clock starts again; the old world's trail and ground go.
             async with http.ws_connect(base(gateway) + "/ws") as ws:
                 await receive(ws, {"ground"})
