@@ -334,8 +334,8 @@ class ModelReply(Message):
 
 # ---------------------------------------------------------------- learner (services/learner/node.py)
 class LearnerRound(Strict):
-    """One round of fine-tuning: the candidate's and the running model's masked MAE on the same
-    held-back recent frames, and whether the candidate was pushed."""
+    """One round of fine-tuning: the candidate's and the running model's score on the same held-back
+    recent frames (LearnerStatus.score names it; a masked MAE of mu), and whether the candidate was pushed."""
 
     stamp: float
     masked_mae: Optional[float] = None  # None: stopped midway (paused or shut down), no candidate
@@ -351,7 +351,7 @@ class LearnerPush(Strict):
     stamp: float
     bytes: int  # sent to perception for this push: a patch on the model it served, or the whole file
     checkpoint_bytes: int  # the whole file's size
-    masked_mae: float
+    masked_mae: float  # the score it was pushed on (LearnerStatus.score), and its parent's
     parent_masked_mae: float
     parent: str
 
@@ -368,6 +368,9 @@ class LearnerStatus(Message):
     pushes: list[LearnerPush] = Field(default_factory=list)  # what is live now is the last
     push_failures: int = 0
     detail: str = ""  # the last failure, for a person
+    # what rounds and pushes are scored by: "masked_mae", or "weighted_mae" (each pixel counted by its
+    # label's bin weight, as in the training loss)
+    score: str = "masked_mae"
 
 
 @message("wayfast.LearnerRequest")

@@ -1,4 +1,4 @@
-"""`wayfast collect | eval | audit-labels | learn`: what drives the sim for learning, and the whole pipeline
+"""`wayfast collect | eval | audit-labels | audit-lag | learn`: what drives the sim for learning, and the whole pipeline
 (collect -> dataset -> train -> evaluate -> push) in one command.
 
 The learning library (services/learner: recordings, labels, dataset, train, evaluate)
@@ -241,6 +241,16 @@ def register(commands, benches) -> None:
     audit.add_argument("--json", dest="json_path")
     audit.set_defaults(func=cmd_audit_labels)
 
+    lag = commands.add_parser("audit-lag", help="how far behind the robot the estimator's mu runs, against the "
+                              "sim world's true class under it: the labels' mu_lag_s")
+    lag.add_argument("recordings", help="a recording (.mcap) or a folder of them (`wayfast collect`)")
+    lag.add_argument("--scenario", required=True, help="the sim world they were recorded in")
+    lag.add_argument("--seed", type=int, required=True)
+    lag.add_argument("--lags", type=lambda v: [float(x) for x in v.split(",")],
+                     default=[0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0], help="comma-separated lags to try, s")
+    lag.add_argument("--json", dest="json_path")
+    lag.set_defaults(func=cmd_audit_lag)
+
     learn = commands.add_parser("learn", help="collect, build, train, evaluate and push to the running perception")
     learn.add_argument("--preset", choices=("quick", "paper"), default="quick")
     learn.add_argument("--work", default="learn", help="folder for runs/, data/, the model and reports")
@@ -301,6 +311,67 @@ def audit_labels(folder: str | Path, scenario) -> dict:
         out[name] = {"pixels": int(v.size), "mean": float(v.mean()),
                      "histogram": np.histogram(v, bins=5, range=(0.0, 1.0))[0].tolist()}
     return out
+
+
+def audit_lag(recordings: list[Path], scenario, lags: list[float], min_speed: float = 0.1) -> dict:
+    """How far behind the robot the estimator's mu runs: for each lag L, the mean |mu(t + L) - true mu
+    at the pose of t| over the moving states of the recordings' tracks (the world's nominal mu of the
+    class under the robot's estimated position), overall and per class. The L with the least error is
+    the `labels.mu_lag_s` that labels each pose with what the estimator learnt there."""
+    from services.learner.labels import split_tracks
+    from services.learner.recording import load
+    from services.learner.settings import LabelSettings
+    from services.sim.terrain import GROUND_CLASSES, NOMINAL_MU
+
+    nominal = np.array([NOMINAL_MU.get(c, np.nan) for c in GROUND_CLASSES])
+    tracks = []
+    for path in recordings:
+        _, states = load(path)
+        for track in split_tracks(states, LabelSettings().max_jump_m):
+            # over a second, so that the estimate's jitter about a standstill is no speed
+            ahead, behind = track.sample(np.minimum(track.t + 0.5, track.end)), track.sample(np.maximum(track.t - 0.5, track.start))
+            speed = np.hypot(ahead["x"] - behind["x"], ahead["y"] - behind["y"])
+            tracks.append((track, speed > min_speed, scenario.terrain_index(track.x, track.y)))
+    out = {}
+    for lag in lags:
+        errors, classes = [], []
+        for track, moving, cls in tracks:
+            later = track.t + lag <= track.end
+            use = moving & later
+            errors.append(np.abs(np.interp(track.t[use] + lag, track.t, track.mu) - nominal[cls[use]]))
+            classes.append(cls[use])
+        e, c = (np.concatenate(errors), np.concatenate(classes)) if errors else (np.zeros(0), np.zeros(0, int))
+        out[lag] = {"states": int(e.size), "mae": float(e.mean()) if e.size else None,
+                    "by_class": {GROUND_CLASSES[int(k)]: {"states": int((c == k).sum()), "mae": float(e[c == k].mean())}
+                                 for k in np.unique(c)}}
+    return out
+
+
+def cmd_audit_lag(args) -> int:
+    from services.learner.recording import RecordingError
+    from services.sim.terrain import make_scenario
+
+    paths = sorted(Path(args.recordings).glob("*.mcap")) if Path(args.recordings).is_dir() else [Path(args.recordings)]
+    try:
+        audit = audit_lag(paths, make_scenario(args.scenario, args.seed), args.lags)
+    except (ValueError, FileNotFoundError, RecordingError) as exc:
+        print(f"cannot audit: {exc}")
+        return 2
+    if not any(a["states"] for a in audit.values()):
+        print(f"cannot audit: no moving estimator states in {len(paths)} recording(s)")
+        return 2
+    names = sorted({n for a in audit.values() for n in a["by_class"]})
+    print(f"{'lag s':>6} {'states':>7} {'mean |mu error|':>15}  " + "  ".join(f"{n:>9}" for n in names))
+    for lag, a in audit.items():
+        per = [a["by_class"].get(n) for n in names]
+        print(f"{lag:6.2f} {a['states']:7d} {a['mae']:15.3f}  "
+              + "  ".join(f"{p['mae']:9.3f}" if p else f"{'-':>9}" for p in per))
+    best = min((lag for lag in audit if audit[lag]["states"]), key=lambda lag: audit[lag]["mae"])
+    print(f"least error at a lag of {best:.2f} s (labels.mu_lag_s)")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps({"best_lag_s": best, "lags": {str(k): v for k, v in audit.items()}},
+                                                   indent=1))
+    return 0
 
 
 def cmd_audit_labels(args) -> int:

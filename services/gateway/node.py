@@ -115,7 +115,7 @@ def learner_json(m: LearnerStatus) -> dict:
             "pushes": [{"name": p.name, "stamp": p.stamp, "bytes": p.bytes, "checkpoint_bytes": p.checkpoint_bytes,
                         "masked_mae": finite(p.masked_mae),
                         "parent_masked_mae": finite(p.parent_masked_mae), "parent": p.parent} for p in m.pushes],
-            "push_failures": m.push_failures, "detail": m.detail}
+            "push_failures": m.push_failures, "detail": m.detail, "score": m.score}
 
 
 class Topic:

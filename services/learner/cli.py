@@ -12,6 +12,8 @@ from pathlib import Path
 
 
 def register(commands, benches) -> None:
+    from services.learner.settings import LabelSettings
+
     ds = commands.add_parser("dataset", help="build a labeled dataset from recordings")
     actions = ds.add_subparsers(dest="dataset_action", required=True, metavar="ACTION")
     build = actions.add_parser("build", help="recordings (MCAP) -> frames, labels, masks, manifest, preview")
@@ -20,6 +22,8 @@ def register(commands, benches) -> None:
     build.add_argument("-o", "--out", default="data")
     build.add_argument("--fps", type=float, default=2.0)
     build.add_argument("--horizon", type=float, default=8.0, help="seconds of future path per frame")
+    build.add_argument("--mu-lag", type=float, default=LabelSettings().mu_lag_s,
+                       help="seconds the estimator's mu runs behind the robot (`wayfast audit-lag` in the sim)")
     build.add_argument("--append", action="store_true",
                        help="add to the dataset in OUT (same settings); recordings it holds are not labeled again")
     build.add_argument("--quiet", action="store_true")
@@ -116,7 +120,7 @@ def cmd_dataset_build(args) -> int:
     if missing:
         print(f"no such recording: {', '.join(missing)}")
         return 2
-    settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon))
+    settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon, mu_lag_s=args.mu_lag))
     try:
         m = build(paths, args.out, settings, progress=not args.quiet, append=args.append,
                   load=args.load or recording.load)

@@ -2,8 +2,10 @@
 frames, mixed with a replay of frames like those it was trained on so it does not forget them, then the
 candidate and the running model scored on the same held-back recent frames. Plain torch, no Zenoh.
 
-The loss and its label-distribution weights are training's (train.masked_l1, train.lds_weights), the
-score is masked MAE of mu (train.validate), and the candidate's model card names its parent (name and
+The loss and its label-distribution weights are training's (train.masked_l1, train.lds_weights). The
+score is a masked MAE of mu (train.validate), by default weighted as the loss is: the held-back frames
+are mostly familiar ground, and weighted, what a candidate learnt on the rare ground counts as much as it
+did in training. The candidate's model card keeps both MAEs and names its parent (name and
 sha256) and the frames it saw, so any model the learner pushes can be traced back to what made it.
 """
 from __future__ import annotations
@@ -26,7 +28,7 @@ from services.learner.train import FrameDataset, lds_weights, masked_l1, rebin, 
 @dataclass
 class Round:
     checkpoint: bytes  # the candidate's file
-    masked_mae: float  # the candidate's, on the held-back frames
+    masked_mae: float  # the candidate's score (OnlineTrainSettings.score) on the held-back frames
     parent_masked_mae: float  # the running model's, on the same frames
     steps: int
     val_frames: int
@@ -62,7 +64,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     bin_weights = torch.tensor(weights, dtype=torch.float32)
     scoring = TrainSettings(variant=variant, outputs=1, width=s.width, height=s.height, n_bins=s.n_bins)
     val_loader = DataLoader(val_set, batch_size=s.batch_size)
-    parent_mae = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)["masked_mae"]
+    parent_scores = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)
 
     rng = np.random.default_rng(seed)
     n_replay = int(round(s.batch_size * s.replay_share)) if replay_set is not None and len(replay_set) else 0
@@ -90,7 +92,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    mae = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)["masked_mae"]
+    scores = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)
     training_data = {
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],
@@ -101,7 +103,9 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     parent_data = card.get("training_data", {})
     training_data["origin"] = parent_data.get("origin") if parent_data.get("online") else training_data["parent"]
     training_data["generation"] = int(parent_data.get("generation", 0)) + 1 if parent_data.get("online") else 1
-    validation = {"masked_mae": mae, "parent_masked_mae": parent_mae, "val_frames": len(val_set),
+    validation = {"masked_mae": scores["masked_mae"], "parent_masked_mae": parent_scores["masked_mae"],
+                  "weighted_mae": scores["weighted_mae"], "parent_weighted_mae": parent_scores["weighted_mae"],
+                  "score": s.score, "val_frames": len(val_set),
                   "held_back": "every frame of the buffer's validation split (recent frames, never trained on)"}
     data = ckpt.to_bytes(net.eval(), training_data, validation, half=s.half)
-    return Round(data, mae, parent_mae, s.steps, len(val_set))
+    return Round(data, scores[s.score], parent_scores[s.score], s.steps, len(val_set))

@@ -17,6 +17,9 @@ footprint put six times as many low labels on the snow a drift traps the robot f
 `wayfast audit-labels`). Anything else labels the face band alone: a frame that sees neither, an
 estimate that sits low where the robot stood still from the start (mu is unobservable until it
 moves), or one that dips while the robot crawls on (labeling the ground with such dips once read snow as an obstacle).
+The mu and nu a path pose labels with are the estimate mu_lag_s after it: the estimator fits one
+traction over its window, so what it says at t it learnt over the seconds before (whether a pose is
+stuck is judged on the estimate at the pose, which is what held the robot there).
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
 from that ground point (the path keeps going where the depth camera no longer reaches).
 Only `state` (the estimator) is used; never truth.
@@ -205,8 +208,9 @@ def sweep(path: dict[str, np.ndarray], settings: LabelSettings) -> Swept:
     margin = math.hypot(half_l + reach_m, half_w) + 0.2
     ground = SweptGrid.around(path, margin, settings.grid_resolution_m)
     stops: list[Stop] = []
-    for t, x, y, z, yaw, mu, nu in zip(path["t"], path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["nu"]):
-        if mu < STUCK_MU:
+    poses = zip(path["t"], path["x"], path["y"], path["z"], path["yaw"], path["mu"], path["mu_felt"], path["nu_felt"])
+    for t, x, y, z, yaw, stuck_mu, mu, nu in poses:
+        if stuck_mu < STUCK_MU:
             # an estimate that flickers about STUCK_MU where the robot stands is still the one stop
             if not stops or math.hypot(x - stops[-1].x, y - stops[-1].y) > half_l:
                 drove_in = math.hypot(x - path["x"][0], y - path["y"][0]) > half_l
@@ -251,6 +255,8 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
     stamps = np.arange(t, t_end + 1e-9, settings.pose_step_s)
     path = track.sample(stamps)
     path["t"] = stamps
+    felt = track.sample(np.minimum(stamps + settings.mu_lag_s, track.end))
+    path["mu_felt"], path["nu_felt"] = felt["mu"], felt["nu"]
     camera = camera_of(frame.camera)
     T_world_base = pose_to_matrix(now["x"], now["y"], now["yaw"], now["z"], now["roll"], now["pitch"])
     T_world_cam = T_world_base @ np.asarray(frame.T_base_camera, np.float64)

@@ -271,7 +271,7 @@ class LearnerService:
             return LearnerStatus(state=self._state, model=self._parent[1], frames=len(self.buffer.split("train")),
                                  val_frames=len(self.buffer.split("val")), capacity=self.buffer.capacity,
                                  labelled=self.buffer.added, rounds=list(self._rounds), pushes=list(self._pushes),
-                                 push_failures=self._push_failures, detail=self._detail)
+                                 push_failures=self._push_failures, detail=self._detail, score=self.s.train.score)
 
     def _set_state(self, state: str) -> None:
         changed = state != self._state

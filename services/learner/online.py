@@ -66,7 +66,8 @@ class OnlineLabeler:
             if state.stamp <= prev.stamp - 1e-9 or jump > self.settings.labels.max_jump_m:
                 out = self.flush()  # the frames that came before this state are the old track's
         self._states.append(state)
-        out += self._label(ripe_before=state.stamp - self.settings.labels.horizon_s)
+        labels = self.settings.labels
+        out += self._label(ripe_before=state.stamp - labels.horizon_s - labels.mu_lag_s)
         self._trim()
         return out
 

@@ -13,6 +13,9 @@ class LabelSettings(BaseModel):
 
     horizon_s: float = Field(8.0, gt=0)  # future path used per frame
     min_future_s: float = Field(1.0, ge=0)  # frames with less future path than this get no label
+    # The estimator fits one mu over its window, so its estimate at t is of where the robot was about
+    # half a window before: the ground at path time tau is labelled with the estimate at tau + this.
+    mu_lag_s: float = Field(0.75, ge=0)  # `wayfast audit-lag`: least error at 0.75 s in a drifts world
     pose_step_s: float = Field(0.1, gt=0)  # path poses are taken this far apart in time
     footprint_length_m: float = Field(0.54, gt=0)
     footprint_width_m: float = Field(0.32, gt=0)
@@ -76,6 +79,9 @@ class OnlineTrainSettings(BaseModel):
     width: int = Field(212, ge=16)
     height: int = Field(120, ge=16)
     n_bins: int = Field(5, ge=2)
+    # What a candidate is judged on against the running model: the held-back frames' masked MAE, or
+    # their weighted MAE, each pixel counted by its label bin's weight as in the loss (train.validate).
+    score: Literal["masked_mae", "weighted_mae"] = "weighted_mae"
     half: bool = True
 
 
@@ -119,7 +125,7 @@ class LearnerSettings(ServiceSettings):
     min_train_frames: int = Field(40, ge=1)  # no round before the buffer holds this many
     min_val_frames: int = Field(10, ge=1)
     new_frames_per_round: int = Field(10, ge=1)  # a round waits for this many new frames since the last
-    min_improvement: float = Field(0.002, ge=0)  # masked MAE a candidate must gain over the running model
+    min_improvement: float = Field(0.002, ge=0)  # score (train.score) a candidate must gain over the running model
     round_period_s: float = Field(5.0, gt=0)  # wall seconds between checks for a round
     push_timeout_s: float = Field(60.0, gt=0)
     keep_models: int = Field(5, ge=1)  # pushed models kept on disk for rollback

@@ -285,17 +285,24 @@ def rebin(histogram, n_bins: int) -> np.ndarray:
 
 @torch.no_grad()
 def validate(net: TravNet, loader: DataLoader, dev: torch.device, s: TrainSettings, bin_weights) -> dict:
-    """Masked MAE of mu (unweighted), the weighted loss, and the pixel count, over the validation split."""
+    """Over the validation split: masked MAE of mu; the weighted loss; the weighted MAE, where each
+    pixel counts by its label's bin weight (so rare labels count as much as in training: a frame set
+    that is mostly familiar ground still shows what was learnt on the rare); and the pixel count."""
     net.eval()
-    abs_sum = loss_sum = pixels = 0.0
+    abs_sum = loss_sum = pixels = weighted_abs = weighted_pixels = 0.0
     for rgb, depth, target, mask in loader:
         rgb, depth, target, mask = (x.to(dev) for x in (rgb, depth, target, mask))
         pred = net(rgb, depth if s.variant == "rgbd" else None)
         n = float(mask.sum())
-        abs_sum += float(((pred[:, :1] - target[:, :1]).abs() * mask).sum())
+        err = (pred[:, :1] - target[:, :1]).abs() * mask
+        abs_sum += float(err.sum())
+        w = bin_weights.to(dev)[bin_of(target[:, :1], len(bin_weights))] * mask
+        weighted_abs += float((err * w).sum())
+        weighted_pixels += float(w.sum())
         loss_sum += float(masked_l1(pred, target[:, :s.outputs], mask, bin_weights)) * n
         pixels += n
-    return {"masked_mae": abs_sum / max(pixels, 1.0), "loss": loss_sum / max(pixels, 1.0), "pixels": pixels}
+    return {"masked_mae": abs_sum / max(pixels, 1.0), "loss": loss_sum / max(pixels, 1.0),
+            "weighted_mae": weighted_abs / weighted_pixels if weighted_pixels > 0 else 0.0, "pixels": pixels}
 
 
 def reduce_metrics(val: dict, d: Distributed) -> dict:

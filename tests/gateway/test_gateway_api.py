@@ -466,11 +466,12 @@ def test_the_learners_status_reaches_the_page(gateway, robot):
                 deadline = time.monotonic() + 10
                 while time.monotonic() < deadline:
                     pub.put(LearnerStatus(state="collecting", model="online-001", frames=40, val_frames=10,
-                                          capacity=1000, labelled=50, rounds=rounds))
+                                          capacity=1000, labelled=50, rounds=rounds, score="weighted_mae"))
                     if (m := await next_message(ws)) is not None and m[0] == "learner":
                         return m[1]
 
     got = run(go())
     assert got["state"] == "collecting" and got["model"] == "online-001" and got["frames"] == 40
+    assert got["score"] == "weighted_mae"
     assert got["rounds"][0] == {"stamp": 5.0, "candidate": 0.12, "running": 0.15, "pushed": "online-001", "stopped": False}
     assert got["rounds"][1]["candidate"] is None and got["rounds"][1]["stopped"]

@@ -459,7 +459,7 @@ def test_the_learner_panel_shows_its_state_validation_curve_and_pushes(browser, 
         assert "fine-tuning from online-001-70" in text and "90 + 20 held back of 1000" in text
         assert "1 push(es) failed" in text and "refused" in text
         assert page.get_attribute("#learner-curve", "data-rounds") == "5"
-        assert page.text_content("#learner-pushes li") == ("online-001-70: 0.110 against 0.150 for default, "
+        assert page.text_content("#learner-pushes li") == ("online-001-70: masked MAE 0.110 against 0.150 for default, "
                                                                   "1.4 MB sent for a 31.0 MB model")
         colours = page.evaluate("""() => {
             const c = document.getElementById('learner-curve'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;

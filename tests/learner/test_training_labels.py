@@ -12,6 +12,11 @@ from services.learner.settings import DatasetSettings, LabelSettings
 from training_synthetic import Box, Scene, frame, ground_pixels, state, straight_run, write_recording
 
 
+def ideal(**overrides) -> LabelSettings:
+    """The synthetic tracks' mu is what the robot felt at each pose: an estimator with no lag."""
+    return LabelSettings(**{"mu_lag_s": 0.0, **overrides})
+
+
 def track_of(stamps, xs, mus):
     return Track.from_states([state(t, x, m, nu=min(1.0, 0.5 + m / 2)) for t, x, m in zip(stamps, xs, mus)])
 
@@ -27,7 +32,7 @@ def run():
 
 def test_labels_land_on_the_path_footprint(run):
     scene = Scene()
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
     assert label is not None and label.mask.sum() > 200
     v, u = np.nonzero(label.mask)
     uv = np.stack([u, v], -1).astype(float)
@@ -50,7 +55,7 @@ def test_labels_land_on_the_path_footprint(run):
 
 def test_mu_values_are_carried(run):
     scene = Scene()
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
     (uv, _vis) = ground_pixels(scene, [(1.2, 0.0), (2.5, 0.0), (3.6, 0.0)], 0.0)
     px = np.round(uv).astype(int)
     values = label.mu[px[:, 1], px[:, 0]]
@@ -61,9 +66,24 @@ def test_mu_values_are_carried(run):
     assert nus[1] == pytest.approx(0.65, abs=0.05)  # the synthetic run's nu = 0.5 + mu / 2
 
 
+def test_an_estimate_that_lags_is_read_that_much_later():
+    """An estimator that tells the traction of each place a second after the robot was there (one fit
+    over its window) labels the ground past a low patch with the patch's mu, unless mu_lag_s says so."""
+    scene = Scene()
+    stamps, xs, mus = straight_run(mu_patch, duration=16.0)
+    lagged = np.interp(stamps - 1.0, stamps, mus)  # 50 Hz states: mu as felt 1 s before
+    track = track_of(stamps, xs, lagged)
+    (uv, _vis) = ground_pixels(scene, [(2.5, 0.0), (3.4, 0.0)], 0.0)
+    px = np.round(uv).astype(int)
+    read_at_once = label_frame(frame(scene, 0.0, 0.0), track, ideal(horizon_s=14.0)).mu[px[:, 1], px[:, 0]]
+    read_later = label_frame(frame(scene, 0.0, 0.0), track, ideal(horizon_s=14.0, mu_lag_s=1.0)).mu[px[:, 1], px[:, 0]]
+    assert read_later[0] == pytest.approx(0.3, abs=0.05) and read_later[1] == pytest.approx(1.0, abs=0.05)
+    assert read_at_once[1] < 0.8  # past the patch, the lagging estimate still says patch
+
+
 def test_horizon_limits_the_path(run):
     scene = Scene()
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=2.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=2.0))
     v, u = np.nonzero(label.mask)
     ground, _ = pixels_to_ground(np.stack([u, v], -1).astype(float), scene.camera, pose_to_matrix(0, 0, 0),
                                  scene.T_base_camera)
@@ -75,8 +95,8 @@ def test_hidden_path_is_not_labeled(run):
     # behind it is hidden, and the branch itself is outside the swept volume.
     branch = Box((0.7, -0.6, 0.6), (0.9, 0.6, 0.85))
     scene = Scene(mount=(0.17, 1.2, 0.5), boxes=[branch])
-    clear = label_frame(frame(Scene(mount=(0.17, 1.2, 0.5)), 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    clear = label_frame(frame(Scene(mount=(0.17, 1.2, 0.5)), 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
     hidden = [(x, 0.0) for x in (1.8, 2.0, 2.2)]
     uv, vis = ground_pixels(scene, hidden, 0.0)
     px = np.round(uv).astype(int)
@@ -100,7 +120,7 @@ def test_collision_face_gets_mu_near_zero_and_the_ground_at_its_foot_does_not():
         return 0.0 if x >= wall_x - 0.27 - 0.02 else 1.0
 
     run = straight_run(mu_wall, duration=12.0)
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
     rgb = frame(scene, 0.0, 0.0).rgb
     wall_pixels = (rgb == (120, 60, 40)).all(-1)
     on_wall = label.mask & wall_pixels
@@ -120,7 +140,7 @@ def test_a_robot_stopped_with_no_face_before_it_labels_the_ground_it_sank_in():
     the low mu; its trailing half stands on the ground it drove over to get there."""
     scene = Scene()
     run = straight_run(lambda x: 0.0 if x >= 2.0 else 1.0, duration=12.0)
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), LabelSettings(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
     (uv, vis) = ground_pixels(scene, [(1.0, 0.0), (1.85, 0.0), (2.1, 0.0), (2.4, 0.0)], 0.0)
     (u0, v0), (u1, v1), (u2, v2), (u3, v3) = np.round(uv).astype(int)
     assert vis.all() and label.mask[v0, u0] and label.mask[v1, u1] and label.mask[v2, u2]
@@ -130,7 +150,7 @@ def test_a_robot_stopped_with_no_face_before_it_labels_the_ground_it_sank_in():
     assert not label.mask[v3, u3]  # beyond its front edge: never driven
     # A low estimate where the robot stood still from the start is not ground that held it.
     standing = straight_run(lambda x: 0.0, duration=12.0)
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*standing), LabelSettings(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*standing), ideal(horizon_s=12.0))
     assert label is None or not label.mask.any()
 
 
@@ -140,7 +160,7 @@ def test_an_estimate_that_dips_while_the_robot_crawls_on_is_no_stop():
     scene = Scene()
     stamps, xs, mus = straight_run(lambda x: 0.28 if x >= 1.5 else 1.0, duration=14.0)
     mus = np.where((xs >= 1.8) & (xs < 2.2), 0.15, mus)
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(stamps, xs, mus), LabelSettings(horizon_s=14.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(stamps, xs, mus), ideal(horizon_s=14.0))
     uv, _ = ground_pixels(scene, [(2.0, 0.0)], 0.0)
     u, v = np.round(uv[0]).astype(int)
     assert label.mask[v, u] and label.mu[v, u] == pytest.approx(0.28, abs=0.03)
@@ -149,8 +169,8 @@ def test_an_estimate_that_dips_while_the_robot_crawls_on_is_no_stop():
 def test_no_label_without_pose_or_future(run):
     scene = Scene()
     track = track_of(*run)
-    assert label_frame(frame(scene, 30.0, 0.0), track, LabelSettings()) is None  # after the track
-    assert label_frame(frame(scene, 11.8, 5.0), track, LabelSettings(min_future_s=1.0)) is None
+    assert label_frame(frame(scene, 30.0, 0.0), track, ideal()) is None  # after the track
+    assert label_frame(frame(scene, 11.8, 5.0), track, ideal(min_future_s=1.0)) is None
 
 
 def test_tracks_split_at_a_reset():

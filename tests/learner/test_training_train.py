@@ -6,7 +6,7 @@ import torch
 from common.traversability import checkpoint as ckpt
 from services.learner import dataset
 from services.learner.settings import DatasetSettings, TrainSettings
-from services.learner.train import (FrameDataset, lds_weights, masked_l1, split_by_recording, train)
+from services.learner.train import (FrameDataset, lds_weights, masked_l1, split_by_recording, train, validate)
 
 from training_synthetic import Box, Scene, write_recording
 
@@ -130,3 +130,21 @@ def test_torchrun_two_processes_train_with_ddp(tiny_data, tmp_path):
     assert proc.stdout.count("checkpoint ") == 1
     _, card = ckpt.load(out)
     assert card["training_data"]["epochs"] == 1
+
+
+def test_the_weighted_mae_counts_rare_labels_as_the_loss_does():
+    """95 pixels labelled 0.9 and 5 labelled 0.1, all predicted 0.9: the plain MAE hardly sees the rare
+    ones, the weighted one counts each label bin by its LDS weight."""
+    class Constant(torch.nn.Module):
+        def forward(self, rgb, depth):
+            return torch.full((rgb.shape[0], 1, *rgb.shape[2:]), 0.9)
+
+    target = torch.full((1, 1, 10, 10), 0.9)
+    target[0, 0, 0, :5] = 0.1
+    mask = torch.ones_like(target)
+    batch = [(torch.zeros(1, 3, 10, 10), torch.zeros(1, 1, 10, 10), target, mask)]
+    weights = torch.tensor(lds_weights([5, 0, 0, 0, 95], 5), dtype=torch.float32)
+    scores = validate(Constant(), batch, torch.device("cpu"), TrainSettings(outputs=1), weights)
+    assert scores["masked_mae"] == pytest.approx(0.04)
+    # (5 x 0.2375 x 0.8) / (95 x 0.0125 + 5 x 0.2375)
+    assert scores["weighted_mae"] == pytest.approx(0.4)

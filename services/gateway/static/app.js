@@ -537,9 +537,11 @@ function showLearner(m) {
   ctx.fillStyle = LEARNER_CANDIDATE;
   rounds.forEach((r, i) => { if (r.pushed) { ctx.beginPath(); ctx.arc(px(i), py(r.candidate), 4, 0, 2 * Math.PI); ctx.fill(); } });
   canvas.dataset.rounds = rounds.length;
+  const score = m.score === "weighted_mae" ? "weighted masked MAE" : "masked MAE";
+  canvas.title = `${score} on held-back frames: each round's candidate (orange) against the running model (blue); a dot: pushed`;
   $("learner-pushes").replaceChildren(...m.pushes.map((p) => {
     const li = document.createElement("li");
-    li.textContent = `${p.name}: ${fmt(p.masked_mae, 3)} against ${fmt(p.parent_masked_mae, 3)} for ${p.parent}, ${fmt(p.bytes / 1e6, 1)} MB sent for a ${fmt(p.checkpoint_bytes / 1e6, 1)} MB model`;
+    li.textContent = `${p.name}: ${score} ${fmt(p.masked_mae, 3)} against ${fmt(p.parent_masked_mae, 3)} for ${p.parent}, ${fmt(p.bytes / 1e6, 1)} MB sent for a ${fmt(p.checkpoint_bytes / 1e6, 1)} MB model`;
     return li;
   }));
 }
