@@ -329,7 +329,8 @@ def audit_lag(recordings: list[Path], scenario, lags: list[float], min_speed: fl
         _, states = load(path)
         for track in split_tracks(states, LabelSettings().max_jump_m):
             # over a second, so that the estimate's jitter about a standstill is no speed
-            ahead, behind = track.sample(np.minimum(track.t + 0.5, track.end)), track.sample(np.maximum(track.t - 0.5, track.start))
+            ahead = track.sample(np.minimum(track.t + 0.5, track.end))
+            behind = track.sample(np.maximum(track.t - 0.5, track.start))
             speed = np.hypot(ahead["x"] - behind["x"], ahead["y"] - behind["y"])
             tracks.append((track, speed > min_speed, scenario.terrain_index(track.x, track.y)))
     out = {}
