@@ -173,15 +173,16 @@ def test_a_candidate_worse_on_validation_is_never_pushed(field, tmp_path):
 def test_a_push_that_fails_leaves_the_running_model_and_the_learner_says_why(field):
     learner, perception, client = field
     app, _ = learner()  # no perception service: nobody takes the push
-    drive(client, 20.0)
-    assert wait_for(lambda: app.status().push_failures >= 1, timeout=120)
+    # Long enough for many rounds: a random start model is not beaten by every few-step candidate.
+    drive(client, 40.0)
+    assert wait_for(lambda: app.status().push_failures >= 1, timeout=120), app.status()
     status = app.status()
     assert status.model == "start" and not status.pushes
     assert "push of online-001" in status.detail and "perception is not running" in status.detail
     assert not list((app.models_dir).glob("*.pt"))
     perception()
-    drive(client, 4.0, t0=20.0)  # new frames: the next round
-    assert wait_for(lambda: app.status().pushes, timeout=120)
+    drive(client, 4.0, t0=40.0)  # new frames: the next round
+    assert wait_for(lambda: app.status().pushes, timeout=120), app.status()
     pushed = app.status().pushes[-1]
     assert active_model(client) == pushed.name
     # perception serves a built-in model, which no patch applies to: the whole file followed the refused patch
