@@ -335,11 +335,15 @@ class ModelReply(Message):
 # ---------------------------------------------------------------- learner (services/learner/node.py)
 class LearnerRound(Strict):
     """One round of fine-tuning: the candidate's and the running model's score on the same held-back
-    recent frames (LearnerStatus.score names it; a masked MAE of mu), and whether the candidate was pushed."""
+    recent frames (LearnerStatus.score names it; a masked MAE of mu), their masked MAE on the replay's
+    held-back frames (what the start model knew), and whether the candidate was pushed, or why not."""
 
     stamp: float
     masked_mae: Optional[float] = None  # None: stopped midway (paused or shut down), no candidate
     parent_masked_mae: Optional[float] = None
+    replay_mae: Optional[float] = None  # None: no replay
+    parent_replay_mae: Optional[float] = None
+    kept_back: str = ""  # why a candidate that scored better was not pushed
     frames: int = 0
     val_frames: int = 0
     pushed: Optional[str] = None  # the name it was pushed under

@@ -63,7 +63,7 @@ def missions(session, keys, scenario: str, seeds: list[int], model: str, limit: 
 def summary(figures: dict, new: str, missions_figures: dict) -> dict:
     from services.sim.terrain import NOMINAL_MU
 
-    known = [c for c in figures["mae"] if c != new and c in NOMINAL_MU and NOMINAL_MU[c] > 0]
+    known = [c for c in figures["mae"] if c != new and c in NOMINAL_MU]  # obstacles too: what it knew of them counts
     return {"mae_new_class": figures["mae"].get(new), "mu_new_class": figures["mu"].get(new),
             "mae_known": {c: figures["mae"][c] for c in known}, **missions_figures}
 

@@ -238,8 +238,11 @@ def print_learner(st) -> None:
         if r.stopped or r.masked_mae is None:
             print(f"  round at {r.stamp:9.1f} s: stopped before it ended")
         else:
+            replay = ("" if r.replay_mae is None else
+                      f"; replay {r.replay_mae:.4f} against {r.parent_replay_mae:.4f}")
+            outcome = f"  -> {r.pushed}" if r.pushed else f"  kept back ({r.kept_back})" if r.kept_back else ""
             print(f"  round at {r.stamp:9.1f} s: candidate {r.masked_mae:.4f} against {r.parent_masked_mae:.4f} "
-                  f"on {r.val_frames} held-back frames ({r.frames} trained on){'  -> ' + r.pushed if r.pushed else ''}")
+                  f"on {r.val_frames} held-back frames ({r.frames} trained on){replay}{outcome}")
     for p in st.pushes:
         print(f"  pushed {p.name} at {p.stamp:.1f} s ({p.bytes / 1e6:.1f} MB), {p.masked_mae:.4f} against "
               f"{p.parent_masked_mae:.4f} for {p.parent}")

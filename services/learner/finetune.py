@@ -2,7 +2,10 @@
 frames, mixed with a replay of frames like those it was trained on so it does not forget them, then the
 candidate and the running model scored on the same held-back recent frames. Plain torch, no Zenoh.
 
-The loss and its label-distribution weights are training's (train.masked_l1, train.lds_weights). The
+The loss and its label-distribution weights are training's (train.masked_l1, train.lds_weights). Every
+`replay_val_every`-th replay frame is never trained on: candidate and running model are scored on those
+too (plain masked MAE), so the learner can refuse a candidate that learnt the new ground by forgetting
+the old (LearnerSettings.max_forgetting). The
 score is a masked MAE of mu (train.validate), by default weighted as the loss is: the held-back frames
 are mostly familiar ground, and weighted, what a candidate learnt on the rare ground counts as much as it
 did in training. The candidate's model card keeps both MAEs and names its parent (name and
@@ -32,6 +35,8 @@ class Round:
     parent_masked_mae: float  # the running model's, on the same frames
     steps: int
     val_frames: int
+    replay_mae: Optional[float] = None  # the candidate's masked MAE on the replay's held-back frames (None: no replay)
+    parent_replay_mae: Optional[float] = None
 
 
 def sha256(data: bytes) -> str:
@@ -53,10 +58,16 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         raise ValueError("no training or no validation frames yet")
     train_set = FrameDataset(folder, train_entries, s.width, s.height, augment=True, seed=seed)
     val_set = FrameDataset(folder, val_entries, s.width, s.height)
-    replay_set, histogram = None, rebin(np.sum([e["mu_histogram"] for e in train_entries], axis=0), s.n_bins)
+    replay_set = replay_val = None
+    histogram = rebin(np.sum([e["mu_histogram"] for e in train_entries], axis=0), s.n_bins)
     if replay is not None:
         manifest = load_manifest(replay)
-        replay_set = FrameDataset(replay, manifest["frames"], s.width, s.height, augment=True, seed=seed)
+        frames = manifest["frames"]
+        held = [e for i, e in enumerate(frames) if i % s.replay_val_every == s.replay_val_every - 1]
+        kept = [e for i, e in enumerate(frames) if i % s.replay_val_every != s.replay_val_every - 1]
+        replay_set = FrameDataset(replay, kept, s.width, s.height, augment=True, seed=seed)
+        if held:
+            replay_val = DataLoader(FrameDataset(replay, held, s.width, s.height), batch_size=s.batch_size)
         histogram = histogram + rebin(manifest["mu_histogram"], s.n_bins)
     weights = lds_weights(histogram, s.n_bins)
     if float(weights @ histogram) <= 0:
@@ -64,7 +75,9 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     bin_weights = torch.tensor(weights, dtype=torch.float32)
     scoring = TrainSettings(variant=variant, outputs=1, width=s.width, height=s.height, n_bins=s.n_bins)
     val_loader = DataLoader(val_set, batch_size=s.batch_size)
-    parent_scores = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)
+    cpu = torch.device("cpu")
+    parent_scores = validate(net, val_loader, cpu, scoring, bin_weights)
+    parent_replay = validate(net, replay_val, cpu, scoring, bin_weights)["masked_mae"] if replay_val else None
 
     rng = np.random.default_rng(seed)
     n_replay = int(round(s.batch_size * s.replay_share)) if replay_set is not None and len(replay_set) else 0
@@ -92,11 +105,13 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    scores = validate(net, val_loader, torch.device("cpu"), scoring, bin_weights)
+    scores = validate(net, val_loader, cpu, scoring, bin_weights)
+    replay_mae = validate(net, replay_val, cpu, scoring, bin_weights)["masked_mae"] if replay_val else None
     training_data = {
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],
-        "replay": {"dataset": str(replay), "frames": len(replay_set)} if replay_set is not None else None,
+        "replay": {"dataset": str(replay), "frames": len(replay_set),
+                   "held_back": len(replay_val.dataset) if replay_val else 0} if replay_set is not None else None,
         "trained": list(s.trainable), "steps": s.steps, "batch_size": s.batch_size, "replay_per_batch": n_replay, "lr": s.lr,
         "resolution": [s.width, s.height], "lds_weights": [round(float(w), 4) for w in weights],
     }
@@ -105,7 +120,8 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     training_data["generation"] = int(parent_data.get("generation", 0)) + 1 if parent_data.get("online") else 1
     validation = {"masked_mae": scores["masked_mae"], "parent_masked_mae": parent_scores["masked_mae"],
                   "weighted_mae": scores["weighted_mae"], "parent_weighted_mae": parent_scores["weighted_mae"],
+                  "replay_masked_mae": replay_mae, "parent_replay_masked_mae": parent_replay,
                   "score": s.score, "val_frames": len(val_set),
                   "held_back": "every frame of the buffer's validation split (recent frames, never trained on)"}
     data = ckpt.to_bytes(net.eval(), training_data, validation, half=s.half)
-    return Round(data, scores[s.score], parent_scores[s.score], s.steps, len(val_set))
+    return Round(data, scores[s.score], parent_scores[s.score], s.steps, len(val_set), replay_mae, parent_replay)

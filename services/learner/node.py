@@ -6,8 +6,9 @@ labelling thread; each labelled frame goes into the buffer on disk (online.Frame
 inputs back. A training thread runs a round (finetune.finetune_round) once the buffer holds enough
 frames, and new ones since the last round, at the service's CPU budget (common/cpu.py: one thread, nice
 19 on 2 to 7 cores, so the robot's own services keep their cores). A candidate that beats the running
-model by `min_improvement` on the held-back frames is pushed through `perception/model` as a patch on
-the model perception serves (only the weights that changed, compressed: the decoder's, a few per cent of
+model by `min_improvement` on the held-back frames, and loses at most `max_forgetting` on the replay's
+held-back frames (what the start model knew: obstacles, the ground it was trained on), is pushed
+through `perception/model` as a patch on the model perception serves (only the weights that changed, compressed: the decoder's, a few per cent of
 the file, so a push fits the field link): perception rebuilds the file, checks it and swaps it in one
 step, or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
 
@@ -149,14 +150,20 @@ class LearnerService:
         if result is None:
             self._rounds.append(LearnerRound(stamp=now, stopped=True))
             return
-        pushed = None
+        pushed, kept_back = None, ""
         if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
-            pushed = self._push_candidate(result, generation)
+            kept_back = forgetting(result, self.s.max_forgetting)
+            if kept_back:
+                self.node.stats.count("candidates/forgetting")
+            else:
+                pushed = self._push_candidate(result, generation)
         self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
-                                         frames=sum(e["split"] == "train" for e in entries),
+                                         replay_mae=result.replay_mae, parent_replay_mae=result.parent_replay_mae,
+                                         kept_back=kept_back, frames=sum(e["split"] == "train" for e in entries),
                                          val_frames=result.val_frames, pushed=pushed))
         self.node.log.info("round: candidate %.4f, running %.4f on %d held-back frames%s", result.masked_mae,
-                           result.parent_masked_mae, result.val_frames, f": pushed {pushed}" if pushed else "")
+                           result.parent_masked_mae, result.val_frames,
+                           f": pushed {pushed}" if pushed else f": kept back, {kept_back}" if kept_back else "")
 
     def _due(self) -> bool:
         train, val = len(self.buffer.split("train")), len(self.buffer.split("val"))
@@ -281,6 +288,17 @@ class LearnerService:
 
     def _publish(self) -> None:
         self._pub.put(self.status(), stamp=self.node.clock.now())
+
+
+def forgetting(result: Round, limit: Optional[float]) -> str:
+    """Why `result` forgot too much of what the start model knew to be pushed, or ""."""
+    if limit is None or result.replay_mae is None or result.parent_replay_mae is None:
+        return ""
+    lost = result.replay_mae - result.parent_replay_mae
+    if lost <= limit:
+        return ""
+    return (f"forgetting: masked MAE {result.replay_mae:.4f} on the replay's held-back frames against "
+            f"{result.parent_replay_mae:.4f} for the running model (at most {limit:g} more allowed)")
 
 
 def build(node: Node) -> LearnerService:

@@ -74,6 +74,7 @@ class OnlineTrainSettings(BaseModel):
     steps: int = Field(20, ge=1)
     batch_size: int = Field(8, ge=1)
     replay_share: float = Field(0.25, ge=0, lt=1)  # of each batch, from the replay dataset when there is one
+    replay_val_every: int = Field(5, ge=2)  # every this many replay frames is held back, to see what was forgotten
     lr: float = Field(1e-4, gt=0)
     weight_decay: float = Field(1e-5, ge=0)
     width: int = Field(212, ge=16)
@@ -126,6 +127,10 @@ class LearnerSettings(ServiceSettings):
     min_val_frames: int = Field(10, ge=1)
     new_frames_per_round: int = Field(10, ge=1)  # a round waits for this many new frames since the last
     min_improvement: float = Field(0.002, ge=0)  # score (train.score) a candidate must gain over the running model
+    # masked MAE on the replay's held-back frames (what the start model knew) a candidate may lose against
+    # the running model and still be pushed: a better fit to the new ground bought by forgetting obstacles or
+    # the ground it knew stays on the laptop. None: not checked.
+    max_forgetting: Optional[float] = Field(0.02, ge=0)
     round_period_s: float = Field(5.0, gt=0)  # wall seconds between checks for a round
     push_timeout_s: float = Field(60.0, gt=0)
     keep_models: int = Field(5, ge=1)  # pushed models kept on disk for rollback

@@ -458,7 +458,9 @@ def test_the_learners_status_reaches_the_page(gateway, robot):
 
     pub = robot.node.publisher(K.LEARNER_STATUS, LearnerStatus)
     rounds = [LearnerRound(stamp=5.0, masked_mae=0.12, parent_masked_mae=0.15, frames=40, val_frames=10, pushed="online-001"),
-              LearnerRound(stamp=9.0, stopped=True)]
+              LearnerRound(stamp=9.0, stopped=True),
+              LearnerRound(stamp=12.0, masked_mae=0.10, parent_masked_mae=0.12, replay_mae=0.09, parent_replay_mae=0.05,
+                           kept_back="forgetting", frames=50, val_frames=12)]
 
     async def go():
         async with aiohttp.ClientSession(headers=BEARER) as http:
@@ -473,5 +475,8 @@ def test_the_learners_status_reaches_the_page(gateway, robot):
     got = run(go())
     assert got["state"] == "collecting" and got["model"] == "online-001" and got["frames"] == 40
     assert got["score"] == "weighted_mae"
-    assert got["rounds"][0] == {"stamp": 5.0, "candidate": 0.12, "running": 0.15, "pushed": "online-001", "stopped": False}
+    assert got["rounds"][0] == {"stamp": 5.0, "candidate": 0.12, "running": 0.15, "replay": None, "replay_running": None,
+                                "kept_back": "", "pushed": "online-001", "stopped": False}
     assert got["rounds"][1]["candidate"] is None and got["rounds"][1]["stopped"]
+    assert (got["rounds"][2]["replay"], got["rounds"][2]["replay_running"], got["rounds"][2]["kept_back"]) == (
+        0.09, 0.05, "forgetting")

@@ -441,7 +441,8 @@ def test_the_learner_panel_shows_its_state_validation_curve_and_pushes(browser, 
     robot, _ = driving
     pub = robot.node.publisher(K.LEARNER_STATUS, LearnerStatus)
     rounds = [LearnerRound(stamp=10.0 * i, masked_mae=0.2 - 0.03 * i, parent_masked_mae=0.15, frames=40 + 10 * i,
-                           val_frames=10, pushed="online-001-70" if i == 3 else None) for i in range(5)]
+                           val_frames=10, pushed="online-001-70" if i == 3 else None,
+                           kept_back="forgetting: replay 0.09 against 0.05" if i == 4 else "") for i in range(5)]
     rounds.append(LearnerRound(stamp=60.0, stopped=True))  # paused midway: not on the curve
     status = LearnerStatus(state="training", model="online-001-70", frames=90, val_frames=20, capacity=1000,
                            labelled=110, rounds=rounds, push_failures=1, detail="push of online-002 failed: refused",
@@ -459,6 +460,8 @@ def test_the_learner_panel_shows_its_state_validation_curve_and_pushes(browser, 
         assert "fine-tuning from online-001-70" in text and "90 + 20 held back of 1000" in text
         assert "1 push(es) failed" in text and "refused" in text
         assert page.get_attribute("#learner-curve", "data-rounds") == "5"
+        assert page.get_attribute("#learner-curve", "data-kept-back") == "1"
+        assert "kept back (last: forgetting: replay 0.09 against 0.05)" in page.get_attribute("#learner-curve", "title")
         assert page.text_content("#learner-pushes li") == ("online-001-70: masked MAE 0.110 against 0.150 for default, "
                                                                   "1.4 MB sent for a 31.0 MB model")
         colours = page.evaluate("""() => {

@@ -47,6 +47,7 @@ def field(tmp_path):
         values = dict(zenoh=connect_zenoh(port), model=str(start_model), buffer_dir=str(tmp_path / "learner"),
                       dataset=IDEAL_ESTIMATE, min_train_frames=6, min_val_frames=2,
                       new_frames_per_round=2, round_period_s=0.3, status_period_s=0.2,
+                      max_forgetting=None,  # a random start model's replay MAE moves either way; its own test below
                       # A random start model's few-step candidates fit the majority label (mu 1) first, which
                       # the weighted score rightly calls worse (0.36 against 0.18 on the mu-0.3 ground); the
                       # plain MAE lets them count as better, which is what these tests need.
@@ -116,6 +117,7 @@ def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field
     status = control(client, "status").status
     assert status.labelled >= 8 and status.frames + status.val_frames <= status.capacity
     assert any(s.pushes for s in statuses) and statuses[-1].rounds
+    assert all(r.replay_mae is not None for r in status.rounds if not r.stopped)  # the shipped replay, held back
 
     assert control(client, "pause").status.state == "paused"
     rounds = len(app.status().rounds)
@@ -138,24 +140,50 @@ def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field
     assert not again.ok and "nothing to roll back" in again.error
 
 
-def trained_model(tmp_path) -> str:
-    """A start model already fitted to the drive's frames, so that large steps can only make it worse."""
-    from services.learner.finetune import finetune_round
+def labelled_drive(folder, seconds: float, mu_at):
+    """A buffer of the frames labelled along a drive at 0.5 m/s with the estimate's mu `mu_at(t)`."""
     from services.learner.online import FrameBuffer, OnlineLabeler
 
     scene, labeler = Scene(width=96, height=64), OnlineLabeler(IDEAL_ESTIMATE)
-    buffer = FrameBuffer(tmp_path / "fit", capacity=100)
-    for i in range(20 * 50):
+    buffer = FrameBuffer(folder, capacity=100)
+    for i in range(int(seconds * 50)):
         t = i / 50
         if i % 12 == 0:
             labeler.add_frame(frame(scene, t, 0.5 * t))
-        for item in labeler.add_state(state(t, 0.5 * t, 0.3 if int(t) % 4 == 0 else 1.0)):
+        for item in labeler.add_state(state(t, 0.5 * t, mu_at(t))):
             buffer.add(item)
+    return buffer
+
+
+def trained_model(tmp_path) -> str:
+    """A start model already fitted to the drive's frames, so that large steps can only make it worse."""
+    from services.learner.finetune import finetune_round
+
+    buffer = labelled_drive(tmp_path / "fit", 20, lambda t: 0.3 if int(t) % 4 == 0 else 1.0)
     fit = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", buffer.folder, buffer.entries,
                          OnlineTrainSettings(steps=40, batch_size=4, lr=1e-3, width=48, height=32, half=False))
     path = tmp_path / "fitted.pt"
     path.write_bytes(fit.checkpoint)
     return str(path)
+
+
+def test_a_better_candidate_that_forgets_the_replay_is_kept_back_and_the_status_says_why(field, tmp_path):
+    """The replay holds ground at mu 0.3 and is never in the batches; the drive is mostly mu 1 ground, so
+    candidates fit it better and lose on the replay's held-back frames."""
+    replay = labelled_drive(tmp_path / "replay", 12, lambda t: 0.3)
+    learner, perception, client = field
+    app, _ = learner(replay=str(replay.folder), max_forgetting=0.02,
+                     train=OnlineTrainSettings(steps=8, batch_size=2, replay_share=0.0, lr=1e-3, width=48, height=32,
+                                               half=False, score="masked_mae"))
+    perception(serving_start=True)
+    assert wait_for(lambda: active_model(client) is not None)
+    serving = active_model(client)
+    drive(client, 20.0)
+    assert wait_for(lambda: any(r.kept_back for r in app.status().rounds), timeout=120), app.status()
+    kept = next(r for r in app.status().rounds if r.kept_back)
+    assert kept.masked_mae < kept.parent_masked_mae and kept.replay_mae > kept.parent_replay_mae + 0.02
+    assert kept.kept_back.startswith("forgetting") and not kept.pushed
+    assert not app.status().pushes and active_model(client) == serving
 
 
 def test_a_candidate_worse_on_validation_is_never_pushed(field, tmp_path):

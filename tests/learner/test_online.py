@@ -64,12 +64,12 @@ def test_the_labeler_keeps_only_the_states_its_frames_need():
     assert labelled >= 2 * 120 - 2 * labeler.settings.labels.horizon_s - 1
 
 
-def labelled_items(n: int) -> list[Labelled]:
+def labelled_items(n: int, mu: float = 1.0) -> list[Labelled]:
     from training_synthetic import frame, state
     from services.learner.labels import Track, label_frame
 
     scene = Scene(width=48, height=32)
-    states = [state(t, 0.5 * t, 1.0) for t in np.arange(0, 12, 0.02)]
+    states = [state(t, 0.5 * t, mu) for t in np.arange(0, 12, 0.02)]
     track = Track.from_states(states)
     item = Labelled(frame(scene, 1.0, 0.5), label_frame(frame(scene, 1.0, 0.5), track, DatasetSettings().labels))
     return [item] * n
@@ -130,6 +130,38 @@ def test_a_round_of_finetuning_scores_candidate_and_parent_on_the_same_held_back
     before, after = ckpt.load_bytes(parent)[0].state_dict(), net.state_dict()
     moved = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
     assert moved == {"decoder", "head"} and data["trained"] == ["decoder", "head"]  # the settings' default
+
+
+def test_a_candidate_that_forgets_what_the_replay_holds_back_is_kept_back(tmp_path):
+    """Recent ground at mu 1, the replay's at mu 0.3, and no replay in the batches: the candidate fits the
+    recent frames and loses on the replay's held-back ones, so it is better on its score but kept back."""
+    import torch
+
+    from common.traversability import checkpoint as ckpt
+    from common.traversability.travnet import TravNet
+    from services.learner.finetune import finetune_round
+    from services.learner.node import forgetting
+    from services.learner.settings import OnlineTrainSettings
+
+    torch.manual_seed(0)
+    recent, old = FrameBuffer(tmp_path / "recent", capacity=20, val_every=4), FrameBuffer(tmp_path / "old", capacity=20)
+    for item in labelled_items(12):
+        recent.add(item)
+    for item in labelled_items(10, mu=0.3):
+        old.add(item)
+    s = OnlineTrainSettings(steps=8, batch_size=2, replay_share=0.0, lr=1e-3, width=48, height=32, half=False)
+    result = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", recent.folder, recent.entries, s,
+                            replay=old.folder)
+    assert result.masked_mae < result.parent_masked_mae
+    assert result.replay_mae > result.parent_replay_mae + 0.05
+    card = ckpt.load_bytes(result.checkpoint)[1]
+    assert card["training_data"]["replay"]["held_back"] == 2 and card["training_data"]["replay"]["frames"] == 8
+    assert card["validation"]["replay_masked_mae"] == pytest.approx(result.replay_mae)
+    why = forgetting(result, 0.02)
+    assert why.startswith("forgetting: masked MAE") and f"{result.replay_mae:.4f}" in why
+    assert forgetting(result, 1.0) == "" and forgetting(result, None) == ""
+    no_replay = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", recent.folder, recent.entries, s)
+    assert no_replay.replay_mae is None and forgetting(no_replay, 0.02) == ""
 
 
 def test_a_replay_sample_spreads_over_its_dataset_at_the_size_training_reads(tmp_path):

@@ -516,7 +516,8 @@ function onText(text) {
 }
 
 // The online learner: its state, and its validation curve (candidate against running model on the
-// same held-back frames, one point per round; a filled dot where the candidate was pushed).
+// same held-back frames, one point per round; a filled dot where the candidate was pushed, a ring
+// where it scored better but was kept back for forgetting what the start model knew).
 const LEARNER_CANDIDATE = "#e8720c", LEARNER_RUNNING = "#2b6cb0";
 function showLearner(m) {
   $("learner").classList.remove("hidden");
@@ -535,10 +536,17 @@ function showLearner(m) {
     ctx.stroke();
   }
   ctx.fillStyle = LEARNER_CANDIDATE;
-  rounds.forEach((r, i) => { if (r.pushed) { ctx.beginPath(); ctx.arc(px(i), py(r.candidate), 4, 0, 2 * Math.PI); ctx.fill(); } });
+  ctx.strokeStyle = LEARNER_CANDIDATE;
+  rounds.forEach((r, i) => {
+    if (!r.pushed && !r.kept_back) return;
+    ctx.beginPath(); ctx.arc(px(i), py(r.candidate), 4, 0, 2 * Math.PI);
+    r.pushed ? ctx.fill() : ctx.stroke();
+  });
   canvas.dataset.rounds = rounds.length;
+  canvas.dataset.keptBack = rounds.filter((r) => r.kept_back).length;
   const score = m.score === "weighted_mae" ? "weighted masked MAE" : "masked MAE";
-  canvas.title = `${score} on held-back frames: each round's candidate (orange) against the running model (blue); a dot: pushed`;
+  const kept = rounds.filter((r) => r.kept_back).map((r) => r.kept_back).pop();
+  canvas.title = `${score} on held-back frames: each round's candidate (orange) against the running model (blue); a dot: pushed; a ring: better but kept back${kept ? " (last: " + kept + ")" : ""}`;
   $("learner-pushes").replaceChildren(...m.pushes.map((p) => {
     const li = document.createElement("li");
     li.textContent = `${p.name}: ${score} ${fmt(p.masked_mae, 3)} against ${fmt(p.parent_masked_mae, 3)} for ${p.parent}, ${fmt(p.bytes / 1e6, 1)} MB sent for a ${fmt(p.checkpoint_bytes / 1e6, 1)} MB model`;
