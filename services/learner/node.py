@@ -6,8 +6,8 @@ labelling thread; each labelled frame goes into the buffer on disk (online.Frame
 inputs back. A training thread runs a round (finetune.finetune_round) once the buffer holds enough
 frames, and new ones since the last round, at the service's CPU budget (common/cpu.py: one thread, nice
 19 on 2 to 7 cores, so the robot's own services keep their cores). A candidate that beats the running
-model by `min_improvement` on the held-back frames, and loses at most `max_forgetting` on the replay's
-held-back frames (what the start model knew: obstacles, the ground it was trained on), is pushed
+model by `min_improvement` on the held-back frames, and is at most `max_forgetting` worse than the start
+model on the replay's held-back frames (what it knew: obstacles, the ground it was trained on), is pushed
 through `perception/model` as a patch on the model perception serves (only the weights that changed, compressed: the decoder's, a few per cent of
 the file, so a push fits the field link): perception rebuilds the file, checks it and swaps it in one
 step, or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
@@ -69,6 +69,7 @@ class LearnerService:
         self._state = "paused" if self._paused else "collecting"
         self._push_failures, self._detail = 0, ""
         self._last_round_at = -1
+        self._known_replay: Optional[float] = None  # the start model's masked MAE on the replay's held-back frames
         self._queue: queue.Queue = queue.Queue()
         self._frames_waiting = 0
         self._perception_up = threading.Event()
@@ -150,9 +151,11 @@ class LearnerService:
         if result is None:
             self._rounds.append(LearnerRound(stamp=now, stopped=True))
             return
+        if parent_name == self._start[1] and self._known_replay is None:
+            self._known_replay = result.parent_replay_mae  # the start model's: forgetting is counted from it
         pushed, kept_back = None, ""
         if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
-            kept_back = forgetting(result, self.s.max_forgetting)
+            kept_back = forgetting(result, self.s.max_forgetting, self._known_replay)
             if kept_back:
                 self.node.stats.count("candidates/forgetting")
             else:
@@ -290,15 +293,17 @@ class LearnerService:
         self._pub.put(self.status(), stamp=self.node.clock.now())
 
 
-def forgetting(result: Round, limit: Optional[float]) -> str:
-    """Why `result` forgot too much of what the start model knew to be pushed, or ""."""
-    if limit is None or result.replay_mae is None or result.parent_replay_mae is None:
+def forgetting(result: Round, limit: Optional[float], known: Optional[float] = None) -> str:
+    """Why `result` forgot too much of what the start model knew to be pushed, or "". `known`: the start
+    model's masked MAE on the replay's held-back frames (default: the running model's), so that pushes
+    one after another cannot each forget a little more."""
+    known = result.parent_replay_mae if known is None else known
+    if limit is None or result.replay_mae is None or known is None:
         return ""
-    lost = result.replay_mae - result.parent_replay_mae
-    if lost <= limit:
+    if result.replay_mae - known <= limit:
         return ""
     return (f"forgetting: masked MAE {result.replay_mae:.4f} on the replay's held-back frames against "
-            f"{result.parent_replay_mae:.4f} for the running model (at most {limit:g} more allowed)")
+            f"{known:.4f} for the start model (at most {limit:g} more allowed)")
 
 
 def build(node: Node) -> LearnerService:

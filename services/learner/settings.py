@@ -128,8 +128,8 @@ class LearnerSettings(ServiceSettings):
     new_frames_per_round: int = Field(10, ge=1)  # a round waits for this many new frames since the last
     min_improvement: float = Field(0.002, ge=0)  # score (train.score) a candidate must gain over the running model
     # masked MAE on the replay's held-back frames (what the start model knew) a candidate may lose against
-    # the running model and still be pushed: a better fit to the new ground bought by forgetting obstacles or
-    # the ground it knew stays on the laptop. None: not checked.
+    # the start model and still be pushed: a better fit to the new ground bought by forgetting obstacles or
+    # the ground it knew is not served. None: not checked.
     max_forgetting: Optional[float] = Field(0.02, ge=0)
     round_period_s: float = Field(5.0, gt=0)  # wall seconds between checks for a round
     push_timeout_s: float = Field(60.0, gt=0)

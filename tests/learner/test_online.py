@@ -160,6 +160,9 @@ def test_a_candidate_that_forgets_what_the_replay_holds_back_is_kept_back(tmp_pa
     why = forgetting(result, 0.02)
     assert why.startswith("forgetting: masked MAE") and f"{result.replay_mae:.4f}" in why
     assert forgetting(result, 1.0) == "" and forgetting(result, None) == ""
+    # counted from the start model: after pushes that each forgot a little, the running model is no baseline
+    assert forgetting(result, 0.02, known=result.replay_mae - 0.01) == ""
+    assert "0.0000 for the start model" in forgetting(result, 0.02, known=0.0)
     no_replay = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", recent.folder, recent.entries, s)
     assert no_replay.replay_mae is None and forgetting(no_replay, 0.02) == ""
 
