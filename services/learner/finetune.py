@@ -62,9 +62,9 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     histogram = rebin(np.sum([e["mu_histogram"] for e in train_entries], axis=0), s.n_bins)
     if replay is not None:
         manifest = load_manifest(replay)
-        frames = manifest["frames"]
-        held = [e for i, e in enumerate(frames) if i % s.replay_val_every == s.replay_val_every - 1]
-        kept = [e for i, e in enumerate(frames) if i % s.replay_val_every != s.replay_val_every - 1]
+        held, kept = [], []
+        for i, e in enumerate(manifest["frames"]):
+            (held if i % s.replay_val_every == s.replay_val_every - 1 else kept).append(e)
         replay_set = FrameDataset(replay, kept, s.width, s.height, augment=True, seed=seed)
         if held:
             replay_val = DataLoader(FrameDataset(replay, held, s.width, s.height), batch_size=s.batch_size)

@@ -8,9 +8,10 @@ frames, and new ones since the last round, at the service's CPU budget (common/c
 19 on 2 to 7 cores, so the robot's own services keep their cores). A candidate that beats the running
 model by `min_improvement` on the held-back frames, and is at most `max_forgetting` worse than the start
 model on the replay's held-back frames (what it knew: obstacles, the ground it was trained on), is pushed
-through `perception/model` as a patch on the model perception serves (only the weights that changed, compressed: the decoder's, a few per cent of
-the file, so a push fits the field link): perception rebuilds the file, checks it and swaps it in one
-step, or refuses and goes on serving the old one. The learner then fine-tunes from what it pushed.
+through `perception/model` as a patch on the model perception serves (only the weights that changed,
+compressed: the decoder's, a few per cent of the file, so a push fits the field link): perception
+rebuilds the file, checks it and swaps it in one step, or refuses and goes on serving the old one.
+The learner then fine-tunes from what it pushed.
 
 `learner/status` (every status_period_s and on every change) says what it does, with the recent
 rounds (the validation curve) and the pushes; `learner/control` takes status, pause (no new round,
