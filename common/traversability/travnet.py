@@ -98,7 +98,11 @@ class TravNet(nn.Module):
 
     def forward(self, rgb: torch.Tensor, depth: Optional[torch.Tensor] = None) -> torch.Tensor:
         """rgb [N, 3, H, W] in [0, 1]; depth [N, 1, H, W] in metres (RGB-D variant) -> [N, C, H, W] in [0, 1]."""
-        size = rgb.shape[-2:]
+        return self.decode(*self.features(rgb, depth), size=rgb.shape[-2:])
+
+    def features(self, rgb: torch.Tensor, depth: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """What the decoder reads: the bottleneck's output and the skips at 1/2, 1/4, 1/8, 1/16. A learner
+        that trains the decoder alone computes these once per frame (services/learner/finetune.py)."""
         enc = self.encoder
         x = (rgb - self.rgb_mean) / self.rgb_std
         stem = enc.stem(x)
@@ -118,8 +122,10 @@ class TravNet(nn.Module):
                 d = self.depth.stages[i](d)
                 x = x + d
             skips.append(x)
-        x = self.bottleneck(x)
-        for level, skip in zip(self.decoder, reversed(skips[:-1])):
+        return self.bottleneck(x), skips[:-1]
+
+    def decode(self, x: torch.Tensor, skips: list[torch.Tensor], size) -> torch.Tensor:
+        for level, skip in zip(self.decoder, reversed(skips)):
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = level(torch.cat([x, skip], dim=1))
         x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)

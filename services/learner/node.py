@@ -37,7 +37,7 @@ from common.node import Node, QueryError
 from common.traversability import checkpoint as ckpt
 from common.traversability.models import DEFAULT_REPLAY, checkpoint_path
 from services.learner.dataset import load_manifest
-from services.learner.finetune import Round, finetune_round
+from services.learner.finetune import FrozenFeatures, Round, finetune_round
 from services.learner.online import FrameBuffer, OnlineLabeler
 from services.learner.settings import LearnerSettings
 
@@ -71,6 +71,7 @@ class LearnerService:
         self._push_failures, self._detail = 0, ""
         self._last_round_at = -1
         self._known_replay: Optional[float] = None  # the start model's masked MAE on the replay's held-back frames
+        self._features = FrozenFeatures(s.train.feature_cache_mb)  # the training thread's alone
         self._queue: queue.Queue = queue.Queue()
         self._frames_waiting = 0
         self._perception_up = threading.Event()
@@ -147,7 +148,8 @@ class LearnerService:
             self._last_round_at = self.buffer.added
             replay = self._replay
             result = finetune_round(parent, parent_name, self.buffer.folder, entries, self.s.train, replay,
-                                    should_stop=lambda: self._paused or self.node.stopping.is_set(), seed=seed)
+                                    should_stop=lambda: self._paused or self.node.stopping.is_set(), seed=seed,
+                                    features=self._features, teacher=self._start[0])
         now = self.node.clock.now()
         if result is None:
             self._rounds.append(LearnerRound(stamp=now, stopped=True))

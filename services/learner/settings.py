@@ -65,18 +65,21 @@ class TrainSettings(BaseModel):
 
 class OnlineTrainSettings(BaseModel):
     """One round of the learner's fine-tuning (services/learner/finetune.py): a few steps, small frames,
-    so a round fits beside the stack on the robot's CPU. Only the `trainable` parts of TravNet learn: the
-    encoder's features stay those of the shipped model, a round back-propagates through the decoder alone,
-    and a push carries only the weights that changed (common/traversability/checkpoint.py, make_patch)."""
+    so a round fits beside the stack on the robot's CPU. Only the decoder and head learn: the encoder's
+    features stay those of the shipped model, computed once per frame and kept (`feature_cache_mb`), a
+    step back-propagates through the decoder alone, and a push carries only the weights that changed
+    (common/traversability/checkpoint.py, make_patch)."""
 
-    trainable: list[Literal["encoder", "depth", "bottleneck", "decoder", "head"]] = Field(
-        default_factory=lambda: ["decoder", "head"], min_length=1)
-    steps: int = Field(20, ge=1)
+    trainable: list[Literal["decoder", "head"]] = Field(default_factory=lambda: ["decoder", "head"], min_length=1)
+    steps: int = Field(40, ge=1)
     batch_size: int = Field(8, ge=1)
     replay_share: float = Field(0.25, ge=0, lt=1)  # of each batch, from the replay dataset when there is one
     replay_val_every: int = Field(5, ge=2)  # every this many replay frames is held back, to see what was forgotten
+    # weight of the replay frames' difference from the start model's prediction, at every pixel, in the loss
+    distill: float = Field(3.0, ge=0)
     lr: float = Field(1e-4, gt=0)
     weight_decay: float = Field(1e-5, ge=0)
+    feature_cache_mb: float = Field(1024, ge=0)  # frames as the decoder reads them, about 1.3 MB each at 212x120
     width: int = Field(212, ge=16)
     height: int = Field(120, ge=16)
     n_bins: int = Field(5, ge=2)

@@ -283,26 +283,40 @@ def rebin(histogram, n_bins: int) -> np.ndarray:
     return np.bincount(np.minimum((centres * n_bins).astype(int), n_bins - 1), weights=h, minlength=n_bins)
 
 
-@torch.no_grad()
-def validate(net: TravNet, loader: DataLoader, dev: torch.device, s: TrainSettings, bin_weights) -> dict:
-    """Over the validation split: masked MAE of mu; the weighted loss; the weighted MAE, where each
-    pixel counts by its label's bin weight (so rare labels count as much as in training: a frame set
-    that is mostly familiar ground still shows what was learnt on the rare); and the pixel count."""
-    net.eval()
-    abs_sum = loss_sum = pixels = weighted_abs = weighted_pixels = 0.0
-    for rgb, depth, target, mask in loader:
-        rgb, depth, target, mask = (x.to(dev) for x in (rgb, depth, target, mask))
-        pred = net(rgb, depth if s.variant == "rgbd" else None)
+class Scores:
+    """Masked MAE of mu; the weighted loss; the weighted MAE, where each pixel counts by its label's bin
+    weight (so rare labels count as much as in training: a frame set that is mostly familiar ground still
+    shows what was learnt on the rare); and the pixel count, summed over the batches added."""
+
+    def __init__(self, bin_weights: torch.Tensor, outputs: int = 1):
+        self.bin_weights, self.outputs = bin_weights, outputs
+        self.abs_sum = self.loss_sum = self.pixels = self.weighted_abs = self.weighted_pixels = 0.0
+
+    def add(self, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> None:
         n = float(mask.sum())
         err = (pred[:, :1] - target[:, :1]).abs() * mask
-        abs_sum += float(err.sum())
-        w = bin_weights.to(dev)[bin_of(target[:, :1], len(bin_weights))] * mask
-        weighted_abs += float((err * w).sum())
-        weighted_pixels += float(w.sum())
-        loss_sum += float(masked_l1(pred, target[:, :s.outputs], mask, bin_weights)) * n
-        pixels += n
-    return {"masked_mae": abs_sum / max(pixels, 1.0), "loss": loss_sum / max(pixels, 1.0),
-            "weighted_mae": weighted_abs / weighted_pixels if weighted_pixels > 0 else 0.0, "pixels": pixels}
+        self.abs_sum += float(err.sum())
+        w = self.bin_weights.to(pred.device)[bin_of(target[:, :1], len(self.bin_weights))] * mask
+        self.weighted_abs += float((err * w).sum())
+        self.weighted_pixels += float(w.sum())
+        self.loss_sum += float(masked_l1(pred, target[:, :self.outputs], mask, self.bin_weights)) * n
+        self.pixels += n
+
+    def result(self) -> dict:
+        return {"masked_mae": self.abs_sum / max(self.pixels, 1.0), "loss": self.loss_sum / max(self.pixels, 1.0),
+                "weighted_mae": self.weighted_abs / self.weighted_pixels if self.weighted_pixels > 0 else 0.0,
+                "pixels": self.pixels}
+
+
+@torch.no_grad()
+def validate(net: TravNet, loader: DataLoader, dev: torch.device, s: TrainSettings, bin_weights) -> dict:
+    """Scores over the validation split."""
+    net.eval()
+    scores = Scores(bin_weights, s.outputs)
+    for rgb, depth, target, mask in loader:
+        rgb, depth, target, mask = (x.to(dev) for x in (rgb, depth, target, mask))
+        scores.add(net(rgb, depth if s.variant == "rgbd" else None), target, mask)
+    return scores.result()
 
 
 def reduce_metrics(val: dict, d: Distributed) -> dict:

@@ -75,6 +75,16 @@ def labelled_items(n: int, mu: float = 1.0) -> list[Labelled]:
     return [item] * n
 
 
+def recent_and_old(tmp_path) -> tuple[FrameBuffer, FrameBuffer]:
+    """Recent ground labelled mu 1 (every fourth frame held back) and, as a replay, the same scene at mu 0.3."""
+    recent, old = FrameBuffer(tmp_path / "recent", capacity=20, val_every=4), FrameBuffer(tmp_path / "old", capacity=20)
+    for item in labelled_items(12):
+        recent.add(item)
+    for item in labelled_items(10, mu=0.3):
+        old.add(item)
+    return recent, old
+
+
 def test_the_buffer_stays_within_its_bound_and_holds_recent_frames_back_for_validation(tmp_path):
     buffer = FrameBuffer(tmp_path / "buffer", capacity=10, val_every=5)
     ids = [buffer.add(item) for item in labelled_items(40)]
@@ -144,11 +154,7 @@ def test_a_candidate_that_forgets_what_the_replay_holds_back_is_kept_back(tmp_pa
     from services.learner.settings import OnlineTrainSettings
 
     torch.manual_seed(0)
-    recent, old = FrameBuffer(tmp_path / "recent", capacity=20, val_every=4), FrameBuffer(tmp_path / "old", capacity=20)
-    for item in labelled_items(12):
-        recent.add(item)
-    for item in labelled_items(10, mu=0.3):
-        old.add(item)
+    recent, old = recent_and_old(tmp_path)
     s = OnlineTrainSettings(steps=8, batch_size=2, replay_share=0.0, lr=1e-3, width=48, height=32, half=False)
     result = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", recent.folder, recent.entries, s,
                             replay=old.folder)
@@ -165,6 +171,70 @@ def test_a_candidate_that_forgets_what_the_replay_holds_back_is_kept_back(tmp_pa
     assert "0.0000 for the start model" in forgetting(result, 0.02, known=0.0)
     no_replay = finetune_round(ckpt.to_bytes(TravNet("rgbd", 1)), "scratch", recent.folder, recent.entries, s)
     assert no_replay.replay_mae is None and forgetting(no_replay, 0.02) == ""
+
+
+def test_frames_as_the_decoder_reads_them_are_kept_within_their_bound_while_the_frozen_weights_stay(tmp_path):
+    import torch
+
+    from common.traversability.travnet import TravNet
+    from services.learner.finetune import FrozenFeatures, decode
+
+    torch.manual_seed(0)
+    buffer = FrameBuffer(tmp_path / "buffer", capacity=20, val_every=100)
+    for item in labelled_items(6):
+        buffer.add(item)
+    data = FrameDataset(buffer.folder, buffer.entries, 48, 32)
+    net = TravNet("rgbd", 1).eval()
+    cache = FrozenFeatures(max_mb=1.0)
+    cache.use(net)
+    frame = cache.frame(net, data, 0)
+    rgb, depth, target, mask = data[0]
+    with torch.no_grad():
+        assert torch.allclose(decode(net, [frame]), net(rgb[None], depth[None]), atol=2e-3)  # float16 features
+    assert cache.frame(net, data, 0) is frame and torch.equal(frame.target.float(), target[None, :1])
+    per_frame = frame.nbytes
+    small = FrozenFeatures(max_mb=2.5 * per_frame / 2**20)
+    small.use(net)
+    for i in range(len(data)):
+        small.frame(net, data, i)
+    assert small.bytes == 2 * per_frame  # least recently used out
+    assert small.frame(net, data, 5) is small.frame(net, data, 5) and small.frame(net, data, 0) is not frame
+    with torch.no_grad():
+        net.head.weight.add_(1.0)  # what a round trains: the features stay
+    cache.use(net)
+    assert cache.frame(net, data, 0) is frame
+    with torch.no_grad():
+        net.bottleneck[0].conv.weight.mul_(0.5)  # another model's frozen part: computed again
+    cache.use(net)
+    assert cache.bytes == 0 and cache.frame(net, data, 0) is not frame
+
+
+def test_the_replay_holds_the_candidate_to_the_start_models_prediction_where_it_has_no_label(tmp_path):
+    """Recent frames labelled mu 1, replay frames of the same scene labelled 0.3 where the robot drove: with
+    distillation the candidate stays nearer the start model on the replay's unlabelled pixels than without."""
+    import torch
+
+    from common.traversability import checkpoint as ckpt
+    from common.traversability.travnet import TravNet
+    from services.learner.finetune import finetune_round
+    from services.learner.settings import OnlineTrainSettings
+
+    torch.manual_seed(0)
+    recent, old = recent_and_old(tmp_path)
+    start = ckpt.to_bytes(TravNet("rgbd", 1))
+    replay = FrameDataset(old.folder, old.entries, 48, 32)
+    teacher = ckpt.load_bytes(start)[0].eval()
+
+    def drift(distill: float) -> float:
+        s = OnlineTrainSettings(steps=12, batch_size=4, replay_share=0.5, lr=3e-3, distill=distill, width=48, height=32,
+                                half=False)
+        net = ckpt.load_bytes(finetune_round(start, "start", recent.folder, recent.entries, s, replay=old.folder).checkpoint)[0]
+        rgb, depth, _, mask = (torch.stack(parts) for parts in zip(*(replay[i] for i in range(len(replay)))))
+        with torch.no_grad():
+            return float(((net.eval()(rgb, depth) - teacher(rgb, depth)).abs() * (1 - mask)).sum() / (1 - mask).sum())
+
+    held, free = drift(10.0), drift(0.0)
+    assert held < 0.5 * free and free > 0.05
 
 
 def test_a_replay_sample_spreads_over_its_dataset_at_the_size_training_reads(tmp_path):
