@@ -229,8 +229,10 @@ def test_recording_30s_matches_the_publishers_diagnostics(recorded_stack, tmp_pa
                 diags.setdefault(d.service, []).append((r.log_time_ns, d))
 
     rows, checked = [], 0
-    # Published with CongestionControl.DROP (a newer one supersedes them): plan, maps, operator view.
-    DROPPED_WHEN_CONGESTED = {"plan", "traversability", "operator/image"}
+    # Published with CongestionControl.DROP (a newer one supersedes them): plan, maps, operator view, and the
+    # sim's clock, which never stalls physics (services/sim/node.py); on two loaded cores one clock in a few
+    # hundred was dropped before the recorder saw it (clean-clone runs of 8aa03c0 and 9bba1a0).
+    DROPPED_WHEN_CONGESTED = {"plan", "traversability", "operator/image", "clock"}
     for service, snaps in diags.items():
         for rate_name in sorted({k for _, d in snaps for k in d.rates_hz if k.startswith("pub/")}):
             relative = rate_name[len("pub/"):]
