@@ -102,14 +102,19 @@ class FrozenFeatures:
             self.bytes -= self._frames.popitem(last=False)[1].nbytes
         return frame
 
-    @torch.no_grad()
-    def teacher(self, teacher: bytes, data: FrameDataset, i: int) -> torch.Tensor:
-        """The `teacher` checkpoint's mu for the frame, [1, 1, H, W]."""
+    def hold_to(self, teacher: bytes) -> str:
+        """Make `teacher` the checkpoint whose predictions `teacher_prediction` gives; its sha256."""
         digest = sha256(teacher)
-        key = (digest, *self._key(data, i))
+        if self._teacher_net is None or self._teacher_net[0] != digest:
+            self._teacher_net = (digest, ckpt.load_bytes(teacher, source="teacher")[0].eval())
+            self._teacher.clear()
+        return digest
+
+    @torch.no_grad()
+    def teacher_prediction(self, data: FrameDataset, i: int) -> torch.Tensor:
+        """The teacher's mu for the frame, [1, 1, H, W]."""
+        key = self._key(data, i)
         if key not in self._teacher:
-            if self._teacher_net is None or self._teacher_net[0] != digest:
-                self._teacher_net = (digest, ckpt.load_bytes(teacher, source="teacher")[0].eval())
             net = self._teacher_net[1]
             rgb, depth, _, _ = (t[None] for t in data[i])
             self._teacher[key] = net(rgb, depth if net.variant == "rgbd" else None)[:, :1].half()
@@ -157,9 +162,10 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     if not train_entries or not val_entries:
         raise ValueError("no training or no validation frames yet")
     features = features if features is not None else FrozenFeatures(s.feature_cache_mb)
-    teacher = teacher if teacher is not None else parent
     net.eval()
     features.use(net)
+    distilled = s.distill > 0 and replay is not None and s.replay_share > 0
+    teacher_sha = features.hold_to(teacher if teacher is not None else parent) if distilled else None
     train_set = FrameDataset(folder, train_entries, s.width, s.height)
     val = [features.frame(net, FrameDataset(folder, val_entries, s.width, s.height), i) for i in range(len(val_entries))]
     replay_set, replay_val = None, []
@@ -203,7 +209,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         loss = masked_l1(pred, torch.cat([f.target for f in batch]).float(), torch.cat([f.mask for f in batch]).float(),
                          bin_weights)
         if n_replay and s.distill > 0:
-            held_to = torch.cat([features.teacher(teacher, replay_set, int(i)) for i in replayed]).float()
+            held_to = torch.cat([features.teacher_prediction(replay_set, int(i)) for i in replayed]).float()
             loss = loss + s.distill * (pred[len(recent):] - held_to).abs().mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -215,7 +221,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],
         "replay": {"dataset": str(replay), "frames": len(replay_set), "held_back": len(replay_val),
-                   "distill": s.distill, "teacher": sha256(teacher)} if replay_set is not None else None,
+                   "distill": s.distill, "teacher": teacher_sha} if replay_set is not None else None,
         "trained": list(s.trainable), "steps": s.steps, "batch_size": s.batch_size, "replay_per_batch": n_replay, "lr": s.lr,
         "resolution": [s.width, s.height], "augmentation": None, "lds_weights": [round(float(w), 4) for w in weights],
     }
