@@ -143,8 +143,6 @@ def run(args: argparse.Namespace) -> int:
         missing = wait_for_services(session, keys, services, timeout=180)
         if missing:
             raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
-        if not wait_for_perception(session, keys, timeout=180):
-            raise SystemExit(f"perception does not answer on its model key; see {out / 'services.log'}")
         total = len(scenarios) * args.episodes * len(methods)
         done = 0
         started = time.monotonic()

@@ -231,7 +231,7 @@ def run_latency(seconds: float, startup_s: float = 90.0) -> tuple[dict, float]:
 def run_mission_ros2(out: Path, model: str, rtf: float, time_limit: float) -> dict:
     from common.keys import Keys
     from deploy.launcher import Launcher, profile_on_port
-    from deploy.mission import run_mission, wait_for_perception, wait_for_services
+    from deploy.mission import run_mission, wait_for_services
 
     port = free_port()
     profile = profile_on_port("sim-ros2", port, out / "sim-ros2.yaml", sim={"realtime_factor": rtf})
@@ -247,8 +247,8 @@ def run_mission_ros2(out: Path, model: str, rtf: float, time_limit: float) -> di
         while missing and time.monotonic() < deadline:
             launcher.poll()
             missing = wait_for_services(session, keys, services, timeout=2.0)
-        if missing or not wait_for_perception(session, keys, timeout=120):
-            return {"outcome": f"services did not come up: {missing or 'perception'}", "time_s": None}
+        if missing:
+            return {"outcome": f"services did not come up: {missing}", "time_s": None}
         result = run_mission(session, keys, "mixed", 7, model, time_limit_s=time_limit)
         return {"outcome": result.outcome, "time_s": result.time_s, "success": result.success,
                 "path_length_m": result.path_length_m, "straight_m": result.straight_m,

@@ -18,7 +18,7 @@ from common.cli_options import client_settings
 from common.keys import Keys
 from common.session import open_session
 from deploy.launcher import Launcher, interrupt_on_signals
-from deploy.mission import plot_missions, run_mission, wait_for_perception, wait_for_services
+from deploy.mission import plot_missions, run_mission, wait_for_services
 from deploy.ui_shots import operator_screenshots
 
 
@@ -52,9 +52,8 @@ def main(argv=None) -> int:
         while missing and time.monotonic() < deadline:
             launcher.poll()
             missing = wait_for_services(session, keys, services, timeout=2.0)
-        if missing or not wait_for_perception(session, keys, timeout=120):
-            print(f"services did not come up: {missing or 'perception (its model key)'}; see {out / 'services.log'}",
-                  file=sys.stderr)
+        if missing:
+            print(f"services did not come up: {missing}; see {out / 'services.log'}", file=sys.stderr)
             return 1
         print(f"operator UI: http://127.0.0.1:8080/?token={token}", flush=True)
         result = run_mission(session, keys, args.scenario, args.seed, args.model, time_limit_s=args.time_limit)

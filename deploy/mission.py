@@ -131,14 +131,33 @@ class _Watch:
             s.undeclare()
 
 
+# A service's health token is up from the moment it joins the network, before it is built: these answer
+# only once it serves (perception has loaded its models; the controller has built its rollout kernel, which
+# on a fresh machine means compiling it, seconds while the other services start beside it).
+SERVING = {"perception": (K.PERCEPTION_MODEL, ModelRequest, ModelReply),
+           "controller": (K.GOAL, GoalRequest, GoalReply)}
+
+
+def serves(session: zenoh.Session, keys: K.Keys, service: str) -> bool:
+    """Whether `service` answers the query that says it is built (services without one: always)."""
+    if service not in SERVING:
+        return True
+    key, request_cls, reply_cls = SERVING[service]
+    try:
+        query(session, keys(key), request_cls(action="get", client="mission"), reply_cls, timeout=2.0)
+        return True
+    except QueryError:
+        return False
+
+
 def wait_for_services(session: zenoh.Session, keys: K.Keys, services: list[str], timeout: float) -> list[str]:
-    """Wait until every service's liveliness token is up; returns those still missing."""
+    """Wait until every service's liveliness token is up and it serves; returns those still missing."""
     end = time.monotonic() + timeout
     missing = list(services)
     while time.monotonic() < end:
         alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]
                  for r in session.liveliness().get(keys.health("*"), timeout=1.0) if r.ok is not None}
-        missing = [s for s in services if s not in alive]
+        missing = [s for s in services if s not in alive or not serves(session, keys, s)]
         if not missing:
             return []
         time.sleep(0.5)
@@ -146,14 +165,12 @@ def wait_for_services(session: zenoh.Session, keys: K.Keys, services: list[str],
 
 
 def wait_for_perception(session: zenoh.Session, keys: K.Keys, timeout: float) -> bool:
-    """Wait until perception answers on `perception/model` (its health token is up before its models load)."""
+    """Wait until perception answers on `perception/model` (after a restart, say, its token up or not)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        try:
-            query(session, keys(K.PERCEPTION_MODEL), ModelRequest(action="get", client="mission"), ModelReply)
+        if serves(session, keys, "perception"):
             return True
-        except QueryError:
-            time.sleep(0.5)
+        time.sleep(0.5)
     return False
 
 
@@ -322,8 +339,6 @@ def stack_on_free_port(profile: str, out: Path, services: Optional[list[str]] = 
             missing = wait_for_services(session, keys, [n for n in names if n != "router"], timeout=240)
             if missing:
                 raise SystemExit(f"services did not come up: {missing}; see {out / 'services.log'}")
-            if "perception" in names and not wait_for_perception(session, keys, timeout=240):
-                raise SystemExit(f"perception does not answer on its model key; see {out / 'services.log'}")
             yield launcher, session, keys
         finally:
             session.close()

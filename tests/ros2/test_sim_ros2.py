@@ -20,7 +20,7 @@ from common.ros2 import rmw
 from common.session import open_session
 from common.testing import connect_zenoh, free_port
 from deploy.launcher import Launcher, profile_on_port
-from deploy.mission import run_mission, wait_for_perception, wait_for_services
+from deploy.mission import run_mission, wait_for_services
 
 pytestmark = pytest.mark.slow
 SERVICES = ["sim", "ros2", "estimator", "perception", "controller"]
@@ -65,7 +65,6 @@ def test_a_mission_through_ros2_reaches_its_goal(tmp_path):
     diag = Diag(session, keys)
     try:
         assert not missing, tails(tmp_path)
-        assert wait_for_perception(session, keys, timeout=120), tails(tmp_path)
         # What `ros2 node list` and `ros2 topic list` show. The graph is a liveliness query: on a loaded
         # machine one 2 s query came back empty (make test from a clean clone), so ask until it answers,
         # as a graph cache would.
