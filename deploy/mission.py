@@ -165,7 +165,7 @@ def wait_for_services(session: zenoh.Session, keys: K.Keys, services: list[str],
 
 
 def wait_for_perception(session: zenoh.Session, keys: K.Keys, timeout: float) -> bool:
-    """Wait until perception answers on `perception/model` (after a restart, say, its token up or not)."""
+    """Wait until perception answers on `perception/model` (as after `launcher.resume`), token or not."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if serves(session, keys, "perception"):
