@@ -160,7 +160,8 @@ class Latest(Generic[M]):
 
 
 class Node:
-    def __init__(self, service: str, settings: ServiceSettings, session: Optional[zenoh.Session] = None):
+    def __init__(self, service: str, settings: ServiceSettings, session: Optional[zenoh.Session] = None,
+                 announce: bool = True):
         self.service = service
         self.settings = settings
         self.keys = K.Keys(settings.robot)
@@ -187,7 +188,9 @@ class Node:
         if isinstance(self.clock, SimClock):
             sim_clock = self.clock
             self.subscribe(K.CLOCK, Clock, lambda m: sim_clock.update(m.time), record=False)
-        self._token = self.session.liveliness().declare_token(self.keys.health(service))
+        self._token = None
+        if announce:
+            self.announce()
         self._pace_since = (time.monotonic(), self.clock.now())
         self._diag = self.publisher(K.diagnostics(service), Diagnostics, drop_when_congested=True,
                                     priority=zenoh.Priority.DATA_LOW)  # never stalls a service on a slow link
@@ -258,6 +261,13 @@ class Node:
 
         self.subscribe(relative, cls, update)
         return box
+
+    def announce(self) -> None:
+        """Declare the `health/<service>` liveliness token: the service is up. A service run by
+        run_service announces once it is built (its models loaded, its kernels compiled), so whoever
+        watches the token (a mission, `wayfast status`, the gateway, the learner) sees it up only once it serves."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.health(self.service))
 
     def watch_health(self, service: str, callback: Callable[[bool], None]) -> None:
         """callback(alive) whenever a `health/<service>` liveliness token appears or goes (tokens already up count)."""
@@ -395,7 +405,8 @@ class Node:
             except Exception:  # already gone with the session
                 pass
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
         except Exception:
             pass
         if self._owns_session:
@@ -434,11 +445,12 @@ def run_service(service: str, settings: ServiceSettings, build: Callable[[Node],
     logging.basicConfig(level=settings.log_level, format=f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s")
     budget = cpu.budget_of(service, settings)
     cpu.apply(budget)  # before the session and the service start their threads: they inherit it
-    node = Node(service, settings)
+    node = Node(service, settings, announce=False)  # up to the network once built, not while it builds
     node.detail["cpu_budget"] = budget.describe()
     _stop_when_orphaned(node)
     try:
         app = build(node)
+        node.announce()
         node.log.info("%s up on %s", service, node.keys.prefix)
         node.spin()
     finally:

@@ -131,9 +131,10 @@ class _Watch:
             s.undeclare()
 
 
-# A service's health token is up from the moment it joins the network, before it is built: these answer
-# only once it serves (perception has loaded its models; the controller has built its rollout kernel, which
-# on a fresh machine means compiling it, seconds while the other services start beside it).
+# A mission needs these services to answer, not only to be up: the query each answers. (run_service
+# declares a health token once the service is built, but a token can outlive what serves behind it, and a
+# node that is not a run_service service announces as soon as it joins: on a fresh machine the controller
+# compiles its rollout kernel first, and make demo's goal once went unanswered.)
 SERVING = {"perception": (K.PERCEPTION_MODEL, ModelRequest, ModelReply),
            "controller": (K.GOAL, GoalRequest, GoalReply)}
 

@@ -151,6 +151,46 @@ def test_diagnostics_and_liveliness(two_nodes):
     sub.undeclare()
 
 
+BUILDING_SERVICE = """
+import pathlib, sys, time
+from common.config import ServiceSettings
+from common.node import run_service
+from common.testing import listen_zenoh
+
+port, gate = int(sys.argv[1]), pathlib.Path(sys.argv[2])
+
+def build(node):  # as a controller compiling its kernel or perception loading its models: until told
+    while not gate.exists():
+        time.sleep(0.05)
+
+run_service("probe", ServiceSettings(robot="t1", zenoh=listen_zenoh(port), diagnostics_period_s=0.2), build)
+"""
+
+
+def test_a_service_is_up_on_the_network_only_once_it_is_built(tmp_path):
+    port, gate = free_port(), tmp_path / "built"
+    proc = subprocess.Popen([sys.executable, "-c", BUILDING_SERVICE, str(port), str(gate)])
+    watcher = Node("watcher", ServiceSettings(robot="t1", zenoh=connect_zenoh(port)))
+
+    def alive() -> list[str]:
+        return [str(r.ok.key_expr) for r in watcher.session.liveliness().get(watcher.keys.health("probe"), timeout=1.0)
+                if r.ok]
+    try:
+        diags = []
+        watcher.subscribe(K.diagnostics("probe"), m.Diagnostics, diags.append)
+        assert _wait(lambda: diags, timeout=30)  # its session is on the network, its build still running
+        assert alive() == []
+        gate.touch()
+        assert _wait(lambda: alive() == ["wayfast/t1/health/probe"], timeout=10)
+        proc.terminate()
+        assert proc.wait(timeout=20) == 0
+        assert _wait(lambda: alive() == [], timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        watcher.close()
+
+
 def test_status_transitions_are_logged_once_each(two_nodes, caplog):
     _, b = two_nodes
     with caplog.at_level("INFO", logger="wayfast.beta"):
