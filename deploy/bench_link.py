@@ -91,7 +91,7 @@ def model_pushes(rig: FieldRig, probe: Probe, out: Path, whole: bool, round_trip
             "--json", str(reply_path), timeout=660)))
         push.start()
         time.sleep(1.0)  # the push is on the link
-        rtts = rig.probe("laptop", "--goal-rtt", str(round_trips), "--seconds", "0").stop(timeout=120.0, let_finish=True)
+        rtts = rig.probe("laptop", "--goal-rtt", str(round_trips), "--seconds", "0").stop(timeout=240.0, let_finish=True)
         push.join()
         seconds, last = time.monotonic() - started, probe.latest()
         rtt_ms = next((r["goal_rtt_ms"] for r in rtts if "goal_rtt_ms" in r), [])

@@ -27,6 +27,13 @@ import yaml
 # Zenoh's priority queues (where the droppable, low-priority operator view gives way to state)
 # rather than in the kernel, where everything queues in arrival order.
 LINK_SNDBUF = 32 * 1024
+# How long a message that may not be dropped waits for room in a full link queue (microseconds), as in
+# deploy/zenoh/field-link.json5 (which says why), on the robot's router too: a reply goes back at its query's
+# priority, so a model push's reply, at background priority behind the operator view on a full link, waited
+# there more than Zenoh's default 5 s and was lost while the query's end got through ("no reply" though
+# perception served the model; tests/netns/test_bench_link.py, 1 run in 3). The robot's router does not take
+# that whole file: it would turn off shared memory for the robot's own services.
+BLOCKED_WAIT_US = 180_000_000
 COMMAND_KEYS = ["wayfast/*/goal", "wayfast/*/estop", "wayfast/*/perception/model"]
 # What only the robot itself produces: the operator may watch it, never inject it.
 ROBOT_KEYS = ["wayfast/*/cmd_vel", "wayfast/*/sensors/**", "wayfast/*/state", "wayfast/*/traversability",
@@ -66,7 +73,8 @@ def write_profiles(secrets: str | Path, robot_address: str, out: str | Path | No
               "connect": [], **tls, "tls_cert": str(secrets / "robot.pem"), "tls_key": str(secrets / "robot.key"),
               "dictionary_file": str(secrets / "credentials.txt"), "user": "robot",
               "password_file": str(secrets / "credentials.txt"),
-              "extra": {"access_control": access_control(), "transport/link/tls/so_sndbuf": LINK_SNDBUF}}
+              "extra": {"access_control": access_control(), "transport/link/tls/so_sndbuf": LINK_SNDBUF,
+                        "transport/link/tx/queue/congestion_control/block/wait_before_close": BLOCKED_WAIT_US}}
     robot = {"robot": robot_name, "clock": "sim", "zenoh": robot_services,
              "services": ["router", "sim", "estimator", "perception", "controller"], "router": {"zenoh": router}}
     operator = {"user": "operator", "password_file": str(secrets / "credentials.txt")}

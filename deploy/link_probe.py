@@ -94,8 +94,9 @@ def gateway_view(url: str, token: str, timeout: float = 1.0) -> dict:
     return {"online": bool(status.get("online")), "estop": bool(estop.get("engaged"))}
 
 
-def goal_round_trips(session, robot: str, n: int, timeout: float = 3.0) -> list[float]:
-    """Milliseconds per goal `get` round trip, as `wayfast goal get` makes it."""
+def goal_round_trips(session, robot: str, n: int, timeout: float = 10.0) -> list[float]:
+    """Milliseconds per goal `get` round trip, as `wayfast goal get` makes it. The timeout is long: during
+    a push on a link full both ways a round trip takes 2-3 s, and a shorter one censored them all."""
     from services.gateway import operator
 
     times = []
