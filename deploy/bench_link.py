@@ -98,6 +98,7 @@ def model_pushes(rig: FieldRig, probe: Probe, out: Path, whole: bool, round_trip
         reply = json.loads(reply_path.read_text()) if reply_path.is_file() else {}
         figures[kind] = {"bytes": reply.get("sent_bytes", float("nan")), "seconds": seconds,
                          "error": None if done[0].returncode == 0 else reply.get("error") or (done[0].stderr.strip().splitlines() or [""])[-1],
+                         "reply_lost": bool(reply.get("reply_lost")),  # served, as a `get` then showed
                          "state_hz_at_laptop": (last["counts"][STATE] - first["counts"][STATE]) / max(last["t"] - first["t"], 1e-9),
                          "goal_rtt_ms_p50": statistics.median(rtt_ms) if rtt_ms else None,
                          "goal_rtt_ms_max": max(rtt_ms) if rtt_ms else None}
@@ -185,7 +186,8 @@ def print_table(r: dict) -> None:
                   f"{p['seconds']:.0f} s: {p['error']}")
             continue
         rtt = "-" if p["goal_rtt_ms_p50"] is None else f"{p['goal_rtt_ms_p50']:.1f} (max {p['goal_rtt_ms_max']:.0f})"
-        print(f"model push capped at {c['rate']}, {kind}: {p['bytes'] / 1e6:.2f} MB in {p['seconds']:.1f} s; meanwhile "
+        lost = " (its reply lost: a `get` showed it served)" if p["reply_lost"] else ""
+        print(f"model push capped at {c['rate']}, {kind}: {p['bytes'] / 1e6:.2f} MB in {p['seconds']:.1f} s{lost}; meanwhile "
               f"state {p['state_hz_at_laptop']:.1f} Hz at the laptop, goal round trip p50 {rtt} ms")
 
 

@@ -6,6 +6,7 @@ import getpass
 import json
 import socket
 import sys
+import time
 from pathlib import Path
 
 from common.cli_options import add_network_args, open_client
@@ -68,7 +69,7 @@ def cmd_model(args: argparse.Namespace) -> int:
 
         try:
             data = args.file.read_bytes()
-            load_bytes(data)  # refuse a bad file here, before sending megabytes to the robot
+            pushed_card = load_bytes(data)[1]  # refuse a bad file here, before sending megabytes to the robot
             patch = make_patch(args.on.read_bytes(), data)[0] if args.on else None
         except (OSError, CheckpointError) as exc:
             print(f"{args.file}: {exc}", file=sys.stderr)
@@ -88,12 +89,19 @@ def cmd_model(args: argparse.Namespace) -> int:
     try:
         # a file of megabytes goes behind goals and the e-stop on the field link
         priority = zenoh.Priority.BACKGROUND if args.model_action == "push" else None
+        started = time.monotonic()
         reply = query(session, keys(K.PERCEPTION_MODEL), request, ModelReply, timeout=args.timeout, priority=priority)
     except QueryError as exc:
-        print(exc, file=sys.stderr)
-        if args.json_path:
-            Path(args.json_path).write_text(json.dumps({"ok": False, "error": str(exc), **sent}, indent=2))
-        return 2
+        left = args.timeout - (time.monotonic() - started)
+        reply = served_anyway(session, keys, request.name, pushed_card, left) if args.model_action == "push" else None
+        if reply is None:
+            print(exc, file=sys.stderr)
+            if args.json_path:
+                Path(args.json_path).write_text(json.dumps({"ok": False, "error": str(exc), **sent}, indent=2))
+            return 2
+        print(f"{exc}, but perception serves {request.name} with this file's card: the reply was lost on the way",
+              file=sys.stderr)
+        sent["reply_lost"] = True
     finally:
         session.close()
     if args.json_path:
@@ -110,10 +118,37 @@ def cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
+def served_anyway(session, keys, name: str, card: dict, timeout: float):
+    """Perception's `get` reply once it serves `name` with `card`, asked every 2 s for `timeout` seconds, else
+    None: for a push whose query ended without a reply. On a slow link full both ways the reply goes back at
+    the push's background priority, behind everything else, and is sometimes lost while the end of the
+    query gets through, before or after perception has swapped (tests/netns/test_bench_link.py)."""
+    from common import keys as K
+    from common.messages import ModelReply, ModelRequest
+    from common.node import QueryError, query
+
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            reply = query(session, keys(K.PERCEPTION_MODEL), ModelRequest(action="get", client="push-check"),
+                          ModelReply, timeout=max(1.0, min(10.0, end - time.monotonic())))
+            active = reply.active
+            if reply.ok and active and active.name == name and _canonical(active.card) == _canonical(card):
+                return reply
+        except QueryError:
+            pass
+        if time.monotonic() + 2.0 > end:
+            return None
+        time.sleep(2.0)
+
+
+def _canonical(card: dict) -> str:
+    return json.dumps(json.loads(json.dumps(card, default=str)), sort_keys=True)
+
+
 def cmd_snapshot(args: argparse.Namespace) -> int:
     """Wait for one map, pair it with the camera frame it came from when that frame is seen too."""
     import threading
-    import time
 
     from common import keys as K
     from common.codec import DecodeError, decode

@@ -79,6 +79,20 @@ def test_model_commands_over_the_network(service):
     assert reply["ok"] and reply["active"]["name"] == "tuned" and reply["sent"] == "patch"
     assert reply["checkpoint_bytes"] == file_bytes and reply["sent_bytes"] < file_bytes / 20  # the head's weights
     assert f"sending {reply['sent_bytes'] / 1e6:.2f} MB" in out.stderr
+    # A push whose reply is lost (a slow field link: tests/netns/test_bench_link.py) counts as landed only
+    # when perception serves that name with that file's card.
+    from common.session import open_session
+    from services.perception.cli import served_anyway
+
+    session = open_session(ServiceSettings(zenoh=connect_zenoh(port)).zenoh)
+    try:
+        keys = K.Keys(ServiceSettings().robot)
+        tuned_card, new_card = ckpt.load(tmp_path / "tuned.ckpt")[1], ckpt.load(tmp_path / "new.ckpt")[1]
+        assert served_anyway(session, keys, "tuned", tuned_card, 30).active.name == "tuned"
+        assert served_anyway(session, keys, "tuned", new_card, 3) is None  # another file under that name
+        assert served_anyway(session, keys, "new", new_card, 3) is None  # not what it serves
+    finally:
+        session.close()
     out = wayfast("model", "push", str(tmp_path / "new.ckpt"), "--on", str(tmp_path / "shipped.pt"), *swap)
     assert out.returncode == 1 and "the two checkpoints do not hold the same weights" in out.stderr
     out = wayfast("model", "push", str(tmp_path / "tuned.ckpt"), "--on", str(tmp_path / "new.ckpt"), *swap)
