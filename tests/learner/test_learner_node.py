@@ -3,6 +3,7 @@ states from a synthetic drive are labelled online, rounds of fine-tuning run, a 
 running model goes live and one that does not never does; pause, resume, rollback; a failed push keeps
 the old model."""
 import time
+from typing import Optional
 
 import pytest
 import torch
@@ -10,7 +11,7 @@ import torch
 from common import keys as K
 from common.config import ServiceSettings
 from common.messages import LearnerReply, LearnerRequest, LearnerStatus, ModelReply, ModelRequest
-from common.node import Node
+from common.node import Node, QueryError
 from common.testing import connect_zenoh, free_port, listen_zenoh
 from common.traversability import checkpoint as ckpt
 from common.traversability.travnet import TravNet
@@ -95,8 +96,13 @@ def control(client: Node, action: str) -> LearnerReply:
     return client.query(K.LEARNER_CONTROL, LearnerRequest(action=action, client="test"), LearnerReply, timeout=90)
 
 
-def active_model(client: Node) -> str:
-    return client.query(K.PERCEPTION_MODEL, ModelRequest(action="get"), ModelReply, timeout=30).active.name
+def active_model(client: Node) -> Optional[str]:
+    """The model perception serves; None while it does not answer (its queryable may not have reached the
+    client yet: a query then ends at once with no reply)."""
+    try:
+        return client.query(K.PERCEPTION_MODEL, ModelRequest(action="get"), ModelReply, timeout=30).active.name
+    except QueryError:
+        return None
 
 
 def test_a_better_candidate_goes_live_and_rollback_brings_the_old_one_back(field):
