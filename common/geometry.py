@@ -137,17 +137,25 @@ def world_to_pixels(points_world: np.ndarray, camera: PinholeCamera, T_world_bas
     return uv, in_front & camera.in_image(uv)
 
 
-def pixels_to_ground(uv: np.ndarray, camera: PinholeCamera, T_world_base, T_base_camera, ground_z: float = 0.0):
-    """Intersect pixel rays with the plane z = ground_z of the world; returns (points [..., 3], hit mask)."""
+def pixels_to_ground(uv: np.ndarray, camera: PinholeCamera, T_world_base, T_base_camera, ground_z: float = 0.0,
+                     normal=None):
+    """Intersect pixel rays with the ground plane; returns (points [..., 3], hit mask).
+
+    The plane is z = ground_z of the world, or, given `normal` (world frame, pointing up), the plane
+    with that normal through the point ground_z under the base origin (the ground the robot stands
+    on, tilted with it)."""
+    T_world_base = np.asarray(T_world_base, np.float64)
     T_world_cam = T_world_base @ T_base_camera
     rays_cam = np.stack(
         [(uv[..., 0] - camera.cx) / camera.fx, (uv[..., 1] - camera.cy) / camera.fy, np.ones(uv.shape[:-1])], axis=-1
     )
     rays_w = rays_cam @ T_world_cam[:3, :3].T
     origin = T_world_cam[:3, 3]
-    dz = rays_w[..., 2]
-    hit = dz < -1e-9
-    t = np.where(hit, (ground_z - origin[2]) / np.where(hit, dz, -1.0), 0.0)
+    n = np.array([0.0, 0.0, 1.0]) if normal is None else np.asarray(normal, np.float64)
+    on_plane = np.array([T_world_base[0, 3], T_world_base[1, 3], ground_z])
+    towards = rays_w @ n
+    hit = towards < -1e-9
+    t = np.where(hit, float(n @ (on_plane - origin)) / np.where(hit, towards, -1.0), 0.0)
     return origin + rays_w * t[..., None], hit & (t > 0)
 
 

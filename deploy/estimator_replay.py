@@ -27,12 +27,14 @@ COMMAND_PERIOD_S = 0.025
 
 
 def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed: int, *, speed: float = 0.8,
-               compass_offset: float = 0.35) -> tuple[str, float, list[tuple]]:
-    """One lane: (name, drive start, rows as sim_accuracy's _Recorder.take_rows gives them)."""
+               compass_offset: float = 0.35, max_slope_deg: Optional[float] = None) -> tuple[str, float, list[tuple]]:
+    """One lane: (name, drive start, rows as sim_accuracy's _Recorder.take_rows gives them); max_slope_deg
+    is the world's relief (None: the sim's default)."""
     from services.sim.settings import SimSettings
     from services.sim.world import SimWorld
 
-    sim = SimSettings(scenario=scenario, seed=seed, render=False, compass_offset=compass_offset)
+    relief = {} if max_slope_deg is None else {"max_slope_deg": max_slope_deg}
+    sim = SimSettings(scenario=scenario, seed=seed, render=False, compass_offset=compass_offset, **relief)
     world = SimWorld(scenario, seed, sim, render=False)
     tick = 1.0 / sim.clock_hz
     imu_every, gnss_every, truth_every = (max(1, round(sim.clock_hz / hz)) for hz in (sim.imu_hz, sim.gnss_hz, sim.truth_hz))
@@ -73,7 +75,8 @@ def drive_lane(settings: EstimatorSettings, scenario: str, seed: int, noise_seed
 
 
 def replay_accuracy(settings: EstimatorSettings, noise_seeds: Iterable[int], *, lanes=DEFAULT_LANES,
-                    compass_offset: float = 0.35, progress: Optional[Callable[[], None]] = None) -> dict:
+                    compass_offset: float = 0.35, progress: Optional[Callable[[], None]] = None,
+                    max_slope_deg: Optional[float] = None) -> dict:
     """sim_accuracy's figures per noise seed, and the settling time's spread over them."""
     from services.sim.settings import SimSettings
 
@@ -82,7 +85,8 @@ def replay_accuracy(settings: EstimatorSettings, noise_seeds: Iterable[int], *, 
     for noise_seed in noise_seeds:
         runs = []
         for scenario, seed in lanes:
-            runs.append(drive_lane(settings, scenario, seed, noise_seed, compass_offset=compass_offset))
+            runs.append(drive_lane(settings, scenario, seed, noise_seed, compass_offset=compass_offset,
+                                   max_slope_deg=max_slope_deg))
             if progress is not None:
                 progress()
         figures = figures_of_runs(runs, compass_offset, gnss_sigma)

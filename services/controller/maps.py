@@ -160,9 +160,10 @@ class MuMap:
 class ImageMuMap(MuMap):
     """mu[v, u] over a camera image, looked up by projecting ground points through the camera at the capture pose.
 
-    The ground is the plane z = pose.z (the base origin lies on the ground under the robot at capture);
-    pixels whose ray misses the ground or meets it beyond `max_range` (horizontal distance from the
-    robot at capture) are not valid."""
+    The ground is the plane the robot stood on at capture: through the base origin (on the ground
+    under the robot), normal to the base's z axis, so on a uniform slope the map lies on the slope
+    (on level ground, the plane z = pose.z). Pixels whose ray misses the ground or meets it beyond
+    `max_range` (horizontal distance from the robot at capture) are not valid."""
 
     kind = "image"
 
@@ -173,13 +174,18 @@ class ImageMuMap(MuMap):
         if (camera.width, camera.height) != (w, h):
             camera = camera.scaled(w, h)
         ground_z = float(T_world_base[2, 3])
+        normal = T_world_base[:3, 2]
+        # World (x, y) -> the point of the plane above or below it: z = ground_z + a (x - x0) + b (y - y0).
+        a, b = -normal[0] / normal[2], -normal[1] / normal[2]
+        x0, y0 = T_world_base[0, 3], T_world_base[1, 3]
+        lift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [a, b, ground_z - a * x0 - b * y0]])
         T_cam_world = se3_inverse(T_world_base @ T_base_camera)
         R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
-        plane_to_cam = np.column_stack([R[:, 0], R[:, 1], R[:, 2] * ground_z + t])
+        plane_to_cam = R @ lift + np.outer(t, [0.0, 0.0, 1.0])
         world_to_grid = _normalizer(w, h) @ camera.K @ plane_to_cam
 
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        ground, hit = pixels_to_ground(np.stack([u, v], -1), camera, T_world_base, T_base_camera, ground_z)
+        ground, hit = pixels_to_ground(np.stack([u, v], -1), camera, T_world_base, T_base_camera, ground_z, normal)
         reach = np.hypot(ground[..., 0] - T_world_base[0, 3], ground[..., 1] - T_world_base[1, 3])
         valid = hit & (reach <= max_range)
         ground_xy = np.where(valid[..., None], ground[..., :2], T_world_base[:2, 3])

@@ -16,6 +16,8 @@ def register(commands, benches) -> None:
     bench.add_argument("--noise-seeds", type=int, default=0, metavar="N",
                        help="also replay the sim lanes in one process over N sensor-noise draws (~10 s each)")
     bench.add_argument("--plot", type=Path, default=None, help="PNG of the sim accuracy run (default beside --json)")
+    bench.add_argument("--max-slope", type=float, default=None, metavar="DEG",
+                       help="the sim worlds' relief (steepest slope, degrees; 0: flat); default: the sim's")
     bench.add_argument("--profile", default=None, help="estimator settings profile")
     bench.add_argument("overrides", nargs="*", help="estimator setting overrides, field=value")
     bench.set_defaults(func=run_bench)
@@ -60,7 +62,7 @@ def run_bench(args) -> int:
 
         plot = args.plot or (args.json.with_suffix(".png") if args.json else None)
         try:
-            accuracy = sim_accuracy(settings, timeout_s=args.sim_timeout, plot=plot)
+            accuracy = sim_accuracy(settings, timeout_s=args.sim_timeout, plot=plot, max_slope_deg=args.max_slope)
         except SimUnavailable as exc:
             print(f"\nsim accuracy run not possible ({exc}); using the synthetic model data instead")
     if args.accuracy == "synthetic" or (args.accuracy == "sim" and accuracy is None):
@@ -77,7 +79,8 @@ def run_bench(args) -> int:
         from deploy.estimator_replay import DEFAULT_LANES, replay_accuracy
 
         with tqdm(total=args.noise_seeds * len(DEFAULT_LANES), desc="sim replay lanes", unit="lane") as bar:
-            replay = replay_accuracy(settings, range(args.noise_seeds), progress=lambda: bar.update(1))
+            replay = replay_accuracy(settings, range(args.noise_seeds), progress=lambda: bar.update(1),
+                                     max_slope_deg=args.max_slope)
         figures["replay"] = replay
         print("\nsim replay, one process, per sensor-noise seed:")
         print(f"{'seed':>5} {'mu p50':>7} {'settle s':>9} {'strict s':>9} {'dtheta max':>11}  settle per patch")

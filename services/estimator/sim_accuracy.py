@@ -175,8 +175,10 @@ DEFAULT_LANES = (("mixed", 0), ("snowfield", 0))  # mud and sand in the first, s
 
 def sim_accuracy(settings: EstimatorSettings, *, timeout_s: float = 400.0, speed: float = 0.8,
                  compass_offset: float = 0.35, lanes=DEFAULT_LANES, plot: Optional[Path] = None,
-                 realtime_factor: float = 0.5) -> dict:
-    """Drive one lane per (scenario, seed); the episode resets between lanes restart the estimator."""
+                 realtime_factor: float = 0.5, max_slope_deg: Optional[float] = None) -> dict:
+    """Drive one lane per (scenario, seed); the episode resets between lanes restart the estimator.
+
+    max_slope_deg: the worlds' relief (the sim's setting); None keeps the sim's default."""
     bench_port, sim_port = free_port(), free_port()
     node = Node("estimator_bench", ServiceSettings(
         clock="sim", robot=settings.robot,
@@ -188,7 +190,8 @@ def sim_accuracy(settings: EstimatorSettings, *, timeout_s: float = 400.0, speed
         "clock=sim", f"robot={settings.robot}", f"scenario={first_scenario}", f"seed={first_seed}", "render=false",
         f"realtime_factor={realtime_factor}",
         f"compass_offset={compass_offset}", "zenoh.mode=peer", f'zenoh.listen=["{endpoint(sim_port)}"]',
-        f'zenoh.connect=["{endpoint(bench_port)}"]'])
+        f'zenoh.connect=["{endpoint(bench_port)}"]',
+        *([] if max_slope_deg is None else [f"max_slope_deg={max_slope_deg}"])])
     estimator = None
     deadline = time.time() + timeout_s
     cmd = node.publisher(K.CMD_VEL, CmdVel)

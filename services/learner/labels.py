@@ -268,7 +268,8 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
     if settings.label_beyond_range and returned.any():
         v, u = np.mgrid[0:camera.height, 0:camera.width]
         ground, hit = pixels_to_ground(np.stack([u, v], -1).astype(np.float64), camera, T_world_base,
-                                       np.asarray(frame.T_base_camera, np.float64), ground_z=now["z"])
+                                       np.asarray(frame.T_base_camera, np.float64), ground_z=now["z"],
+                                       normal=T_world_base[:3, 2])
         ground_depth = transform_points(np.linalg.inv(T_world_cam), ground)[..., 2]
         sensor_range = depth[returned].max()
         beyond = ~returned & hit & (ground_depth > sensor_range * (1 - settings.beyond_range_margin))

@@ -1,5 +1,9 @@
 """The MJCF of a scenario: ground patches, obstacles, tall grass and the skid-steer robot.
 
+Each ground patch (a rectangle of one class) is a height field cut from the scenario's relief, its
+edges on the relief's samples, so neighbouring patches meet without a seam; a flat world's patches
+are boxes. Obstacles and tufts stand on the lowest ground under them.
+
 Collision filtering (a pair collides when one's contype shares a bit with the other's conaffinity):
 ground patches have contype 1, solid obstacles contype 2, both conaffinity 0, so only robot-world
 pairs are ever tested. The wheels touch the ground as spheres (conaffinity 1: analytic, smooth
@@ -17,7 +21,7 @@ import numpy as np
 
 from common.geometry import PinholeCamera, camera_mount
 from services.sim.settings import SimSettings
-from services.sim.terrain import CLASS_ID, GROUND_CLASSES, Scenario
+from services.sim.terrain import CLASS_ID, GROUND_CLASSES, RELIEF_STEP, Scenario
 
 # Procedural textures (MuJoCo builtin "flat" with random marks): base colour, mark colour, density.
 APPEARANCE = {
@@ -60,6 +64,32 @@ def camera_intrinsics(settings: SimSettings) -> PinholeCamera:
     return PinholeCamera.from_hfov(cam.width, cam.height, math.radians(cam.hfov_deg))
 
 
+def _ground_base(scenario: Scenario, x: float, y: float, reach: float) -> float:
+    """The lowest ground within `reach` of (x, y), where something standing there is set."""
+    offsets = np.linspace(-reach, reach, 3)
+    xs, ys = np.meshgrid(x + offsets, y + offsets)
+    return float(scenario.height_at(xs, ys).min())
+
+
+def _patch(scenario: Scenario, index: int, x0: float, y0: float, x1: float, y1: float, attributes: str
+           ) -> tuple[str, str]:
+    """(asset, geom) of one ground patch: a box in a flat world, else a height field over its samples."""
+    if scenario.heights is None:
+        return "", (f'<geom name="ground{index}" type="box" pos="{_v(((x0 + x1) / 2, (y0 + y1) / 2, -PATCH_THICKNESS / 2))}" '
+                    f'size="{_v(((x1 - x0) / 2, (y1 - y0) / 2, PATCH_THICKNESS / 2))}" {attributes}/>')
+    c0, c1, r0, r1 = (int(round((v - scenario.origin) / RELIEF_STEP)) for v in (x0, x1, y0, y1))
+    heights = scenario.heights[r0:r1 + 1, c0:c1 + 1]
+    low, high = float(heights.min()), float(heights.max())
+    x0, x1, y0, y1 = (scenario.origin + RELIEF_STEP * v for v in (c0, c1, r0, r1))
+    # MuJoCo reads elevation rows from +y down and scales them to [0, 1] of the size's height.
+    asset = (f'<hfield name="relief{index}" nrow="{heights.shape[0]}" ncol="{heights.shape[1]}" '
+             f'size="{_v(((x1 - x0) / 2, (y1 - y0) / 2, max(high - low, 1e-6), PATCH_THICKNESS))}" '
+             f'elevation="{_v(heights[::-1].ravel())}"/>')
+    geom = (f'<geom name="ground{index}" type="hfield" hfield="relief{index}" '
+            f'pos="{_v(((x0 + x1) / 2, (y0 + y1) / 2, low))}" {attributes}/>')
+    return asset, geom
+
+
 def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
     rob, cam = settings.vehicle, settings.camera
     camera = camera_intrinsics(settings)
@@ -87,9 +117,11 @@ def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
     for i, (cls, x0, y0, x1, y1) in enumerate(scenario.ground_rectangles()):
         name = GROUND_CLASSES[cls]
         phys = settings.terrain[name]
-        world.append(f'<geom name="ground{i}" type="box" pos="{_v(((x0 + x1) / 2, (y0 + y1) / 2, -PATCH_THICKNESS / 2))}" '
-                     f'size="{_v(((x1 - x0) / 2, (y1 - y0) / 2, PATCH_THICKNESS / 2))}" material="m_{name}" '
-                     f'friction="{phys.friction:.4g} 0.005 0.0001" contype="1" conaffinity="0"/>')
+        asset, geom = _patch(scenario, i, x0, y0, x1, y1, f'material="m_{name}" '
+                             f'friction="{phys.friction:.4g} 0.005 0.0001" contype="1" conaffinity="0"')
+        if asset:
+            assets.append(asset)
+        world.append(geom)
         classes.append(CLASS_ID[name])
     # Tall grass: tufts of blades the camera sees (colour and depth) that never collide.
     rng = np.random.default_rng([scenario.seed, 7])
@@ -101,22 +133,26 @@ def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
     for x, y in zip(xs[tufts], ys[tufts]):
         h = rng.uniform(0.6, 1.0)
         jitter = rng.uniform(-0.05, 0.05, size=2)
-        world.append(f'<geom type="box" pos="{_v((x + jitter[0], y + jitter[1], h / 2))}" '
+        base = _ground_base(scenario, x, y, TALLGRASS_CELL / 2)
+        world.append(f'<geom type="box" pos="{_v((x + jitter[0], y + jitter[1], base + h / 2))}" '
                      f'size="{_v((TALLGRASS_CELL / 2, TALLGRASS_CELL / 2, h / 2))}" euler="0 0 {rng.uniform(-0.3, 0.3):.3f}" '
                      f'material="m_tallgrass_blades" contype="0" conaffinity="0"/>')
         classes.append(CLASS_ID["tallgrass"])
     for ob in scenario.obstacles:
         solid = f'friction="{OBSTACLE_FRICTION}" contype="2" conaffinity="0"'
+        z = _ground_base(scenario, ob.x, ob.y, ob.bounding_radius()) + ob.height / 2
         if ob.kind == "tree":
-            world.append(f'<geom type="cylinder" pos="{_v((ob.x, ob.y, ob.height / 2))}" size="{_v((ob.radius, ob.height / 2))}" '
+            world.append(f'<geom type="cylinder" pos="{_v((ob.x, ob.y, z))}" size="{_v((ob.radius, ob.height / 2))}" '
                          f'material="m_tree" {solid}/>')
             classes.append(CLASS_ID["tree"])
         else:
-            world.append(f'<geom type="box" pos="{_v((ob.x, ob.y, ob.height / 2))}" size="{_v((ob.half_x, ob.half_y, ob.height / 2))}" '
+            world.append(f'<geom type="box" pos="{_v((ob.x, ob.y, z))}" size="{_v((ob.half_x, ob.half_y, ob.height / 2))}" '
                          f'euler="0 0 {ob.yaw:.6g}" material="m_{ob.kind}" {solid}/>')
             classes.append(CLASS_ID[ob.kind])
+    low, high = (0.0, 0.0) if scenario.heights is None else (float(scenario.heights.min()), float(scenario.heights.max()))
+    border_half = (high + BORDER_HEIGHT - low) / 2
     for sx, sy, hx, hy in ((half, 0, 0.1, half), (-half, 0, 0.1, half), (0, half, half, 0.1), (0, -half, half, 0.1)):
-        world.append(f'<geom type="box" pos="{_v((sx, sy, BORDER_HEIGHT / 2))}" size="{_v((hx, hy, BORDER_HEIGHT / 2))}" '
+        world.append(f'<geom type="box" pos="{_v((sx, sy, low + border_half))}" size="{_v((hx, hy, border_half))}" '
                      f'material="m_wall" friction="{OBSTACLE_FRICTION}" contype="2" conaffinity="0"/>')
         classes.append(CLASS_ID["wall"])
 
@@ -135,7 +171,7 @@ def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
             f'<geom type="cylinder" size="{_v((rob.wheel_radius, rob.wheel_width / 2))}" euler="1.5708 0 0" mass="0" '
             f'material="m_wheel" friction="{OBSTACLE_FRICTION}" contype="0" conaffinity="2"/></body>')
     robot = (
-        f'<body name="chassis" pos="{_v((*scenario.start[:2], rob.wheel_radius + 0.003))}" euler="0 0 {scenario.start[2]:.6g}">'
+        f'<body name="chassis" pos="{_v((*scenario.start[:2], scenario.height_at(*scenario.start[:2]) + rob.wheel_radius + 0.003))}" euler="0 0 {scenario.start[2]:.6g}">'
         '<freejoint name="root"/>'
         f'<geom name="chassis" type="box" pos="0 0 {body_h / 2 - 0.02:.4g}" size="{_v((rob.length / 2, (rob.track - rob.wheel_width) / 2 - 0.01, body_h / 2))}" '
         f'mass="{chassis_mass}" material="m_chassis" friction="0.5" contype="0" conaffinity="3"/>'

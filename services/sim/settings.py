@@ -7,6 +7,7 @@ from pydantic import BaseModel, Field, field_validator, model_validator
 
 from common.config import ServiceSettings
 from services.sim.ros2_robot import SimRos2Settings
+from services.sim.terrain import RELIEF_MAX_SLOPE_DEG
 
 
 class DeepLayer(BaseModel):
@@ -102,6 +103,7 @@ class SimSettings(ServiceSettings):
     seed: int = 0
     world_size: float = Field(40.0, ge=10)
     terrain_cell: float = Field(1.0, gt=0)
+    max_slope_deg: float = Field(RELIEF_MAX_SLOPE_DEG, ge=0, le=30)  # relief of generated worlds; 0: flat
     terrain: dict[str, TerrainPhysics] = Field(default_factory=default_terrain)
     vehicle: RobotSettings = Field(default_factory=RobotSettings)
     camera: CameraSettings = Field(default_factory=CameraSettings)

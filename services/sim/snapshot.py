@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from services.sim.model import APPEARANCE
-from services.sim.terrain import CLASS_NAMES, NO_CLASS
+from services.sim.terrain import CLASS_NAMES, NO_CLASS, RELIEF_STEP
 from services.sim.world import SimWorld
 
 ROBOT_COLOUR = (0.85, 0.35, 0.1)
@@ -47,6 +47,12 @@ def write_snapshot(world: SimWorld, out_dir: Path) -> list[Path]:
                         interpolation="nearest")
     fig.colorbar(mu, ax=axes[1], fraction=0.046, label="true traversability mu")
     axes[1].set_title("truth traversability (oracle)")
+    if sc.heights is not None:  # relief: contours every 0.1 m on both panels
+        corners = sc.origin + np.arange(sc.heights.shape[0]) * RELIEF_STEP
+        levels = np.arange(np.floor(sc.heights.min() * 10), np.ceil(sc.heights.max() * 10) + 1) / 10
+        for ax in axes:
+            ax.contour(corners, corners, sc.heights, levels=levels, colors="black", linewidths=0.4, alpha=0.45)
+        axes[0].set_title(f"{sc.name} seed {sc.seed}: terrain classes, height contours every 0.1 m")
     for ax in axes:
         ax.plot(*sc.start[:2], "o", color="white", mec="black", ms=9, label="start")
         if world.episode.goal:

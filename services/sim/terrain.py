@@ -1,9 +1,17 @@
 """Terrain classes and seeded scenario generation (plain numpy, no MuJoCo, no Zenoh).
 
 A scenario is a square world centred on the origin: a grid of terrain classes (one class per
-`cell` metres), a list of solid obstacles, a start pose and a goal. The MuJoCo model is built from
-it in services/sim/model.py; the same object answers `terrain_at(x, y)` and renders the true
-top-down traversability grid used by evaluations.
+`cell` metres), the ground's height (relief: gentle hills and hollows sampled every RELIEF_STEP
+metres), a list of solid obstacles, a start pose and a goal. The MuJoCo model is built from it in
+services/sim/model.py; the same object answers `terrain_at(x, y)` and `height_at(x, y)` and renders
+the true top-down traversability grid used by evaluations.
+
+Relief: smoothed white noise (a Gaussian of `RELIEF_SCALE_M`), scaled so that the steepest slope
+in the world is `max_slope_deg`. Generated from a random stream of its own, so a seed's classes,
+obstacles, start and goal are the same with relief on or off. Uniform worlds are flat.
+The true traversability of a ground cell on a slope is the class's steady speed ratio driving
+straight up that slope (NOMINAL_SLOPE_MU, interpolated): the direction a robot may not be able to
+climb, since a top-down map holds one value per cell.
 """
 from __future__ import annotations
 
@@ -29,6 +37,15 @@ UNIFORM_PREFIX = "uniform:"  # "uniform:snow": one ground class everywhere (cali
 # to its belly and stays (world.py).
 NOMINAL_MU = {"grass": 0.96, "dirt": 0.96, "snow": 0.28, "mud": 0.25, "sand": 0.63, "tallgrass": 0.83, "deepsnow": 0.0,
               "tree": 0.0, "rock": 0.0, "wall": 0.0, "building": 0.0}
+# The same straight up a slope of SLOPE_DEG degrees (`wayfast bench sim`'s slope table).
+SLOPE_DEG = (0.0, 5.0, 10.0, 15.0, 20.0)
+NOMINAL_SLOPE_MU = {"grass": (0.96, 0.96, 0.95, 0.94, 0.93), "dirt": (0.96, 0.96, 0.95, 0.94, 0.93),
+                    "snow": (0.28, 0.03, 0.01, 0.0, 0.0), "mud": (0.25, 0.02, 0.01, 0.0, 0.0),
+                    "sand": (0.63, 0.40, 0.07, 0.02, 0.01), "tallgrass": (0.83, 0.75, 0.60, 0.13, 0.03),
+                    "deepsnow": (0.0, 0.0, 0.0, 0.0, 0.0)}
+RELIEF_STEP = 0.25  # m between height samples
+RELIEF_SCALE_M = 4.0  # hills and hollows a few metres across
+RELIEF_MAX_SLOPE_DEG = 8.0  # the steepest slope of a generated world: grass and dirt climb 20 degrees
 
 
 @dataclass(frozen=True)
@@ -66,10 +83,34 @@ class Scenario:
     obstacles: list[Obstacle] = field(default_factory=list)
     start: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, yaw
     goal: tuple[float, float] = (0.0, 0.0)
+    # Ground height (m) at the vertices of a RELIEF_STEP grid from (origin, origin), row along +y;
+    # None: flat at z = 0.
+    heights: np.ndarray | None = None
 
     @property
     def origin(self) -> float:
         return -self.size / 2.0
+
+    def height_at(self, x, y):
+        """Ground height under world points (bilinear between the samples; 0 in a flat world)."""
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        if self.heights is None:
+            return np.zeros(np.broadcast(x, y).shape)
+        last = self.heights.shape[0] - 1
+        u = np.clip((x - self.origin) / RELIEF_STEP, 0.0, last)
+        v = np.clip((y - self.origin) / RELIEF_STEP, 0.0, last)
+        c, r = np.minimum(u.astype(int), last - 1), np.minimum(v.astype(int), last - 1)
+        fu, fv = u - c, v - r
+        h = self.heights
+        return ((h[r, c] * (1 - fu) + h[r, c + 1] * fu) * (1 - fv)
+                + (h[r + 1, c] * (1 - fu) + h[r + 1, c + 1] * fu) * fv)
+
+    def slope_deg(self, x, y) -> np.ndarray:
+        """Steepest slope of the ground at world points, in degrees (central differences of height_at)."""
+        e = RELIEF_STEP / 2.0
+        gx = (self.height_at(np.asarray(x) + e, y) - self.height_at(np.asarray(x) - e, y)) / (2 * e)
+        gy = (self.height_at(x, np.asarray(y) + e) - self.height_at(x, np.asarray(y) - e)) / (2 * e)
+        return np.degrees(np.arctan(np.hypot(gx, gy)))
 
     def terrain_index(self, x, y):
         """Class-grid index under world points (clipped to the world's edge)."""
@@ -100,11 +141,25 @@ class Scenario:
         return grid
 
     def traversability_grid(self, resolution: float, mu_by_class: dict[str, float] | None = None) -> np.ndarray:
-        """True mu [n, n] float32 (row along +y, col along +x): the oracle's top-down map."""
+        """True mu [n, n] float32 (row along +y, col along +x): the oracle's top-down map.
+
+        `mu_by_class` replaces the flat-ground values; on a slope each ground class keeps the share of
+        its flat value that NOMINAL_SLOPE_MU gives straight up that slope."""
         table = np.zeros(len(CLASS_NAMES), np.float32)
         for name, mu in (mu_by_class or NOMINAL_MU).items():
             table[CLASS_ID[name]] = mu
-        return table[self.class_grid(resolution)]
+        classes = self.class_grid(resolution)
+        mu = table[classes]
+        if self.heights is None:
+            return mu
+        n = classes.shape[0]
+        centres = self.origin + (np.arange(n) + 0.5) * resolution
+        slope = self.slope_deg(*np.meshgrid(centres, centres))
+        for name, on_slope in NOMINAL_SLOPE_MU.items():
+            cell = classes == CLASS_ID[name]
+            if on_slope[0] > 0 and cell.any():
+                mu[cell] *= np.interp(slope[cell], SLOPE_DEG, on_slope) / on_slope[0]
+        return mu
 
     def ground_rectangles(self) -> list[tuple[int, float, float, float, float]]:
         """The class grid merged into rectangles (class, x0, y0, x1, y1), so the model stays small."""
@@ -179,10 +234,26 @@ def _building(rng):
                                  half_y=float(rng.uniform(2.0, 4.0)), yaw=0.0)
 
 
-def make_scenario(name: str, seed: int, size: float = 40.0, cell: float = 1.0) -> Scenario:
-    """A world from a scenario name (SCENARIOS, or "uniform:<ground class>") and a seed."""
+def relief(seed: int, stream: int, size: float, max_slope_deg: float) -> np.ndarray | None:
+    """Heights at the RELIEF_STEP vertices of a world (see the module docstring); None when flat."""
+    if max_slope_deg <= 0:
+        return None
+    n = int(round(size / RELIEF_STEP)) + 1
+    rng = np.random.default_rng([seed, stream, 97])
+    h = gaussian_filter(rng.standard_normal((n, n)), sigma=RELIEF_SCALE_M / RELIEF_STEP, mode="wrap")
+    gy, gx = np.gradient(h, RELIEF_STEP)
+    h *= math.tan(math.radians(max_slope_deg)) / np.hypot(gx, gy).max()
+    return h - h.mean()
+
+
+def make_scenario(name: str, seed: int, size: float = 40.0, cell: float = 1.0,
+                  max_slope_deg: float = RELIEF_MAX_SLOPE_DEG) -> Scenario:
+    """A world from a scenario name (SCENARIOS, or "uniform:<ground class>", flat) and a seed;
+    max_slope_deg 0 makes it flat."""
     if size < 10 or cell <= 0 or size / cell > 400:
         raise ValueError(f"world size {size} m with {cell} m cells is out of range")
+    if not 0 <= max_slope_deg <= 30:
+        raise ValueError(f"max_slope_deg {max_slope_deg} is out of range [0, 30]")
     n = int(round(size / cell))
     half = size / 2.0
     if name.startswith(UNIFORM_PREFIX):
@@ -250,4 +321,5 @@ def make_scenario(name: str, seed: int, size: float = 40.0, cell: float = 1.0) -
     xs, ys = np.meshgrid(centres, centres)
     for cx, cy in keep_clear:
         classes[(xs - cx) ** 2 + (ys - cy) ** 2 < 2.0 ** 2] = GROUND_CLASSES.index("grass")
-    return Scenario(name, seed, size, cell, classes, obstacles, start=start, goal=goal)
+    return Scenario(name, seed, size, cell, classes, obstacles, start=start, goal=goal,
+                    heights=relief(seed, SCENARIOS.index(name), size, max_slope_deg))

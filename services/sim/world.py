@@ -5,8 +5,9 @@ Terrain physics model
 Slip comes out of the physics, never from a scripted speed factor. Two mechanisms act together,
 with the per-class parameters of settings.TerrainPhysics:
 
-1. Contact friction with shear mobilization (Janosi-Hanamoto). Every ground patch is a flat box
-   whose class has a Coulomb coefficient `friction`. Soil shear strength builds up with slip, so at
+1. Contact friction with shear mobilization (Janosi-Hanamoto). Every ground patch is a height
+   field cut from the world's relief (terrain.py; a box in a flat world) whose class has a Coulomb
+   coefficient `friction`. Soil shear strength builds up with slip, so at
    every physics step the friction of each wheel's contact (the wheel geom has priority, so MuJoCo
    uses its coefficient) is set to
        mu_i = friction_c * (0.05 + 0.95 * (1 - exp(-s_i / shear_slip_c))),
@@ -74,7 +75,7 @@ from common.robot_model import wrap_angle
 from services.sim.camera_render import OffscreenCamera, RenderWorker
 from services.sim.model import build_mjcf
 from services.sim.settings import SimSettings
-from services.sim.terrain import (CLASS_ID, GROUND_CLASSES, NO_CLASS, OBSTACLE_CLASSES, Scenario,
+from services.sim.terrain import (CLASS_ID, GROUND_CLASSES, NO_CLASS, OBSTACLE_CLASSES, RELIEF_STEP, Scenario,
                                   make_scenario)
 
 WHEELS = ("fl", "fr", "rl", "rr")
@@ -130,7 +131,8 @@ class SimWorld:
             name = scenario if scenario is not None else self.scenario.name
             seed = seed if seed is not None else (self.scenario.seed if self._scenario_key else s.seed)
             key = (name, seed)
-            target = self.scenario if key == self._scenario_key else make_scenario(name, seed, s.world_size, s.terrain_cell)
+            target = self.scenario if key == self._scenario_key else make_scenario(
+                name, seed, s.world_size, s.terrain_cell, s.max_slope_deg)
         start_xyyaw = (start.x, start.y, start.yaw) if start is not None else target.start
         half = target.size / 2.0 - 0.5
         if not (abs(start_xyyaw[0]) < half and abs(start_xyyaw[1]) < half):
@@ -146,7 +148,8 @@ class SimWorld:
             goal = sc.goal
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        d.qpos[0:3] = (start_xyyaw[0], start_xyyaw[1], s.vehicle.wheel_radius + 0.003)
+        ground = float(sc.height_at(start_xyyaw[0], start_xyyaw[1]))
+        d.qpos[0:3] = (start_xyyaw[0], start_xyyaw[1], ground + s.vehicle.wheel_radius + 0.003)
         d.qpos[3:7] = (math.cos(start_xyyaw[2] / 2), 0.0, 0.0, math.sin(start_xyyaw[2] / 2))
         self._command = (0.0, 0.0)
         self._wheel_target = np.zeros(4)
@@ -198,6 +201,8 @@ class SimWorld:
         self._belly_area = 4.0 * float(belly.size[0] * belly.size[1])
         self._grid_rows = self.scenario.classes.tolist()
         self._grid_n = len(self._grid_rows)
+        heights = self.scenario.heights
+        self._height_rows = None if heights is None else heights.tolist()
         self._truth_grid = self.scenario.traversability_grid(s.truth_map_resolution)
         if self._renderer is not None:
             self._renderer.close()
@@ -262,6 +267,20 @@ class SimWorld:
         row = min(n - 1, max(0, int((y - sc.origin) // sc.cell)))
         return self._grid_rows[row][col]
 
+    def _ground_height(self, x: float, y: float) -> float:
+        """Ground height under (x, y): the scalar fast path of Scenario.height_at."""
+        rows = self._height_rows
+        if rows is None:
+            return 0.0
+        last = len(rows) - 1
+        u = min(float(last), max(0.0, (x - self.scenario.origin) / RELIEF_STEP))
+        v = min(float(last), max(0.0, (y - self.scenario.origin) / RELIEF_STEP))
+        c, r = min(int(u), last - 1), min(int(v), last - 1)
+        fu, fv = u - c, v - r
+        low, high = rows[r], rows[r + 1]
+        return ((low[c] * (1 - fu) + low[c + 1] * fu) * (1 - fv)
+                + (high[c] * (1 - fu) + high[c + 1] * fu) * fv)
+
     def _apply_terrain_forces(self) -> None:
         # Plain floats over four wheels: numpy's per-call overhead would dominate at this size.
         d = self.data
@@ -297,7 +316,7 @@ class SimWorld:
             phys = self._phys[cls]
             mobilized = MIN_MOBILIZATION + (1.0 - MIN_MOBILIZATION) * (1.0 - math.exp(-slip / phys[1]))
             friction[i] = phys[0] * mobilized * share
-            if pz < radius + 0.02:  # in contact with the ground
+            if pz - self._ground_height(px, py) < radius + 0.02:  # in contact with the ground
                 resistance = load * phys[2]
                 deep = self._deep[cls]
                 if deep is not None or sinkage[i] > 0.0:  # firm ground with no rut: nothing to integrate

@@ -39,6 +39,25 @@ def test_image_map_projects_through_the_camera_at_the_capture_pose():
     np.testing.assert_allclose(got[VALID].numpy(), 1.0, atol=1e-5)
 
 
+def test_on_a_slope_the_image_map_lies_on_the_ground_the_robot_stands_on():
+    """Captured nose up on a uniform 8-degree slope: a point of the slope ahead reads the pixel it is seen at."""
+    rng = np.random.default_rng(2)
+    mu = rng.random((TEST_CAMERA.height, TEST_CAMERA.width)).astype(np.float32)
+    grade, yaw = math.tan(math.radians(8.0)), 0.3
+    slope_z = lambda x, y: 0.5 + grade * ((x - 1.0) * math.cos(yaw) + (y - 2.0) * math.sin(yaw))
+    T_wb = pose_to_matrix(1.0, 2.0, yaw, z=0.5, pitch=-math.radians(8.0))
+    m = ImageMuMap(mu, TEST_CAMERA, T_wb, TEST_MOUNT, max_range=5.0)
+    ahead, side = rng.uniform(0.8, 3.0, 200), rng.uniform(-1.0, 1.0, 200)
+    pts = np.stack([1.0 + ahead * math.cos(yaw) - side * math.sin(yaw), 2.0 + ahead * math.sin(yaw) + side * math.cos(yaw)], -1)
+    on_slope = np.column_stack([pts, slope_z(pts[:, 0], pts[:, 1])])
+    uv, visible = world_to_pixels(on_slope, TEST_CAMERA, T_wb, TEST_MOUNT)
+    inside = visible & (uv[:, 0] >= 1) & (uv[:, 0] <= TEST_CAMERA.width - 2) & (uv[:, 1] >= 1) & (uv[:, 1] <= TEST_CAMERA.height - 2)
+    assert inside.sum() > 50
+    got = m.sample(pts[inside])
+    np.testing.assert_allclose(got[MU].numpy(), bilinear(mu, uv[inside, 0], uv[inside, 1]), atol=2e-3)
+    np.testing.assert_allclose(got[VALID].numpy(), 1.0, atol=1e-5)
+
+
 def test_image_map_is_zero_outside_view_behind_camera_and_beyond_range():
     mu, T_wb, m = random_image_map(pose=(0.0, 0.0, 0.0), max_range=3.0)
     pts = np.array([[-2.0, 0.0], [-0.5, 0.1], [0.5, 3.0], [4.0, 0.0], [10.0, 0.0], [0.0, 0.0]])

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from services.sim.terrain import CLASS_ID, CLASS_NAMES, GROUND_CLASSES, SCENARIOS, make_scenario
+from services.sim.terrain import (CLASS_ID, CLASS_NAMES, GROUND_CLASSES, NOMINAL_MU, RELIEF_MAX_SLOPE_DEG, RELIEF_STEP,
+                                  SCENARIOS, make_scenario)
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
@@ -60,3 +61,48 @@ def test_unknown_scenario_is_a_clear_error():
         make_scenario("moon", 0)
     with pytest.raises(ValueError, match="ground class"):
         make_scenario("uniform:lava", 0)
+
+
+def test_relief_is_seeded_gentle_and_leaves_the_layout_as_it_was():
+    hilly, again, flat = make_scenario("forest", 5), make_scenario("forest", 5), make_scenario("forest", 5, max_slope_deg=0)
+    assert np.array_equal(hilly.heights, again.heights) and flat.heights is None
+    assert not np.array_equal(hilly.heights, make_scenario("forest", 6).heights)
+    assert np.array_equal(hilly.classes, flat.classes) and hilly.obstacles == flat.obstacles
+    assert (hilly.start, hilly.goal) == (flat.start, flat.goal)
+    xs, ys = np.meshgrid(np.linspace(-19.5, 19.5, 157), np.linspace(-19.5, 19.5, 157))
+    slope = hilly.slope_deg(xs, ys)
+    assert slope.max() == pytest.approx(RELIEF_MAX_SLOPE_DEG, abs=0.3)
+    assert 1.0 < np.median(slope) < RELIEF_MAX_SLOPE_DEG / 2  # hills and hollows, not a ramp
+    assert make_scenario("uniform:snow", 5).heights is None
+    with pytest.raises(ValueError, match="max_slope_deg"):
+        make_scenario("forest", 5, max_slope_deg=45)
+
+
+def test_height_lookup_interpolates_the_samples():
+    sc = make_scenario("mixed", 2)
+    step = RELIEF_STEP
+    r, c = 37, 91
+    x, y = sc.origin + c * step, sc.origin + r * step
+    assert sc.height_at(x, y) == pytest.approx(sc.heights[r, c])
+    midway = sc.height_at(x + step / 2, y)
+    assert midway == pytest.approx((sc.heights[r, c] + sc.heights[r, c + 1]) / 2)
+    assert np.asarray(make_scenario("uniform:grass", 0).height_at([1.0, 2.0], [0.0, 0.0])).tolist() == [0.0, 0.0]
+
+
+def test_the_truth_grid_slows_soft_ground_on_slopes_and_not_firm_ground():
+    res, on_steep_snow, on_level_snow, on_grass = 0.5, [], [], []
+    for seed in range(4):
+        hilly, flat = make_scenario("snowfield", seed), make_scenario("snowfield", seed, max_slope_deg=0)
+        classes = hilly.class_grid(res)
+        centres = hilly.origin + (np.arange(classes.shape[0]) + 0.5) * res
+        slope = hilly.slope_deg(*np.meshgrid(centres, centres))
+        mu = hilly.traversability_grid(res)
+        snow, grass = classes == CLASS_ID["snow"], classes == CLASS_ID["grass"]
+        assert flat.traversability_grid(res)[snow] == pytest.approx(NOMINAL_MU["snow"])
+        on_steep_snow.append(mu[snow & (slope > 4.0)])
+        on_level_snow.append(mu[snow & (slope < 1.0)])
+        on_grass.append(mu[grass])
+    steep, level, grass = (np.concatenate(v) for v in (on_steep_snow, on_level_snow, on_grass))
+    assert steep.size > 100 and level.size > 100
+    assert steep.max() < 0.1 < level.min()
+    assert np.abs(grass - NOMINAL_MU["grass"]).max() < 0.02

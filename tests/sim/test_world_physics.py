@@ -7,7 +7,8 @@ import pytest
 from common.messages import Pose3
 from services.sim.bench import RUN_UP_M, TRAP_WINDOW_S, incline, run_in, speed_ratio
 from services.sim.settings import DeepLayer, SimSettings
-from services.sim.terrain import GROUND_CLASSES, NOMINAL_MU, Obstacle, make_scenario
+from services.sim.terrain import (GROUND_CLASSES, NOMINAL_MU, NOMINAL_SLOPE_MU, RELIEF_STEP, SLOPE_DEG, Obstacle,
+                                  make_scenario)
 from services.sim.world import SimWorld
 
 
@@ -205,3 +206,42 @@ def test_a_firm_slope_is_climbed_and_the_same_slope_in_snow_is_not(settings):
         assert (ratio > 0.9) if climbs else (ratio < 0.05), (ground, ratio)
         incline(world, 0.0)
         assert speed_ratio(world) == pytest.approx(NOMINAL_MU[ground], abs=0.05)
+
+
+def ramp(ground: str, degrees: float, ahead: float | None = None):
+    """A uniform world whose relief rises along +x at `degrees` (from `ahead` metres past the start)."""
+    scenario = make_scenario(f"uniform:{ground}", 0)
+    n = int(round(scenario.size / RELIEF_STEP)) + 1
+    x = scenario.origin + RELIEF_STEP * np.arange(n)
+    rise = x if ahead is None else np.maximum(0.0, x - scenario.start[0] - ahead)
+    scenario.heights = np.tile(math.tan(math.radians(degrees)) * rise, (n, 1))
+    return scenario
+
+
+def test_up_a_relief_ramp_grass_climbs_and_snow_does_not_and_the_sensors_feel_the_slope(settings):
+    for ground, climbs in (("grass", True), ("snow", False)):
+        world = SimWorld(ramp(ground, 10.0), 0, settings)
+        ratio = speed_ratio(world)
+        assert (ratio > 0.9) if climbs else (ratio < 0.05), (ground, ratio)
+        assert ratio == pytest.approx(NOMINAL_SLOPE_MU[ground][SLOPE_DEG.index(10.0)], abs=0.05)
+        pose, imu, fix = world.pose(), world.imu(), world.gnss()
+        ground_z = float(world.scenario.height_at(pose.x, pose.y))
+        assert pose.z == pytest.approx(ground_z, abs=0.02)
+        assert fix.position[2] == pytest.approx(ground_z, abs=0.1)
+        assert imu.pitch == pytest.approx(-math.radians(10.0), abs=0.02)  # nose up (REP 103)
+        assert abs(imu.roll) < 0.02
+        world.close()
+
+
+def test_the_camera_sees_the_relief():
+    """Where the ground starts to rise 1 m ahead, the far rows of the image meet it sooner."""
+    far = {}
+    for degrees in (0.0, 8.0):
+        world = SimWorld(ramp("grass", degrees, ahead=1.0), 0, SimSettings())
+        _, depth = world.render_rgb_depth()
+        rows = depth.shape[0]
+        far[degrees] = float(np.median(depth[:rows // 3]))
+        near = float(np.median(depth[-rows // 8:]))
+        world.close()
+        assert near < 1.2  # the flat ground at the robot's feet either way
+    assert far[8.0] < 0.8 * far[0.0]
