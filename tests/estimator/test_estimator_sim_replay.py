@@ -23,8 +23,8 @@ def test_one_noise_draw_meets_the_targets_on_both_lanes_on_level_ground():
 
 def test_over_relief_the_traction_targets_hold():
     """The sim's default worlds have hills. Traction and position meet their targets there too; the compass
-    offset is not asserted: on a side slope a slipping robot slides downhill as it goes (5.5 degrees off its
-    heading on sand across 5.5 degrees of slope), a side slip the paper's model does not have, so the offset
+    offset is not asserted: on a side slope a slipping robot slides downhill as it goes (the mixed lane
+    starts on sand across a slope), a side slip the paper's model does not have, so the offset
     takes it up until the ground levels (README, estimator row)."""
     figures = replay_accuracy(EstimatorSettings(), range(1))
     (draw,) = figures["per_seed"]
