@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from common.messages import Pose3
-from services.sim.bench import RUN_UP_M, TRAP_WINDOW_S, incline, run_in, speed_ratio
+from services.sim.bench import RUN_UP_M, TRAP_WINDOW_S, incline, run_in, slope_table, speed_ratio
 from services.sim.settings import DeepLayer, SimSettings
 from services.sim.terrain import (GROUND_CLASSES, NOMINAL_MU, NOMINAL_SLOPE_MU, RELIEF_STEP, SLOPE_DEG, Obstacle,
                                   make_scenario)
@@ -245,3 +245,12 @@ def test_the_camera_sees_the_relief():
         world.close()
         assert near < 1.2  # the flat ground at the robot's feet either way
     assert far[8.0] < 0.8 * far[0.0]
+
+
+def test_the_truth_maps_slope_table_is_what_the_physics_gives(settings):
+    """terrain.NOMINAL_SLOPE_MU (the truth map on slopes) against bench sim's slope table, every ground class."""
+    measured = slope_table(settings, degrees=(5, 10))
+    for ground, by_angle in measured.items():
+        for angle, ratio in by_angle.items():
+            expected = NOMINAL_SLOPE_MU[ground][SLOPE_DEG.index(float(angle))]
+            assert ratio == pytest.approx(expected, abs=0.05), (ground, angle)
