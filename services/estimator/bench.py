@@ -76,7 +76,7 @@ def solve_times(nodes: int, duration_s: float = 20.0, settings: EstimatorSetting
         if kind == "cmd":
             horizon.add_command(t, e[1], e[2])
         elif kind == "imu":
-            horizon.add_compass(t, e[4])
+            horizon.add_imu(t, e[4], e[2])
         else:
             horizon.add_gnss(t, e[1], np.array([e[2], e[2]]))
     return SolveTimes(nodes, np.array(gn_ms), np.array(ipopt_ms), np.array(gn_cpu), np.array(ipopt_cpu),

@@ -2,8 +2,10 @@
 
 State s = (x, y, yaw, mu, nu, dtheta), the layout of common.messages.State's covariance. Roll and
 pitch come straight from the IMU (the 2.5-D of the paper): they tilt the gyro into a world yaw
-rate and shorten the horizontal travel. Translation is mu times the commanded speed, yaw follows
-the gyro; mu, nu and dtheta are random walks that only the NMHE moves. The NMHE output refers to
+rate and shorten the horizontal travel. Translation is mu times the commanded speed along the
+course, the heading turned by the NMHE's crab angle -kappa sin(roll) (kappa, its side slip, is a
+parameter here, not a state); yaw follows the gyro; mu, nu and dtheta are random walks that only the
+NMHE moves. The NMHE output refers to
 its last GNSS node, a little in the past: its innovation is taken against the filter's state at
 that time (kept in a short history) and the correction is applied to the present state.
 """
@@ -33,6 +35,7 @@ class Ekf:
         self.roll = self.pitch = 0.0
         self.yaw_rate = 0.0
         self.v = 0.0
+        self.side_slip = 0.0  # the NMHE's kappa
         self._history: deque[tuple[float, np.ndarray]] = deque()
 
     @property
@@ -61,12 +64,15 @@ class Ekf:
         s, P = self.s, self.P
         mu, yaw = s[MU], s[YAW]
         speed = v_cmd * math.cos(pitch)
+        crab = -self.side_slip * math.sin(roll)
+        ahead, aside = speed * math.cos(crab), abs(speed) * math.sin(crab)
         c, sn = math.cos(yaw), math.sin(yaw)
+        dx, dy = ahead * c - aside * sn, ahead * sn + aside * c  # per unit mu
         F = np.eye(6)
-        F[X, YAW], F[X, MU] = -dt * mu * speed * sn, dt * speed * c
-        F[Y, YAW], F[Y, MU] = dt * mu * speed * c, dt * speed * sn
-        s[X] += dt * mu * speed * c
-        s[Y] += dt * mu * speed * sn
+        F[X, YAW], F[X, MU] = -dt * mu * dy, dt * dx
+        F[Y, YAW], F[Y, MU] = dt * mu * dx, dt * dy
+        s[X] += dt * mu * dx
+        s[Y] += dt * mu * dy
         s[YAW] = float(wrap_angle(yaw + dt * self.yaw_rate))
         self.P = F @ P @ F.T + np.diag(self.q * dt)
         self.v = mu * v_cmd

@@ -16,6 +16,7 @@ import numpy as np
 from common.robot_model import wrap_angle
 from services.estimator.ekf import OFFSET_ERROR, Ekf
 from services.estimator.horizon import MovingHorizon, Update
+from services.estimator.nmhe import SIDE_SLIP
 from services.estimator.settings import EstimatorSettings
 
 
@@ -133,7 +134,7 @@ class TractionEstimator:
         if abs(roll) > math.pi or abs(pitch) > 0.5 * math.pi:
             return f"roll {roll:.3f} / pitch {pitch:.3f} out of range"
         with self._horizon_lock:
-            self.horizon.add_compass(t, float(wrap_angle(compass_yaw)))
+            self.horizon.add_imu(t, float(wrap_angle(compass_yaw)), roll)
         with self._ekf_lock:
             self.ekf.predict(t, np.asarray(gyro, float), roll, pitch, self.commanded_v(t))
         self._last_imu = t
@@ -167,7 +168,7 @@ class TractionEstimator:
 
     def _fuse(self, update: Update) -> None:
         est = update.estimate
-        z = np.r_[est.state, est.m]
+        z = np.r_[est.state, est.m[:SIDE_SLIP]]
         R = est.covariance + np.diag(np.asarray(self.settings.ekf.nmhe_sigma_floor) ** 2)
         if not (np.isfinite(z).all() and np.isfinite(R).all()):
             self._last_solve_failed = True
@@ -178,6 +179,7 @@ class TractionEstimator:
         restarted = self._restarts_seen != self.horizon.restarts
         self._restarts_seen = self.horizon.restarts
         with self._ekf_lock:
+            self.ekf.side_slip = float(est.m[SIDE_SLIP])
             if self.ekf.initialized and not restarted:
                 if released:  # the offset the EKF followed was assumed: its uncertainty comes back
                     self.ekf.widen(OFFSET_ERROR, self.settings.ekf.initial_sigma[5] ** 2)
@@ -201,6 +203,8 @@ class TractionEstimator:
         # yaw = compass - dtheta is only as good as dtheta, which needs motion to be observed
         problems["compass_offset_observed"] = bool(self.horizon.dtheta_sigma < self.settings.heading_known_sigma)
         problems["traction_changing"] = self.horizon.traction_changing
+        if self.horizon.estimate is not None:  # the crab angle per unit sin(roll) the ground gives (nmhe.py)
+            problems["side_slip"] = round(float(self.horizon.estimate.m[SIDE_SLIP]), 3)
         return status, problems
 
     def snapshot(self, now: float) -> Optional[StateSnapshot]:

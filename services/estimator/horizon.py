@@ -16,8 +16,9 @@ The compass offset dtheta is held at its prior until the track has shown the hea
 (OneWayTrack): a robot nudged back and forth while it turns, or creeping against its commands
 as it slips, moves centimetres that the model explains as well with the heading turned by pi
 and mu near 0; left free, dtheta followed them there and a robot that believed it could not
-move never drove. While held, the offset is assumed (the EKF follows it) but counted unknown
-(status, gates, arrival weights).
+move never drove. The side slip kappa is held at its prior with it: free, it took up the
+held offset's error as a slide. While held, the offset is assumed (the EKF follows it) but
+counted unknown (status, gates, arrival weights).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from typing import Literal, Optional
 import numpy as np
 
 from common.robot_model import step_numpy, wrap_angle
-from services.estimator.nmhe import DTHETA, MU, NU, NmheProblem, Solution, Window
+from services.estimator.nmhe import DTHETA, MU, NU, SIDE_SLIP, NmheProblem, Solution, Window
 from services.estimator.settings import GateSettings, NmheSettings
 
 
@@ -71,8 +72,9 @@ class CommandHistory:
         return total / (t1 - t0)
 
 
-class CompassHistory:
-    """Compass readings; the reading at a time is interpolated (on the circle) between neighbours."""
+class AngleHistory:
+    """Angle readings (compass yaw, roll); the reading at a time is interpolated (on the circle) between
+    neighbours."""
 
     def __init__(self, max_gap_s: float, keep_s: float):
         self.max_gap_s, self.keep_s = max_gap_s, keep_s
@@ -152,6 +154,7 @@ class _Node:
     gnss: Optional[np.ndarray]
     gnss_var: np.ndarray
     compass: Optional[float]
+    tilt: float  # sin(roll) over the step that ends at this node
     est: np.ndarray  # latest solved (or predicted) state
     var: np.ndarray  # its variance (diagonal)
     changing: bool = False  # the traction was changing over the step that ends here
@@ -161,7 +164,7 @@ class _Node:
 class Estimate:
     t: float  # stamp of the window's last node
     state: np.ndarray  # (x, y, yaw) there
-    m: np.ndarray  # (mu, nu, dtheta)
+    m: np.ndarray  # (mu, nu, dtheta, kappa)
     covariance: np.ndarray  # [6, 6] over (x, y, yaw, mu, nu, dtheta)
     solve_ms: float = 0.0
     iterations: int = 0
@@ -183,7 +186,8 @@ class MovingHorizon:
     def __init__(self, nmhe: NmheSettings, gate: GateSettings, cmd_timeout_s: float = 0.5):
         self.cfg, self.gate = nmhe, gate
         self.dt_nominal = 1.0 / nmhe.rate_hz
-        self.problem = NmheProblem(nmhe.nodes, max_iter=nmhe.max_iter, tol=nmhe.tol)
+        self.problem = NmheProblem(nmhe.nodes, max_iter=nmhe.max_iter, tol=nmhe.tol,
+                                   max_side_slip=nmhe.max_side_slip)
         self._cmd_timeout_s = cmd_timeout_s
         self.restarts = 0  # windows started over because the fixes left the prediction
         self.restart()
@@ -192,7 +196,8 @@ class MovingHorizon:
         """Forget everything, inputs included (the clock went back)."""
         keep = 2.0 * self.cfg.nodes * self.dt_nominal + 1.0
         self.commands = CommandHistory(self._cmd_timeout_s, keep)
-        self.compass = CompassHistory(max_gap_s=0.1, keep_s=keep)
+        self.compass = AngleHistory(max_gap_s=0.1, keep_s=keep)
+        self.roll = AngleHistory(max_gap_s=0.1, keep_s=keep)
         self.reset()
 
     def reset(self, offset: Optional[tuple[float, float]] = None) -> None:
@@ -229,8 +234,14 @@ class MovingHorizon:
     def add_command(self, t: float, v: float, omega: float) -> None:
         self.commands.add(t, v, omega)
 
-    def add_compass(self, t: float, yaw: float) -> None:
-        self.compass.add(t, yaw)
+    def add_imu(self, t: float, compass_yaw: float, roll: float) -> None:
+        self.compass.add(t, compass_yaw)
+        self.roll.add(t, roll)
+
+    def tilt(self, t: float) -> float:
+        """sin(roll) at t; level where the IMU has no reading near it."""
+        roll = self.roll.at(t)
+        return 0.0 if roll is None else math.sin(roll)
 
     def add_gnss(self, t: float, xy: np.ndarray, var_xy: np.ndarray, solve: bool = True) -> Update:
         """Add a fix; solve the window unless `solve` is False (a newer fix is already waiting)."""
@@ -270,12 +281,12 @@ class MovingHorizon:
         est = self.estimate
         state, t_from = est.state.copy(), est.t
         var = np.diag(est.covariance)[:2].copy()
-        mu, nu = est.m[MU], est.m[NU]
+        mu, nu, kappa = est.m[MU], est.m[NU], est.m[SIDE_SLIP]
         steps = max(1, int(math.ceil((t - t_from) / self.dt_nominal - 1e-9)))
         h = (t - t_from) / steps
         for i in range(steps):
             u = self.commands.average(t_from + i * h, t_from + (i + 1) * h)
-            state = step_numpy(state, u, mu, nu, h)
+            state = step_numpy(state, u, mu, nu, h, -kappa * self.tilt(t_from + (i + 0.5) * h))
             var += 1.0 / np.asarray(self.cfg.P_q[:2]) + (h * u[0]) ** 2 * est.covariance[3, 3]
         return state, var
 
@@ -337,8 +348,8 @@ class MovingHorizon:
             innovation = wrap_angle(compass - est[2] - self.estimate.m[DTHETA])
             if abs(innovation) > self.gate.compass_rad:
                 compass, outlier = None, 1
-        self.nodes.append(_Node(t, control, None if xy is None else xy.copy(), var_xy.copy(), compass, est, var,
-                                changing=t <= self._changing_until))
+        self.nodes.append(_Node(t, control, None if xy is None else xy.copy(), var_xy.copy(), compass,
+                                self.tilt(0.5 * (t_prev + t)), est, var, changing=t <= self._changing_until))
         while len(self.nodes) > self.cfg.nodes:
             self.nodes.popleft()
             first = self.nodes[0]
@@ -360,6 +371,7 @@ class MovingHorizon:
         compass = np.zeros(n)
         compass_w = np.zeros(n)
         controls = np.zeros((n - 1, 2))
+        tilt = np.zeros(n - 1)
         dt = np.full(n - 1, self.dt_nominal)
         states = np.empty((n, 3))
         sqrt_pq = np.tile(np.sqrt(np.asarray(self.cfg.P_q)), (n - 1, 1))
@@ -379,7 +391,7 @@ class MovingHorizon:
             if node.compass is not None:
                 compass[k], compass_w[k] = node.compass, age_weight * sqrt_pw[2]
             if j > 0:
-                controls[k - 1] = node.control
+                controls[k - 1], tilt[k - 1] = node.control, node.tilt
                 dt[k - 1] = node.t - nodes[j - 1].t
                 sqrt_pq[k - 1] *= age_weight
         states[:pad] = nodes[0].est
@@ -393,18 +405,22 @@ class MovingHorizon:
         if not self.heading.shown:
             m_prior, P_m = np.array(m_prior, float), np.array(P_m, float)
             m_prior[DTHETA], P_m[DTHETA] = self.assumed_offset, self.cfg.heading_hold_sigma**-2
+            m_prior[SIDE_SLIP], P_m[SIDE_SLIP] = self.cfg.initial_m[SIDE_SLIP], self.cfg.heading_hold_sigma**-2
         window = Window(gnss=gnss, gnss_sqrt_w=gnss_w, compass=compass, compass_sqrt_w=compass_w,
-                        controls=controls, dt=dt, x_prior=x_prior, m_prior=m_prior, sqrt_P_x=np.sqrt(P_x),
-                        sqrt_P_m=np.sqrt(P_m), sqrt_P_q=sqrt_pq)
+                        controls=controls, tilt=tilt, dt=dt, x_prior=x_prior, m_prior=m_prior,
+                        sqrt_P_x=np.sqrt(P_x), sqrt_P_m=np.sqrt(P_m), sqrt_P_q=sqrt_pq)
         m0 = self.estimate.m if self.estimate is not None else m_prior
         if not self.heading.shown:
-            m0 = np.r_[m0[:DTHETA], m_prior[DTHETA]]
+            m0 = np.array(m0, float)
+            m0[[DTHETA, SIDE_SLIP]] = m_prior[[DTHETA, SIDE_SLIP]]
         if self.heading.shown and self._m_var[DTHETA] > 0.1**2:
             states, m0 = self._heading_from_track(states, pad, m0)
         return window, self.problem.initial_guess(states, m0), weighed
 
     def _initial_m(self) -> np.ndarray:
-        return np.r_[np.asarray(self.cfg.initial_m[:DTHETA], float), self.assumed_offset]
+        m = np.array(self.cfg.initial_m, float)
+        m[DTHETA] = self.assumed_offset
+        return m
 
     def _heading_from_track(self, states: np.ndarray, pad: int, m0: np.ndarray):
         """While the compass offset is unknown, start yaw and dtheta from the GNSS track, if it moved."""
@@ -417,7 +433,9 @@ class MovingHorizon:
         if np.linalg.norm(d) < 5.0 * math.sqrt(float(np.max(b.gnss_var))) or abs(v) < 1e-3:
             return states, m0
         track = math.atan2(d[1], d[0]) + (math.pi if v < 0 else 0.0)
-        offsets = [n.compass - track for n in self.nodes if n.compass is not None]
+        # the course is the heading turned by the crab angle (the other way in reverse)
+        crab = -m0[SIDE_SLIP] * math.copysign(1.0, v)
+        offsets = [n.compass - track + crab * n.tilt for n in self.nodes if n.compass is not None]
         if not offsets:
             return states, m0
         dtheta = math.atan2(np.mean(np.sin(offsets)), np.mean(np.cos(offsets)))
@@ -426,7 +444,9 @@ class MovingHorizon:
             if node.compass is not None:
                 states[pad + j, 2] = node.compass - dtheta
         states[:pad, 2] = states[pad, 2]
-        return states, np.array([m0[MU], m0[NU], dtheta])
+        m0 = np.array(m0, float)
+        m0[DTHETA] = dtheta
+        return states, m0
 
     def _solve(self) -> Solution:
         window, w0, self._solved_with = self._window()
@@ -455,7 +475,10 @@ class MovingHorizon:
         """A held dtheta is assumed, not known. The EKF gets the held solution (its yaw follows the compass
         and the assumed offset), but the window's own bookkeeping treats dtheta as unknown: its variance
         is its informative prior's, every node's yaw (= compass - dtheta) inherits it, so no arrival prior
-        pins the yaw once the offset is free, and the held windows add nothing to its arrival weight."""
-        var = 1.0 / float(self._solved_with[0][DTHETA])
-        solution.marginal_var[2: 3 * self.cfg.nodes: 3] += var
-        solution.marginal_var[-1] = var
+        pins the yaw once the offset is free, and the held windows add nothing to its arrival weight.
+        The side slip is held with it and as unknown: free, it took up the assumed offset's error."""
+        n, prior = self.cfg.nodes, self._solved_with[0]
+        var = 1.0 / float(prior[DTHETA])
+        solution.marginal_var[2: 3 * n: 3] += var
+        solution.marginal_var[3 * n + DTHETA] = var
+        solution.marginal_var[3 * n + SIDE_SLIP] = 1.0 / float(prior[SIDE_SLIP])

@@ -1,17 +1,30 @@
 """The paper's nonlinear moving-horizon estimator as one casadi problem, built once per window size.
 
-Over a window of N states X_0..X_{N-1} (x, y, yaw) and the traction parameters m = (mu, nu, dtheta):
+Over a window of N states X_0..X_{N-1} (x, y, yaw) and the parameters m = (mu, nu, dtheta, kappa):
 
     min  |X_0 - x_prior|^2_Px + |m - m_prior|^2_Pm
-       + sum_k |X_{k+1} - f(X_k, u_k, mu, nu, dt_k)|^2_Pq            (model of common.robot_model)
+       + sum_k |X_{k+1} - f(X_k, u_k, mu, nu, dt_k, beta_k)|^2_Pq    (model of common.robot_model)
        + sum_k |gnss_k - X_k[:2]|^2_Pw,k + |compass_k - X_k[2] - dtheta|^2_Pw,k
-    s.t. 0 <= mu, nu <= 1
+    s.t. 0 <= mu, nu <= 1,  0 <= kappa <= kappa_max
+
+The paper's model has no side slip; kappa adds it. On a side slope the weight's component across
+the robot, W sin(roll), has to be carried by lateral traction, and a wheel on soil builds lateral
+force with its slip angle, F_y = C_a alpha at small angles (C_a the cornering stiffness; Wong,
+Theory of Ground Vehicles, on tyres on deformable ground: a fraction on soft soil of what it is on
+firm ground, and falling as the wheel slips). So the robot crabs downhill by
+
+    beta_k = -kappa tilt_k,   tilt_k = sin(roll) over step k,   kappa = W / C_a,
+
+with roll from the IMU (REP 103: positive roll lifts the left side, so the robot slides right).
+On level ground kappa does nothing and its prior holds it; its value is the ground's, like mu's.
+Without it a course that runs off the heading on a slope can only be explained by the compass
+offset, which then learns the slope instead of the mounting.
 
 Every angle difference is wrapped with atan2(sin, cos), so dtheta and the yaws may sit on any
 branch; dtheta is wrapped to [-pi, pi) after each solve. Missing measurements have weight 0
 (the weights are parameters), so one built problem serves GNSS dropouts and a window that is
 still filling. Two solvers minimise the same cost: ipopt (the reference) and a Levenberg-Marquardt
-Gauss-Newton on casadi's residual and Jacobian with an exact active set for the two bounds
+Gauss-Newton on casadi's residual and Jacobian with an exact active set for the bounds
 (the fast default; tests check both reach the same optimum).
 """
 from __future__ import annotations
@@ -26,7 +39,8 @@ from threadpoolctl import ThreadpoolController
 
 from common.robot_model import step_casadi, wrap_angle
 
-MU, NU, DTHETA = 0, 1, 2
+MU, NU, DTHETA, SIDE_SLIP = 0, 1, 2, 3
+M_DIM = 4
 # The matrices are tiny: a multi-threaded BLAS spends more on waking threads than on the work,
 # and on a loaded machine a 60x60 product can take milliseconds.
 _BLAS = ThreadpoolController()
@@ -45,31 +59,32 @@ class Window:
     compass: np.ndarray  # [N] compass yaw (rad) = yaw + dtheta
     compass_sqrt_w: np.ndarray  # [N]
     controls: np.ndarray  # [N - 1, 2] commanded (v, omega) between node k and k + 1
+    tilt: np.ndarray  # [N - 1] sin(roll) over each step
     dt: np.ndarray  # [N - 1]
     x_prior: np.ndarray  # [3]
-    m_prior: np.ndarray  # [3]
+    m_prior: np.ndarray  # [4]
     sqrt_P_x: np.ndarray  # [3]
-    sqrt_P_m: np.ndarray  # [3]
+    sqrt_P_m: np.ndarray  # [4]
     sqrt_P_q: np.ndarray  # [N - 1, 3] per model step
 
 
 @dataclass
 class Solution:
     states: np.ndarray  # [N, 3]
-    m: np.ndarray  # [3] mu, nu, dtheta (wrapped)
+    m: np.ndarray  # [4] mu, nu, dtheta (wrapped), kappa
     cost: float
     iterations: int
     success: bool
     solve_ms: float
     covariance: np.ndarray  # [6, 6] over (x, y, yaw) of the last node and (mu, nu, dtheta)
-    marginal_var: np.ndarray = field(default=None)  # [N * 3 + 3] diagonal of the inverse Gauss-Newton Hessian
+    marginal_var: np.ndarray = field(default=None)  # [N * 3 + 4] diagonal of the inverse Gauss-Newton Hessian
 
     def state_var(self, k: int) -> np.ndarray:
         return self.marginal_var[3 * k: 3 * k + 3]
 
     @property
     def m_var(self) -> np.ndarray:
-        return self.marginal_var[-3:]
+        return self.marginal_var[-M_DIM:]
 
 
 class NmheProblem:
@@ -77,16 +92,16 @@ class NmheProblem:
 
     One instance evaluates into its own buffers: call it from one thread at a time."""
 
-    def __init__(self, nodes: int, *, max_iter: int = 20, tol: float = 1e-7):
+    def __init__(self, nodes: int, *, max_iter: int = 20, tol: float = 1e-7, max_side_slip: float = 6.0):
         if nodes < 2:
             raise ValueError("an NMHE window needs at least 2 nodes")
         self.nodes = n = nodes
         self.max_iter, self.tol = max_iter, tol
-        self.n_w = 3 * n + 3
+        self.n_w = 3 * n + M_DIM
         self._layout = {
             "gnss": (n, 2), "gnss_sqrt_w": (n, 2), "compass": (n,), "compass_sqrt_w": (n,),
-            "controls": (n - 1, 2), "dt": (n - 1,), "x_prior": (3,), "m_prior": (3,),
-            "sqrt_P_x": (3,), "sqrt_P_m": (3,), "sqrt_P_q": (n - 1, 3),
+            "controls": (n - 1, 2), "tilt": (n - 1,), "dt": (n - 1,), "x_prior": (3,), "m_prior": (M_DIM,),
+            "sqrt_P_x": (3,), "sqrt_P_m": (M_DIM,), "sqrt_P_q": (n - 1, 3),
         }
         self.n_p = sum(int(np.prod(s)) for s in self._layout.values())
         w = ca.SX.sym("w", self.n_w)
@@ -106,8 +121,9 @@ class NmheProblem:
         self._rJ_buffer.set_res(1, memoryview(self._out_Jt))
         self.lbw = np.full(self.n_w, -np.inf)
         self.ubw = np.full(self.n_w, np.inf)
-        self.bounded = np.array([3 * n + MU, 3 * n + NU])
-        self.lbw[self.bounded], self.ubw[self.bounded] = 0.0, 1.0
+        self.bounded = np.array([3 * n + MU, 3 * n + NU, 3 * n + SIDE_SLIP])
+        self.lbw[self.bounded] = 0.0
+        self.ubw[self.bounded] = (1.0, 1.0, max_side_slip)
         self._w, self._p = w, p
         self._diag = np.diag_indices(self.n_w)
         self._ipopt = None
@@ -132,14 +148,14 @@ class NmheProblem:
     def _residual(self, w, d):
         n = self.nodes
         X = ca.reshape(w[: 3 * n], 3, n)  # column k = state k
-        mu, nu, dtheta = w[3 * n + MU], w[3 * n + NU], w[3 * n + DTHETA]
+        mu, nu, dtheta, kappa = (w[3 * n + i] for i in (MU, NU, DTHETA, SIDE_SLIP))
         res = []
         x0_err = X[:, 0] - d["x_prior"]
         res.append(d["sqrt_P_x"] * ca.vertcat(x0_err[0], x0_err[1], _wrap(x0_err[2])))
-        m_err = ca.vertcat(mu, nu, dtheta) - d["m_prior"]
-        res.append(d["sqrt_P_m"] * ca.vertcat(m_err[0], m_err[1], _wrap(m_err[2])))
+        m_err = ca.vertcat(mu, nu, dtheta, kappa) - d["m_prior"]
+        res.append(d["sqrt_P_m"] * ca.vertcat(m_err[0], m_err[1], _wrap(m_err[2]), m_err[3]))
         for k in range(n - 1):
-            pred = step_casadi(X[:, k], d["controls"][k, :].T, mu, nu, d["dt"][k])
+            pred = step_casadi(X[:, k], d["controls"][k, :].T, mu, nu, d["dt"][k], -kappa * d["tilt"][k])
             e = X[:, k + 1] - pred
             res.append(d["sqrt_P_q"][k, :].T * ca.vertcat(e[0], e[1], _wrap(e[2])))
         for k in range(n):
@@ -232,7 +248,7 @@ class NmheProblem:
         return w, r, Jt, self.max_iter, True  # the last iterate still decreased the cost; good enough to use
 
     def _box_step(self, H: np.ndarray, g: np.ndarray, w: np.ndarray):
-        """argmin 0.5 s'Hs + g's subject to the bounds of w + s on mu and nu (exact active set)."""
+        """argmin 0.5 s'Hs + g's subject to the bounds of w + s on mu, nu and kappa (exact active set)."""
         try:
             s = np.linalg.solve(H, -g)
         except np.linalg.LinAlgError:

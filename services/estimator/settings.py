@@ -16,9 +16,12 @@ class NmheSettings(BaseModel):
     solver: Literal["gn", "ipopt"] = "gn"
     max_iter: int = Field(20, ge=1)
     tol: float = Field(1e-7, gt=0, description="Gauss-Newton step norm at which it stops")
-    # P_x: arrival cost on the first state (x, y, yaw); P_m: on (mu, nu, dtheta) against the previous estimate.
+    # P_x: arrival cost on the first state (x, y, yaw); P_m: on (mu, nu, dtheta, kappa) against the previous
+    # estimate. kappa, the side slip (nmhe.py), is the ground's and changes with it; it is barely held, so a
+    # window's fixes decide it: held as tightly as mu (sigma 0.2), it stiffened while the roll stayed
+    # constant (the slide and the offset cannot be told apart then), and the offset took up the slide.
     P_x: tuple[float, float, float] = (100.0, 100.0, 100.0)
-    P_m: tuple[float, float, float] = (25.0, 25.0, 1.0 / 0.01**2)
+    P_m: tuple[float, float, float, float] = (25.0, 25.0, 1.0 / 0.01**2, 1.0 / 5.0**2)
     # P_w: measurement weights (GNSS x, y, compass yaw); P_q: model residual weights (x, y, yaw) per step.
     P_w: tuple[float, float, float] = (1.0 / 0.05**2, 1.0 / 0.05**2, 1.0 / 0.02**2)
     P_q: tuple[float, float, float] = (1.0 / 0.02**2, 1.0 / 0.02**2, 1.0 / 0.01**2)
@@ -38,8 +41,9 @@ class NmheSettings(BaseModel):
     use_gnss_covariance: bool = Field(True, description="weight each fix by its reported covariance instead of P_w")
     # Before the first window has slid, the start state and dtheta are barely known.
     initial_P_x: tuple[float, float, float] = (1.0, 1.0, 1e-4)
-    initial_P_m: tuple[float, float, float] = (1.0, 1.0, 1e-4)
-    initial_m: tuple[float, float, float] = (1.0, 1.0, 0.0)
+    initial_P_m: tuple[float, float, float, float] = (1.0, 1.0, 1e-4, 1.0 / 5.0**2)
+    initial_m: tuple[float, float, float, float] = (1.0, 1.0, 0.0, 0.0)
+    max_side_slip: float = Field(6.0, gt=0, description="upper bound of kappa, the crab angle (rad) per unit sin(roll)")
     min_fixes: int = Field(3, ge=2, description="GNSS fixes a window needs before it is solved")
     # The compass offset is held at initial_m's until the track has shown the heading (horizon.OneWayTrack).
     heading_track_sigmas: float = Field(15.0, gt=0, description="GNSS track, in fix sigmas, driven one way, that shows the heading")

@@ -2,7 +2,8 @@
 
 The truth is integrated at the IMU rate with the shared model (the NMHE integrates at the GNSS
 rate, so there is a discretisation mismatch as on a robot). GNSS gets Gaussian noise, the compass
-gets noise plus a constant offset, the gyro gets noise; roll and pitch are small sinusoids.
+gets noise plus a constant offset, the gyro gets noise; roll and pitch are sinusoids (small by
+default). A patch with a side slip crabs as the NMHE's model says: beta = -side_slip sin(roll).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ class Patch:
     mu: float
     nu: float
     name: str = ""
+    side_slip: float = 0.0
 
 
 @dataclass
@@ -52,10 +54,15 @@ def default_command(t: float) -> tuple[float, float]:
     return float(v), float(omega)
 
 
+def default_attitude(t: float) -> tuple[float, float]:
+    """(roll, pitch): nearly level ground."""
+    return 0.03 * np.sin(0.9 * t), 0.02 * np.sin(1.3 * t)
+
+
 def drive(duration_s: float, patches: list[Patch], *, dtheta: float = 0.4, seed: int = 0,
           gnss_sigma: float = 0.05, compass_sigma: float = 0.02, gyro_sigma: float = 0.01,
           imu_hz: float = 100.0, gnss_hz: float = 10.0, cmd_hz: float = 20.0, command=default_command,
-          start=(0.0, 0.0, 0.0)) -> Streams:
+          attitude=default_attitude, start=(0.0, 0.0, 0.0)) -> Streams:
     rng = np.random.default_rng(seed)
     dt = 1.0 / imu_hz
     steps = int(round(duration_s * imu_hz))
@@ -73,11 +80,11 @@ def drive(duration_s: float, patches: list[Patch], *, dtheta: float = 0.4, seed:
         if k % cmd_every == 0:
             u = np.array(command(t))
             out.cmd.append((t, u[0], u[1]))
-        roll, pitch = 0.03 * np.sin(0.9 * t), 0.02 * np.sin(1.3 * t)
+        roll, pitch = attitude(t)
         gyro = np.array([0.0, 0.0, patch.nu * u[1]]) + gyro_sigma * rng.standard_normal(3)
         compass = float(wrap_angle(state[2] + dtheta + compass_sigma * rng.standard_normal()))
         out.imu.append((t, gyro, roll, pitch, compass))
         if k % gnss_every == 0:
             out.gnss.append((t, state[:2] + gnss_sigma * rng.standard_normal(2), gnss_sigma**2))
-        state = step_numpy(state, u, patch.mu, patch.nu, dt)
+        state = step_numpy(state, u, patch.mu, patch.nu, dt, -patch.side_slip * np.sin(roll))
     return out

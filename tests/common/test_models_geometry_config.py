@@ -21,6 +21,27 @@ def test_robot_model_forms_agree():
         np.testing.assert_allclose(np.array(f(states[i], controls[i], mu[i], nu[i])).ravel(), ref[i], atol=1e-12)
 
 
+def test_the_crab_angle_agrees_in_numpy_and_casadi():
+    rng = np.random.default_rng(2)
+    states, controls = rng.normal(size=(64, 3)), rng.normal(size=(64, 2))
+    mu, nu, crab, dt = rng.uniform(0, 1, 64), rng.uniform(0, 1, 64), rng.uniform(-0.6, 0.6, 64), 0.1
+    ref = rm.step_numpy(states, controls, mu, nu, dt, crab)
+    xs, us, m, n, b = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("mu"), ca.SX.sym("nu"), ca.SX.sym("b")
+    f = ca.Function("f", [xs, us, m, n, b], [rm.step_casadi(xs, us, m, n, dt, b)])
+    for i in range(64):
+        np.testing.assert_allclose(np.array(f(states[i], controls[i], mu[i], nu[i], crab[i])).ravel(), ref[i],
+                                   atol=1e-12)
+
+
+def test_a_crabbing_robot_slides_to_the_same_side_either_way():
+    """Heading +x with a crab angle of -0.3 (sliding to its right, -y), forward and in reverse."""
+    ahead = rm.step_numpy(np.zeros(3), np.array([1.0, 0.0]), 0.5, 1.0, 1.0, -0.3)
+    back = rm.step_numpy(np.zeros(3), np.array([-1.0, 0.0]), 0.5, 1.0, 1.0, -0.3)
+    np.testing.assert_allclose(ahead, [0.5 * np.cos(0.3), -0.5 * np.sin(0.3), 0.0], atol=1e-12)
+    np.testing.assert_allclose(back, [-0.5 * np.cos(0.3), -0.5 * np.sin(0.3), 0.0], atol=1e-12)
+    assert np.hypot(*ahead[:2]) == pytest.approx(0.5)  # mu is the speed along the course
+
+
 def test_model_semantics_stuck_and_free():
     s = rm.rollout_numpy(np.zeros(3), np.tile([1.0, 0.0], (10, 1)), mu=1.0, nu=1.0, dt=0.1)
     np.testing.assert_allclose(s[-1], [1.0, 0.0, 0.0], atol=1e-12)

@@ -6,7 +6,7 @@ import pytest
 
 from common.robot_model import wrap_angle
 from services.estimator.estimator import TractionEstimator
-from services.estimator.nmhe import Solution
+from services.estimator.nmhe import SIDE_SLIP, Solution
 from services.estimator.settings import EstimatorSettings
 from services.estimator.synthetic import Patch, drive
 
@@ -266,3 +266,35 @@ def test_mu_goes_to_zero_while_the_wheels_spin_in_place_and_recovers_once_the_ro
     assert max(math.hypot(r["x"] - r["tx"], r["y"] - r["ty"]) for r in trapped) < 0.2
     moving = [r for r in rows if 27.0 <= r["t"]]
     assert max(abs(r["mu"] - 0.8) for r in moving) < 0.15 and max(abs(r["nu"] - 0.8) for r in moving) < 0.2
+
+
+def test_on_side_slopes_the_side_slip_keeps_the_compass_offset_the_mountings():
+    """Weaving across hills (roll +-0.12 rad) from grass onto mud and snow that slide downhill as the robot
+    drives (crab = -kappa sin(roll), kappa 3 and 2.5). The NMHE learns each ground's kappa and the offset
+    stays within 0.08 (0.061 measured); the paper's model, with no side slip, puts the slide into the
+    offset (0.131)."""
+    slopes = [Patch(0.0, 0.9, 0.85, "grass", side_slip=0.1), Patch(12.0, 0.4, 0.5, "mud", side_slip=3.0),
+              Patch(28.0, 0.65, 0.7, "snow", side_slip=2.5)]
+    streams = drive(40.0, slopes, dtheta=0.5, seed=4, gnss_sigma=0.05,
+                    attitude=lambda t: (0.12 * math.sin(0.3 * t), 0.02 * math.sin(1.3 * t)))
+    est = TractionEstimator(EstimatorSettings())
+    kappa, offset_err = [], []
+    for t, kind, e in streams.events():
+        if kind == "cmd":
+            est.add_command(t, e[1], e[2])
+        elif kind == "imu":
+            est.add_imu(t, e[1], e[2], e[3], e[4])
+            if t > 5.0:
+                offset_err.append(abs(float(wrap_angle(est.snapshot(t).compass_offset - streams.dtheta))))
+        else:
+            _, update = est.add_gnss(t, np.r_[e[1], 0.0], np.eye(3) * e[2])
+            if update.kind == "solved":
+                kappa.append((t, update.estimate.m[SIDE_SLIP]))
+    kappa = np.array(kappa)
+    assert max(offset_err) < 0.08, max(offset_err)
+    assert est.snapshot(40.0).detail["side_slip"] == pytest.approx(kappa[-1, 1], abs=1e-3)  # the operator sees it
+    on_mud = kappa[(kappa[:, 0] > 16.0) & (kappa[:, 0] < 28.0), 1]
+    on_snow = kappa[kappa[:, 0] > 32.0, 1]
+    assert np.median(on_mud) == pytest.approx(3.0, abs=0.5) and np.median(on_snow) == pytest.approx(2.5, abs=0.5)
+    _, rows = run_core(streams, EstimatorSettings(nmhe={"max_side_slip": 1e-9}))
+    assert np.abs(wrap_angle(column(rows, "dtheta", 5.0) - streams.dtheta)).max() > 0.1

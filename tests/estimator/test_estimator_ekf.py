@@ -28,6 +28,33 @@ def test_prediction_uses_mu_times_command_the_gyro_and_the_pitch():
     assert ekf.P[0, 0] > 1e-4  # uncertainty grew
 
 
+def test_on_a_side_slope_the_prediction_crabs_downhill_by_the_nmhes_side_slip():
+    """Roll 0.1 rad (left side up, REP 103) with kappa 2: the course runs -0.2 rad off the heading, and the
+    position's Jacobian is the same model's (a finite difference in yaw and mu)."""
+    roll = math.asin(0.1)
+    ekf = started(mu=0.5)
+    ekf.side_slip = 2.0
+    for k in range(1, 101):
+        ekf.predict(0.01 * k, np.zeros(3), roll, 0.0, 1.0)
+    assert math.atan2(ekf.s[1], ekf.s[0]) == pytest.approx(-0.2, abs=1e-6)
+    assert math.hypot(ekf.s[0], ekf.s[1]) == pytest.approx(0.5, rel=1e-6)  # mu is the speed along the course
+    assert ekf.s[2] == pytest.approx(0.0)
+    for i, h in ((2, 1e-6), (3, 1e-6)):
+        moved = []
+        for sign in (1, -1):
+            e = started(mu=0.5)
+            e.side_slip, e.s[i] = 2.0, e.s[i] + sign * h
+            e.predict(0.1, np.zeros(3), roll, 0.0, 1.0)
+            moved.append(e.s[:2].copy())
+        e = started(mu=0.5)
+        e.side_slip = 2.0
+        e.P = np.eye(6)
+        e.predict(0.1, np.zeros(3), roll, 0.0, 1.0)
+        F_col = (moved[0] - moved[1]) / (2 * h)
+        # P = F F' + Q dt from P = I: column i of F is recovered from P's rows x and y against the others
+        np.testing.assert_allclose(F_col, [e.P[0, i], e.P[1, i]], atol=1e-6)
+
+
 def test_a_delayed_correction_is_measured_against_the_past_state():
     ekf = started(mu=1.0)
     for k in range(1, 51):

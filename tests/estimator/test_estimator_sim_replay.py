@@ -22,16 +22,18 @@ def test_one_noise_draw_meets_the_targets_on_both_lanes_on_level_ground():
 
 
 def test_over_relief_the_traction_targets_hold():
-    """The sim's default worlds have hills. Traction and position meet their targets there too; the compass
-    offset is not asserted: on a side slope a slipping robot slides downhill as it goes (the mixed lane
-    starts on sand across a slope), a side slip the paper's model does not have, so the offset
-    takes it up until the ground levels (README, estimator row)."""
+    """The sim's default worlds have hills, and on a side slope a slipping robot slides downhill as it
+    goes. The NMHE's side slip (kappa) takes the slide, so the compass offset stays near the mounting's:
+    0.055 measured, against 0.096 with the paper's model (no side slip). Most of what is left comes from
+    the mixed lane's start on sand across a slope, where the roll does not yet change and the slide and
+    the offset cannot be told apart."""
     figures = replay_accuracy(EstimatorSettings(), range(1))
     (draw,) = figures["per_seed"]
     assert len(draw["settle_s_each"]) >= 4, draw
     assert draw["mu_abs_err_p50"] <= 0.05, draw
     assert draw["settle_s"] <= 1.5, draw
     assert draw["pos_rmse_m"] <= 1.5 * 0.02, draw
+    assert draw["dtheta_abs_err_max"] <= 0.07, draw
 
 
 def test_the_state_follows_the_ground_over_hills():
