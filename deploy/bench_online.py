@@ -2,7 +2,8 @@
 
 The default world is `drifts`: snowfields with drifts of fresh deep snow, whose look is close to the
 trodden snow the shipped TravNet knows (it reads both at about 0.3) while the robot high-centres in
-it (true mu 0). The bench
+it (true mu 0). `--scenario mudcrust` is the other such world: mud under a dry crust that looks like the
+dirt tracks around it (true mu 0.25 against dirt's 0.96). The bench
 1. measures a model on `--frames` frames rendered at seeded poses of the world (deploy.learn.sim_frames):
    masked MAE against the sim's true mu per ground class, and its mean predicted mu, for the new class
    and for the classes it knew;
@@ -21,7 +22,7 @@ import json
 import time
 from pathlib import Path
 
-NEW_CLASS = {"drifts": "deepsnow"}
+NEW_CLASS = {"drifts": "deepsnow", "mudcrust": "crustedmud"}
 STACK = ["router", "sim", "estimator", "perception", "controller", "learner"]
 
 

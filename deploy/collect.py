@@ -44,7 +44,7 @@ from services.learner.recording import RecordingWriter
 from services.learner.settings import CollectSettings
 from services.sim.terrain import GROUND_CLASSES, make_scenario
 
-HARD_GROUND = ("snow", "mud", "sand", "tallgrass", "deepsnow")
+HARD_GROUND = ("snow", "mud", "sand", "tallgrass", "deepsnow", "crustedmud")
 SOLID = ("tree", "rock", "wall", "building")
 # Share of exploration episodes per kind: mostly low-traction ground (what geometry cannot see), and
 # enough bumps into each kind of obstacle that the network learns them all.
@@ -72,12 +72,14 @@ def _clear(scenario, x: float, y: float, clearance: float) -> bool:
 
 
 def _targets(scenario, kind: str) -> np.ndarray:
-    """World (x, y) of cells of a ground class, of obstacles of a kind, or of points on wall faces."""
+    """World (x, y) of cells of a ground class that no obstacle stands on, of obstacles of a kind, or of
+    points on wall faces."""
     if kind in SOLID:
         points = np.array([(o.x, o.y) for o in scenario.obstacles if o.kind == kind]).reshape(-1, 2)
         return np.concatenate([points, _border_points(scenario)]) if kind == "wall" else points
     rows, cols = np.nonzero(scenario.classes == GROUND_CLASSES.index(kind))
-    return np.stack([scenario.origin + (cols + 0.5) * scenario.cell, scenario.origin + (rows + 0.5) * scenario.cell], -1)
+    points = np.stack([scenario.origin + (cols + 0.5) * scenario.cell, scenario.origin + (rows + 0.5) * scenario.cell], -1)
+    return points[[scenario.terrain_at(float(x), float(y)) == kind for x, y in points]].reshape(-1, 2)
 
 
 def _border_points(scenario, step: float = 1.0) -> np.ndarray:

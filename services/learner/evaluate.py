@@ -25,7 +25,8 @@ from services.learner.dataset import frame_camera, load_manifest, overlay, read_
 from services.learner.labels import camera_of
 from services.learner.train import split_by_recording
 
-TERRAINS = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow", "tree", "rock", "wall", "building")
+TERRAINS = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow", "crustedmud", "tree", "rock", "wall",
+            "building")
 N_BINS = 5
 MAX_AUROC_PIXELS = 400_000
 

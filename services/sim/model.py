@@ -30,6 +30,8 @@ APPEARANCE = {
     "snow": ((0.93, 0.95, 0.98), (0.80, 0.85, 0.92), 0.20),
     "deepsnow": ((0.97, 0.98, 1.00), (0.88, 0.91, 0.96), 0.06),  # fresh, untracked: smoother than "snow"
     "mud": ((0.30, 0.22, 0.14), (0.18, 0.13, 0.09), 0.45),
+    # dried to dirt's colour on top, a little paler, with dark desiccation cracks
+    "crustedmud": ((0.56, 0.44, 0.31), (0.32, 0.24, 0.16), 0.40),
     "sand": ((0.86, 0.76, 0.52), (0.74, 0.64, 0.42), 0.30),
     "tallgrass": ((0.42, 0.52, 0.20), (0.33, 0.42, 0.14), 0.35),
     "tallgrass_blades": ((0.58, 0.66, 0.26), (0.40, 0.50, 0.16), 0.50),

@@ -60,6 +60,9 @@ def default_terrain() -> dict[str, TerrainPhysics]:
         # this robot's wheels (~0.13 m) is already past its 0.06 m clearance: no slip is needed to trap it.
         "deepsnow": TerrainPhysics(friction=0.35, shear_slip=0.38,
                                    deep=DeepLayer(n=1.6, k_c=4370.0, k_phi=196720.0, slip_exponent=0.5)),
+        # A dry crust a few millimetres thick over saturated mud: the wheels break through it at once and
+        # work in the mud beneath, so its traction is mud's. Only its look differs (services/sim/model.py).
+        "crustedmud": TerrainPhysics(friction=0.3, shear_slip=0.38, rolling_resistance=0.27),
     }
 
 

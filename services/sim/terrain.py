@@ -22,27 +22,27 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 # Ground classes (index = value in the class grid), then solid obstacle classes.
-GROUND_CLASSES = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow")
+GROUND_CLASSES = ("grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow", "crustedmud")
 OBSTACLE_CLASSES = ("tree", "rock", "wall", "building")
 CLASS_NAMES = GROUND_CLASSES + OBSTACLE_CLASSES + ("robot",)
 CLASS_ID = {name: i for i, name in enumerate(CLASS_NAMES)}
 NO_CLASS = 255  # sky / nothing in a per-pixel class render
 
-SCENARIOS = ("forest", "snowfield", "urban", "tallgrass", "mixed", "drifts")
+SCENARIOS = ("forest", "snowfield", "urban", "tallgrass", "mixed", "drifts", "mudcrust")
 UNIFORM_PREFIX = "uniform:"  # "uniform:snow": one ground class everywhere (calibration, tests)
 
 # Expected traction (steady speed over commanded, 1 m/s straight) per class: the oracle's mu.
 # Values follow from the physics parameters in settings.TerrainPhysics (see world.py) and are
 # the ones `wayfast bench sim` measures; obstacles are 0, and so is deep snow, where the robot sinks
-# to its belly and stays (world.py).
+# to its belly and stays (world.py). Crusted mud is mud under a dry crust the wheels break through.
 NOMINAL_MU = {"grass": 0.96, "dirt": 0.96, "snow": 0.28, "mud": 0.25, "sand": 0.63, "tallgrass": 0.83, "deepsnow": 0.0,
-              "tree": 0.0, "rock": 0.0, "wall": 0.0, "building": 0.0}
+              "crustedmud": 0.25, "tree": 0.0, "rock": 0.0, "wall": 0.0, "building": 0.0}
 # The same straight up a slope of SLOPE_DEG degrees (`wayfast bench sim`'s slope table).
 SLOPE_DEG = (0.0, 5.0, 10.0, 15.0, 20.0)
 NOMINAL_SLOPE_MU = {"grass": (0.96, 0.96, 0.95, 0.94, 0.93), "dirt": (0.96, 0.96, 0.95, 0.94, 0.93),
                     "snow": (0.28, 0.03, 0.01, 0.0, 0.0), "mud": (0.25, 0.02, 0.01, 0.0, 0.0),
                     "sand": (0.63, 0.40, 0.07, 0.02, 0.01), "tallgrass": (0.83, 0.75, 0.60, 0.13, 0.03),
-                    "deepsnow": (0.0, 0.0, 0.0, 0.0, 0.0)}
+                    "deepsnow": (0.0, 0.0, 0.0, 0.0, 0.0), "crustedmud": (0.25, 0.02, 0.01, 0.0, 0.0)}
 RELIEF_STEP = 0.25  # m between height samples
 RELIEF_SCALE_M = 4.0  # hills and hollows a few metres across
 RELIEF_MAX_SLOPE_DEG = 8.0  # the steepest slope of a generated world: grass and dirt climb 20 degrees
@@ -294,6 +294,12 @@ def make_scenario(name: str, seed: int, size: float = 40.0, cell: float = 1.0,
         _paint(rng, classes, "deepsnow", 0.15, blob)
         _place(rng, obstacles, _tree(rng), int(10 * area), inner, keep_clear)
         _place(rng, obstacles, _rock(rng), int(8 * area), inner, keep_clear)
+    elif name == "mudcrust":  # a farm track after rain: dirt tracks, and mud under a dry crust that looks like them
+        _paint(rng, classes, "dirt", 0.25, blob)
+        _paint(rng, classes, "crustedmud", 0.15, blob)
+        _paint(rng, classes, "mud", 0.05, blob)
+        _place(rng, obstacles, _tree(rng), int(15 * area), inner, keep_clear)
+        _place(rng, obstacles, _rock(rng), int(5 * area), inner, keep_clear)
     elif name == "urban":
         _paint(rng, classes, "sand", 0.08, blob)
         _paint(rng, classes, "mud", 0.05, blob)

@@ -75,8 +75,9 @@ def test_exploration_keeps_every_kind_in_its_share_border_wall_included():
         if plan.kind == "explore:wall":
             walls.append(plan)
     assert sum(explored.values()) == 40
-    assert explored["building"] == explored["deepsnow"] == 0  # mixed worlds have none: the other kinds share their part
-    present = {k: v for k, v in EXPLORE_SHARE.items() if k not in ("building", "deepsnow")}
+    absent = ("building", "deepsnow", "crustedmud")  # mixed worlds have none: the other kinds share their part
+    assert not any(explored[k] for k in absent)
+    present = {k: v for k, v in EXPLORE_SHARE.items() if k not in absent}
     for kind, share in present.items():
         assert abs(explored[kind] - share / sum(present.values()) * 40) <= 2, (kind, explored)
     face = scenario.size / 2 - 0.1

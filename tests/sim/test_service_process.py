@@ -61,7 +61,7 @@ def test_bench_writes_its_json(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     result = json.loads(path.read_text())
-    grounds = {"grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow"}
+    grounds = {"grass", "dirt", "snow", "mud", "sand", "tallgrass", "deepsnow", "crustedmud"}
     assert set(result["traction"]) == grounds | {"tree"}
     assert result["traction"]["grass"] > 0.9 and result["traction"]["snow"] < 0.4 and result["traction"]["tree"] < 0.1
     assert set(result["trapped"]) == set(result["slope"]) == grounds

@@ -23,8 +23,11 @@ def test_scenarios_hold_their_terrain():
     assert any(o.kind == "building" for o in make_scenario("urban", 3).obstacles)
     assert sum(o.kind == "tree" for o in make_scenario("forest", 3).obstacles) > 30
     assert (make_scenario("drifts", 3).classes == GROUND_CLASSES.index("deepsnow")).mean() > 0.1
-    mixed = make_scenario("mixed", 3)  # every class but deep snow, which only the drifts have
-    assert set(np.unique(mixed.classes)) == set(range(len(GROUND_CLASSES))) - {GROUND_CLASSES.index("deepsnow")}
+    crust = make_scenario("mudcrust", 3).classes
+    assert (crust == GROUND_CLASSES.index("crustedmud")).mean() > 0.1 and (crust == GROUND_CLASSES.index("dirt")).mean() > 0.1
+    mixed = make_scenario("mixed", 3)  # every class but deep snow and crusted mud, which only their worlds have
+    unseen = {GROUND_CLASSES.index("deepsnow"), GROUND_CLASSES.index("crustedmud")}
+    assert set(np.unique(mixed.classes)) == set(range(len(GROUND_CLASSES))) - unseen
 
 
 def test_terrain_lookup_and_truth_grid_agree():
