@@ -151,12 +151,21 @@ def plot_curve(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     new = report["new_class"]
-    xs = [0.0] + [p["minutes"] for p in report["curve"] if "mae" in p]
-    ys = [report["before"]["mae_new_class"]] + [p["mae"].get(new) for p in report["curve"] if "mae" in p]
+    measured = [p for p in report["curve"] if "mae" in p]
+    # The running model's MAE holds from one push to the next and to the end of the driving.
+    xs = [0.0] + [p["minutes"] for p in measured] + [report["minutes"]]
+
+    def held(first, values):
+        values = [first] + values
+        return values + values[-1:]
+
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(xs, ys, "o-", label=f"{new}: masked MAE against the true mu")
+    ax.step(xs, held(report["before"]["mae_new_class"], [p["mae"].get(new) for p in measured]), "o-", where="post",
+            markevery=list(range(len(xs) - 1)), label=f"{new}: masked MAE against the true mu")
     for c, v in report["before"]["mae_known"].items():
-        ax.plot(xs, [v] + [p["mae"].get(c) for p in report["curve"] if "mae" in p], ".--", alpha=0.5, label=c)
+        ax.step(xs, held(v, [p["mae"].get(c) for p in measured]), ".--", where="post", alpha=0.5,
+                markevery=list(range(len(xs) - 1)), label=c)
+    ax.set_xlim(0.0, max(xs) * 1.02 or 1.0)
     ax.set_xlabel("sim minutes driven with the learner")
     ax.set_ylabel("masked MAE")
     pushes = report["pushes"]
