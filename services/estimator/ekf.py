@@ -4,10 +4,10 @@ State s = (x, y, yaw, mu, nu, dtheta), the layout of common.messages.State's cov
 pitch come straight from the IMU (the 2.5-D of the paper): they tilt the gyro into a world yaw
 rate and shorten the horizontal travel. Translation is mu times the commanded speed along the
 course, the heading turned by the NMHE's crab angle -kappa sin(roll) (kappa, its side slip, is a
-parameter here, not a state); yaw follows the gyro; mu, nu and dtheta are random walks that only the
-NMHE moves. The NMHE output refers to
-its last GNSS node, a little in the past: its innovation is taken against the filter's state at
-that time (kept in a short history) and the correction is applied to the present state.
+parameter here, not a state); yaw follows the gyro; mu, nu and dtheta are random walks that only
+the NMHE moves. The NMHE output refers to its last GNSS node, a little in the past: its innovation
+is taken against the filter's state at that time (kept in a short history) and the correction is
+applied to the present state.
 """
 from __future__ import annotations
 
