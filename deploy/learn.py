@@ -5,12 +5,14 @@ The learning library (services/learner: recordings, labels, dataset, train, eval
 knows nothing of the sim; collect's missions (deploy/collect.py) and the sim worlds that `eval`
 renders frames of are here, with what drives the whole stack.
 
-Both presets drive in mixed worlds (every ground class, trees and rocks) and, for a quarter of the
-time, in urban ones (walls and buildings, which mixed worlds lack). Presets (all other settings as in
-the paper):
-- paper: 60 + 20 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
-- quick: fits a 2-core CPU in one to two hours: 12 + 4 sim minutes of driving (16-35 wall minutes with
-  sim and estimator on 2 cores; at most 1920 frames at 2 fps), training at 212x120 (half the resolution
+Both presets drive 60 % of the time in mixed worlds (every ground class but deep and crusted ones,
+trees and rocks, over relief), 20 % in urban ones (walls and buildings, which mixed worlds lack) and
+20 % in drifts (deep snow that traps a robot, so labels hold ground that stopped it with no face in
+front). Crusted mud is left out: it is `bench online`'s ground the shipped model has never seen.
+Presets (all other settings as in the paper):
+- paper: 48 + 16 + 16 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
+- quick: fits a 2-core CPU in one to two hours: 12 + 4 + 4 sim minutes of driving (20-45 wall minutes
+  with sim and estimator on 2 cores; at most 2400 frames at 2 fps), training at 212x120 (half the resolution
   each way: 8.8 instead of 34 GFLOP per image and step) for 10 epochs with lr 5e-4 instead of 1e-4
   (few steps from scratch: no ImageNet weights offline), evaluation on 30 frames of each of two sim
   worlds whose seeds were not driven in. The checkpoint still runs at 424x240 (fully convolutional).
@@ -47,7 +49,7 @@ class Drive:
     seeds: tuple[int, ...]
 
 
-DRIVES = (Drive("mixed", 0.75, (1, 2, 3, 4, 5)), Drive("urban", 0.25, (1, 2, 3, 4)))
+DRIVES = (Drive("mixed", 0.6, (1, 2, 3, 4, 5)), Drive("urban", 0.2, (1, 2, 3, 4)), Drive("drifts", 0.2, (1, 2, 3)))
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,7 @@ class Preset:
 
 
 PRESETS = {
-    "quick": Preset(minutes=16.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
+    "quick": Preset(minutes=20.0, epochs=10, width=212, height=120, eval_frames=30, lr=5e-4, driver="teleop"),
     "paper": Preset(minutes=80.0, epochs=50, width=424, height=240, eval_frames=100),
 }
 EVAL_SCENARIO = "mixed"
