@@ -11,8 +11,8 @@ trees and rocks, over relief), 20 % in urban ones (walls and buildings, which mi
 front). Crusted mud is left out: it is `bench online`'s ground the shipped model has never seen.
 Presets (all other settings as in the paper):
 - paper: 48 + 16 + 16 sim minutes of driving, TravNet trained at 424x240 for 50 epochs, batch 16.
-- quick: fits a 2-core CPU in one to two hours: 12 + 4 + 4 sim minutes of driving (20-45 wall minutes
-  with sim and estimator on 2 cores; at most 2400 frames at 2 fps), training at 212x120 (half the resolution
+- quick: fits a 2-core CPU in one to two hours: 12 + 4 + 4 sim minutes of driving (26 wall minutes
+  with sim and estimator on 2 cores on 2026-12-24; at most 2400 frames at 2 fps), training at 212x120 (half the resolution
   each way: 8.8 instead of 34 GFLOP per image and step) for 10 epochs with lr 5e-4 instead of 1e-4
   (few steps from scratch: no ImageNet weights offline), evaluation on 30 frames of each of two sim
   worlds whose seeds were not driven in. The checkpoint still runs at 424x240 (fully convolutional).
