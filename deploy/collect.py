@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 import queue
+import re
 import threading
 import time
 from contextlib import contextmanager
@@ -426,6 +427,20 @@ def stack(profile: str, settings: CollectSettings, log_dir: str, seed: int):
             console.close()
 
 
+RECORDING_NAME = re.compile(r"^(?P<scenario>.+)-s(?P<seed>\d+)-e\d{3}-")
+
+
+def recording_name(scenario: str, seed: int, episode: int, kind: str) -> str:
+    """An episode's recording: `<scenario>-s<seed>-e<episode>-<kind>`, so the name says which world it drove."""
+    return f"{scenario}-s{seed}-e{episode:03d}-{kind.replace(':', '-')}"
+
+
+def recording_world(name: str) -> Optional[tuple[str, int]]:
+    """(scenario, seed) of a recording collect named; None for any other name (an online buffer's, a robot's)."""
+    m = RECORDING_NAME.match(name)
+    return (m["scenario"], int(m["seed"])) if m else None
+
+
 def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", profile: str = "sim") -> list[Path]:
     """Drive `settings.minutes` sim minutes, shared among the worlds of `settings.seeds`; returns the recordings.
 
@@ -477,7 +492,7 @@ def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_fir
             here = None if reset else (watch.state.pose.x, watch.state.pose.y)
             plan = plan_episode(scenario, rng, rng.random() < s.explore_fraction, s.model, origin=here,
                                 explored=explored)
-            path = out / f"{s.scenario}-s{seed}-e{episode:03d}-{plan.kind.replace(':', '-')}.mcap"
+            path = out / f"{recording_name(s.scenario, seed, episode, plan.kind)}.mcap"
             took, frames, reset = run_episode(session, keys, watch, plan, s.scenario, seed, path, s, bar, teleop, reset)
             driven += took
             episode += 1

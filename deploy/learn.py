@@ -282,28 +282,33 @@ def cmd_collect(args) -> int:
     return 0 if paths else 1
 
 
-GROUND_TOLERANCE_M = 0.05  # a labelled point this close to the flat world's ground is ground, not a face
+GROUND_TOLERANCE_M = 0.05  # a labelled point this close to the world's ground is ground, not a face
 
 
 def audit_labels(folder: str | Path, scenario) -> dict:
     """{class: {"pixels", "mean", "histogram"}}: the labels of a dataset's frames that fall on the
-    ground (points within GROUND_TOLERANCE_M of z = 0; faces stand above it), sorted by the world's
-    true ground class under them, found through each frame's estimated pose. The sim's worlds are
-    flat; a pose error moves a label across a class edge, which the figures then show."""
+    ground (points within GROUND_TOLERANCE_M of the world's ground height; faces stand above it),
+    sorted by the world's true ground class under them, found through each frame's estimated pose. A
+    pose error moves a label across a class edge, which the figures then show. Frames from recordings
+    collect made in another world are left out; frames of other names (an online buffer's) are kept."""
     import numpy as np
 
     from common.geometry import pose_to_matrix, transform_points
+    from deploy.collect import recording_world
     from services.learner.dataset import frame_camera, load_manifest, read_frame
     from services.sim.terrain import GROUND_CLASSES
 
     values: dict[str, list] = {}
     for entry in load_manifest(folder)["frames"]:
+        if recording_world(entry.get("recording", "")) not in (None, (scenario.name, scenario.seed)):
+            continue
         frame = read_frame(folder, entry["id"])
         camera, T_base_camera = frame_camera(entry)
         p = entry["pose"]
         T_world_camera = pose_to_matrix(p["x"], p["y"], p["yaw"], p["z"], p["roll"], p["pitch"]) @ T_base_camera
         points = transform_points(T_world_camera, camera.backproject(frame["depth_m"].astype(np.float64)))
-        on_ground = frame["mask"] & (frame["depth_m"] > 0) & (np.abs(points[..., 2]) < GROUND_TOLERANCE_M)
+        above = points[..., 2] - scenario.height_at(points[..., 0], points[..., 1])
+        on_ground = frame["mask"] & (frame["depth_m"] > 0) & (np.abs(above) < GROUND_TOLERANCE_M)
         classes = scenario.terrain_index(points[..., 0], points[..., 1])
         for c in np.unique(classes[on_ground]):
             values.setdefault(GROUND_CLASSES[int(c)], []).append(frame["mu"][on_ground & (classes == c)])

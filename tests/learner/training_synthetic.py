@@ -84,8 +84,8 @@ def straight_run(mu_of_x, duration: float, speed: float = 0.5, state_hz: float =
     return stamps, xs, mus
 
 
-def state(stamp: float, x: float, mu: float, nu: float = 1.0, y: float = 0.0, yaw: float = 0.0) -> State:
-    return State(header=Header(stamp=stamp), pose=Pose3(x=x, y=y, yaw=yaw), v=0.5 * mu, mu=mu, nu=nu,
+def state(stamp: float, x: float, mu: float, nu: float = 1.0, y: float = 0.0, yaw: float = 0.0, z: float = 0.0) -> State:
+    return State(header=Header(stamp=stamp), pose=Pose3(x=x, y=y, z=z, yaw=yaw), v=0.5 * mu, mu=mu, nu=nu,
                  covariance=np.eye(6) * 1e-3)
 
 
