@@ -1,15 +1,16 @@
 """`wayfast bench online`: the online learner on ground the shipped model has never seen.
 
-The default world is `drifts`: snowfields with drifts of fresh deep snow, whose look is close to the
-trodden snow the shipped TravNet knows (it reads both at about 0.3) while the robot high-centres in
-it (true mu 0). `--scenario mudcrust` is the other such world: mud under a dry crust that looks like the
-dirt tracks around it (true mu 0.25 against dirt's 0.96). The bench
+The default world is `mudcrust`: dirt tracks after rain with patches of mud under a dry crust (true mu
+0.25 against dirt's 0.96), pale plates split by dark cracks, a look the shipped TravNet never saw and reads
+as firm ground. `--scenario drifts` is the other such world until TravNet is trained with the drifts:
+snowfields with drifts of fresh deep snow, whose look is close to the trodden snow the shipped model
+knows (it reads both at about 0.3) while the robot high-centres in it (true mu 0). The bench
 1. measures a model on `--frames` frames rendered at seeded poses of the world (deploy.learn.sim_frames):
    masked MAE against the sim's true mu per ground class, and its mean predicted mu, for the new class
    and for the classes it knew;
 2. drives `--missions` missions with the shipped model (worlds seed .. seed + missions - 1, the learner paused);
 3. drives `--minutes` sim minutes with the learner on, as collect's teleop does (errands, and straight
-   across deep snow or into obstacles, a reset after a trap), noting the minutes driven at each push;
+   across hard ground or into obstacles, a reset after a trap), noting the minutes driven at each push;
 4. measures every model the learner pushed (the curve) and drives the same missions with the last one.
 JSON: {"before": {...}, "after": {...}, "pushes", "push_bytes" (sent to perception: patches on the model
 it served), "push_checkpoint_bytes" (the whole files), "minutes", "curve", ...}; a PNG of the new class's
@@ -180,12 +181,13 @@ def plot_curve(report: dict, path: Path) -> None:
 def register(benches) -> None:
     p = benches.add_parser("online", help="the online learner on ground the shipped model never saw: MAE and "
                            "missions before and after M sim minutes of driving with it")
-    p.add_argument("--scenario", default="drifts")
+    p.add_argument("--scenario", default="mudcrust")
     p.add_argument("--new-class", help="the ground class the shipped model never saw (default: the scenario's)")
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--minutes", type=float, default=10.0, help="sim minutes of driving with the learner on")
     p.add_argument("--missions", type=int, default=3, help="missions before and after (worlds seed, seed + 1, ...)")
-    p.add_argument("--frames", type=int, default=20, help="rendered frames each model is measured on")
+    p.add_argument("--frames", type=int, default=40,
+                   help="rendered frames each model is measured on (crusted mud fills few of them)")
     p.add_argument("--time-limit", type=float, default=120.0)
     p.add_argument("--rtf", type=float, default=0.5, help="sim real-time factor of the missions (TravNet's pace)")
     p.add_argument("--learn-rtf", type=float, default=0.5,

@@ -47,6 +47,9 @@ from services.sim.terrain import GROUND_CLASSES, make_scenario
 
 HARD_GROUND = ("snow", "mud", "sand", "tallgrass", "deepsnow", "crustedmud")
 SOLID = ("tree", "rock", "wall", "building")
+# Ground that can hold a robot before it reaches an obstacle (over relief, the uphill to it): a drive
+# into an obstacle approaches over other ground, so that it ends against the face it is meant to label.
+SOFT_GROUND = ("snow", "mud", "sand", "deepsnow", "crustedmud")
 # Share of exploration episodes per kind: mostly low-traction ground (what geometry cannot see), and
 # enough bumps into each kind of obstacle that the network learns them all.
 EXPLORE_SHARE = {**{k: 0.6 / len(HARD_GROUND) for k in HARD_GROUND}, **{k: 0.4 / len(SOLID) for k in SOLID}}
@@ -150,9 +153,22 @@ def _explore_plan(scenario, rng: np.random.Generator, kind: str, origin: Optiona
         gx, gy = tx + beyond * math.cos(heading), ty + beyond * math.sin(heading)
         # Behind the border wall is outside the world: fine for a goal that is never reached.
         inside = kind in SOLID or (abs(gx) < scenario.size / 2 - 1.5 and abs(gy) < scenario.size / 2 - 1.5)
-        if inside and (origin is not None or _clear(scenario, sx, sy, 1.0)):
+        firm = kind not in SOLID or _firm_approach(scenario, (sx, sy), (tx, ty))
+        if inside and firm and (origin is not None or _clear(scenario, sx, sy, 1.0)):
             return EpisodePlan(f"explore:{kind}", "blind", (float(sx), float(sy), float(heading)), (float(gx), float(gy)))
     return None
+
+
+def _firm_approach(scenario, start: tuple[float, float], target: tuple[float, float], step: float = 0.1) -> bool:
+    """No SOFT_GROUND on the straight drive from start until it meets what stands at target."""
+    n = int(math.dist(start, target) / step) + 1
+    for x, y in zip(np.linspace(start[0], target[0], n), np.linspace(start[1], target[1], n)):
+        here = scenario.terrain_at(float(x), float(y))
+        if here in SOLID:
+            return True
+        if here in SOFT_GROUND:
+            return False
+    return True
 
 
 def _near(points: np.ndarray, origin: Optional[tuple[float, float]], lo: float = 3.0, hi: float = 10.0) -> np.ndarray:

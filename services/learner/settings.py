@@ -71,13 +71,15 @@ class OnlineTrainSettings(BaseModel):
     (common/traversability/checkpoint.py, make_patch)."""
 
     trainable: list[Literal["decoder", "head"]] = Field(default_factory=lambda: ["decoder", "head"], min_length=1)
-    steps: int = Field(40, ge=1)
+    steps: int = Field(200, ge=1)  # about 20 s on 2 threads with the features kept
     batch_size: int = Field(8, ge=1)
     replay_share: float = Field(0.25, ge=0, lt=1)  # of each batch, from the replay dataset when there is one
     replay_val_every: int = Field(5, ge=2)  # every this many replay frames is held back, to see what was forgotten
-    # weight of the replay frames' difference from the start model's prediction, at every pixel, in the loss
-    distill: float = Field(3.0, ge=0)
-    lr: float = Field(1e-4, gt=0)
+    # weight of the replay frames' difference from the start model's prediction, at every pixel, in the loss:
+    # held much harder (3), a round could not teach the decoder ground that only its texture tells apart;
+    # what it forgets instead is checked on the replay's held-back frames (LearnerSettings.max_forgetting)
+    distill: float = Field(0.5, ge=0)
+    lr: float = Field(3e-4, gt=0)
     weight_decay: float = Field(1e-5, ge=0)
     feature_cache_mb: float = Field(1024, ge=0)  # frames as the decoder reads them, about 1.3 MB each at 212x120
     width: int = Field(212, ge=16)

@@ -30,8 +30,6 @@ APPEARANCE = {
     "snow": ((0.93, 0.95, 0.98), (0.80, 0.85, 0.92), 0.20),
     "deepsnow": ((0.97, 0.98, 1.00), (0.88, 0.91, 0.96), 0.06),  # fresh, untracked: smoother than "snow"
     "mud": ((0.30, 0.22, 0.14), (0.18, 0.13, 0.09), 0.45),
-    # dried to dirt's colour on top, a little paler, with dark desiccation cracks
-    "crustedmud": ((0.56, 0.44, 0.31), (0.32, 0.24, 0.16), 0.40),
     "sand": ((0.86, 0.76, 0.52), (0.74, 0.64, 0.42), 0.30),
     "tallgrass": ((0.42, 0.52, 0.20), (0.33, 0.42, 0.14), 0.35),
     "tallgrass_blades": ((0.58, 0.66, 0.26), (0.40, 0.50, 0.16), 0.50),
@@ -40,6 +38,11 @@ APPEARANCE = {
     "wall": ((0.72, 0.68, 0.62), (0.60, 0.56, 0.52), 0.15),
     "building": ((0.62, 0.56, 0.50), (0.50, 0.45, 0.40), 0.15),
 }
+# Painted textures (`desiccation_cracks`): mud dried to dirt's colour on top, a little paler, broken into
+# plates by dark cracks where the wet mud shows; plates a few to tens of cm across, as dried mud in the field.
+CRACKED = {"crustedmud": dict(plate_rgb=(0.58, 0.46, 0.33), crack_rgb=(0.22, 0.16, 0.10), plates_per_m=6.0,
+                              crack_width_m=0.015)}
+TEXTURE_PX_PER_M = 256  # painted textures span one metre of ground
 PATCH_THICKNESS = 0.05
 TALLGRASS_CELL = 1.0  # one tuft of blades per this many metres (the renderer draws every geom)
 BORDER_HEIGHT = 1.0
@@ -52,9 +55,42 @@ WHEEL_SOLIMP = "0 0.95 0.01 0.5 2"
 @dataclass
 class BuiltModel:
     xml: str
+    assets: dict[str, bytes]  # files the xml names (painted textures), for MjModel.from_xml_string
     camera: PinholeCamera
     T_base_camera: np.ndarray
     world_geom_classes: np.ndarray  # CLASS_ID of each world-body geom, in MJCF order (= geom id)
+
+
+def desiccation_cracks(plate_rgb, crack_rgb, plates_per_m: float, crack_width_m: float,
+                       px_per_m: int = TEXTURE_PX_PER_M, seed: int = 0) -> np.ndarray:
+    """A seamless one-metre tile of dried mud: Voronoi plates (seeded points on a torus) whose shade
+    varies a little plate to plate, split by cracks of crack_width_m along the cells' edges. A pixel's
+    distance to the edge between its nearest seed p1 and second nearest p2 is (d2^2 - d1^2) / (2 |p2 - p1|)."""
+    rng = np.random.default_rng(seed)
+    n = max(2, int(round(plates_per_m ** 2)))
+    seeds = rng.uniform(0.0, 1.0, (n, 2))
+    tiled = (seeds[None, :, :] + np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], float)[:, None, :]).reshape(-1, 2)
+    u = (np.arange(px_per_m) + 0.5) / px_per_m
+    pixels = np.stack(np.meshgrid(u, u), -1).reshape(-1, 1, 2)
+    d2 = ((pixels - tiled[None]) ** 2).sum(-1)
+    nearest = np.argsort(d2, axis=1)[:, :2]
+    rows = np.arange(len(d2))
+    gap = np.linalg.norm(tiled[nearest[:, 1]] - tiled[nearest[:, 0]], axis=1)
+    to_edge = (d2[rows, nearest[:, 1]] - d2[rows, nearest[:, 0]]) / (2.0 * gap)
+    shade = rng.uniform(0.93, 1.05, n)[nearest[:, 0] % n] * rng.uniform(0.97, 1.03, len(d2))
+    plate = np.clip(np.asarray(plate_rgb)[None, :] * shade[:, None], 0.0, 1.0)
+    crack = to_edge < crack_width_m / 2.0
+    rgb = np.where(crack[:, None], np.asarray(crack_rgb)[None, :], plate)
+    return (rgb.reshape(px_per_m, px_per_m, 3) * 255.0 + 0.5).astype(np.uint8)
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError("could not encode a texture as PNG")
+    return data.tobytes()
 
 
 def _v(values) -> str:
@@ -108,6 +144,12 @@ def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
     for name, (rgb, mark, density) in APPEARANCE.items():
         assets.append(f'<texture name="t_{name}" type="2d" builtin="flat" mark="random" random="{density}" '
                       f'rgb1="{_v(rgb)}" markrgb="{_v(mark)}" width="128" height="128"/>')
+        assets.append(f'<material name="m_{name}" texture="t_{name}" texrepeat="1 1" texuniform="true" '
+                      f'specular="0" shininess="0" reflectance="0"/>')
+    files = {}
+    for name, paint in CRACKED.items():
+        files[f"{name}.png"] = _png(desiccation_cracks(**paint))
+        assets.append(f'<texture name="t_{name}" type="2d" file="{name}.png"/>')
         assets.append(f'<material name="m_{name}" texture="t_{name}" texrepeat="1 1" texuniform="true" '
                       f'specular="0" shininess="0" reflectance="0"/>')
     assets.append('<material name="m_chassis" rgba="0.85 0.35 0.1 1" specular="0.2"/>')
@@ -205,4 +247,4 @@ def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
   <actuator>{actuators}</actuator>
   <sensor><gyro name="gyro" site="imu"/><accelerometer name="accel" site="imu"/></sensor>
 </mujoco>"""
-    return BuiltModel(xml, camera, T_base_camera, np.array(classes, np.uint8))
+    return BuiltModel(xml, files, camera, T_base_camera, np.array(classes, np.uint8))

@@ -171,7 +171,7 @@ class SimWorld:
     def _build(self) -> None:
         s = self.settings
         built = build_mjcf(self.scenario, s)
-        self.model = mujoco.MjModel.from_xml_string(built.xml)
+        self.model = mujoco.MjModel.from_xml_string(built.xml, built.assets)
         self.data = mujoco.MjData(self.model)
         self.camera: PinholeCamera = built.camera
         self.T_base_camera = built.T_base_camera

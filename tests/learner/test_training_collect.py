@@ -15,7 +15,7 @@ from common.testing import connect_zenoh, free_port, listen_zenoh
 from services.learner import recording
 from collections import Counter
 
-from deploy.collect import (EXPLORE_SHARE, HARD_GROUND, SOLID, EpisodeRecorder, header_stamp,
+from deploy.collect import (EXPLORE_SHARE, HARD_GROUND, SOFT_GROUND, SOLID, EpisodeRecorder, header_stamp,
                                                   plan_episode)
 
 from training_synthetic import Scene, frame, state
@@ -203,3 +203,25 @@ def test_learn_glues_build_train_eval_and_ship(tmp_path, monkeypatch):
     # A resume past the dataset stage needs only the dataset, not the recordings it was built from.
     shutil.rmtree(runs)
     assert ln.learn("quick", tmp_path / "work", start="eval", push=False) == 0
+
+
+@pytest.mark.parametrize("name, seed", [("mixed", 1), ("mixed", 2), ("urban", 1)])
+def test_drives_into_obstacles_approach_over_firm_ground(name, seed):
+    """Over relief, mud or snow on the way uphill holds a robot short of the obstacle it was sent to push."""
+    scenario = terrain.make_scenario(name, seed)
+    rng = np.random.default_rng(5)
+    explored = Counter({k: 0 for k in HARD_GROUND})  # solid kinds furthest behind their share: drawn first
+    solid = 0
+    for _ in range(12):
+        plan = plan_episode(scenario, rng, explore=True, explored=explored)
+        target = plan.kind.split(":")[1]
+        if target not in SOLID:
+            continue
+        solid += 1
+        n = int(math.dist(plan.start[:2], plan.goal) / 0.1) + 1
+        for x, y in zip(np.linspace(plan.start[0], plan.goal[0], n), np.linspace(plan.start[1], plan.goal[1], n)):
+            here = scenario.terrain_at(float(x), float(y))
+            if here in SOLID or max(abs(x), abs(y)) > scenario.size / 2 - 0.1:  # met it, or the border wall
+                break
+            assert here not in SOFT_GROUND, (plan, here)
+    assert solid >= 4

@@ -6,6 +6,7 @@ import pytest
 
 from common.geometry import PinholeCamera, camera_mount, transform_points, se3_inverse, world_to_pixels
 from common.messages import Pose3
+from services.sim.model import CRACKED, desiccation_cracks
 from services.sim.settings import SimSettings
 from services.sim.terrain import CLASS_ID, NO_CLASS, Obstacle, make_scenario
 from services.sim.world import SimWorld
@@ -120,3 +121,27 @@ def test_a_new_world_gives_back_the_memory_of_the_last():
     with multiprocessing.get_context("spawn").Pool(1) as pool:
         left_free = pool.apply(_heap_left_free_by_each_reset, (4, 5))
     assert max(left_free) < 5.0, [round(x, 1) for x in left_free]
+
+
+def test_dried_mud_tile_is_seeded_and_seamless():
+    paint = CRACKED["crustedmud"]
+    tile = desiccation_cracks(**paint)
+    assert np.array_equal(tile, desiccation_cracks(**paint))
+    crack = np.all(tile == np.round(np.asarray(paint["crack_rgb"]) * 255), axis=-1)
+    assert 0.03 < crack.mean() < 0.3
+    # cracks run on across the tile's edges as they do between its inner rows and columns
+    for axis in (0, 1):
+        inner = np.mean(np.take(crack, range(1, crack.shape[axis]), axis) == np.take(crack, range(crack.shape[axis] - 1), axis))
+        wrap = np.mean(np.take(crack, 0, axis) == np.take(crack, -1, axis))
+        assert wrap > inner - 0.05
+
+
+@pytest.mark.parametrize("ground, cracked", [("crustedmud", True), ("dirt", False)])
+def test_crusted_mud_is_seen_broken_by_dark_cracks_and_dirt_is_not(ground, cracked):
+    world = SimWorld(make_scenario(f"uniform:{ground}", 0), 0, SimSettings(render=True))
+    try:
+        near = world.rgbd().rgb[-80:].astype(float).mean(-1)  # the ground within ~1.5 m
+    finally:
+        world.close()
+    dark = near < 0.6 * np.median(near)
+    assert (dark.mean() > 0.03) == cracked
