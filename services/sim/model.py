@@ -14,6 +14,7 @@ every step from the patch's class and the wheel's slip, is the contact's.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -73,8 +74,8 @@ def desiccation_cracks(plate_rgb, crack_rgb, plates_per_m: float, crack_width_m:
     u = (np.arange(px_per_m) + 0.5) / px_per_m
     pixels = np.stack(np.meshgrid(u, u), -1).reshape(-1, 1, 2)
     d2 = ((pixels - tiled[None]) ** 2).sum(-1)
-    nearest = np.argsort(d2, axis=1)[:, :2]
     rows = np.arange(len(d2))
+    nearest = np.argpartition(d2, 1, axis=1)[:, :2]  # the two nearest, nearest first
     gap = np.linalg.norm(tiled[nearest[:, 1]] - tiled[nearest[:, 0]], axis=1)
     to_edge = (d2[rows, nearest[:, 1]] - d2[rows, nearest[:, 0]]) / (2.0 * gap)
     shade = rng.uniform(0.93, 1.05, n)[nearest[:, 0] % n] * rng.uniform(0.97, 1.03, len(d2))
@@ -84,12 +85,15 @@ def desiccation_cracks(plate_rgb, crack_rgb, plates_per_m: float, crack_width_m:
     return (rgb.reshape(px_per_m, px_per_m, 3) * 255.0 + 0.5).astype(np.uint8)
 
 
-def _png(rgb: np.ndarray) -> bytes:
+@functools.lru_cache(maxsize=None)
+def painted_png(name: str) -> bytes:
+    """CRACKED[name]'s tile as PNG, painted once per process (a second or so): every new world uses it."""
     import cv2
 
+    rgb = desiccation_cracks(**CRACKED[name])
     ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     if not ok:
-        raise RuntimeError("could not encode a texture as PNG")
+        raise RuntimeError(f"could not encode the {name} texture as PNG")
     return data.tobytes()
 
 
@@ -147,8 +151,8 @@ def build_mjcf(scenario: Scenario, settings: SimSettings) -> BuiltModel:
         assets.append(f'<material name="m_{name}" texture="t_{name}" texrepeat="1 1" texuniform="true" '
                       f'specular="0" shininess="0" reflectance="0"/>')
     files = {}
-    for name, paint in CRACKED.items():
-        files[f"{name}.png"] = _png(desiccation_cracks(**paint))
+    for name in CRACKED:
+        files[f"{name}.png"] = painted_png(name)
         assets.append(f'<texture name="t_{name}" type="2d" file="{name}.png"/>')
         assets.append(f'<material name="m_{name}" texture="t_{name}" texrepeat="1 1" texuniform="true" '
                       f'specular="0" shininess="0" reflectance="0"/>')
