@@ -71,7 +71,7 @@ class OnlineTrainSettings(BaseModel):
     (common/traversability/checkpoint.py, make_patch)."""
 
     trainable: list[Literal["decoder", "head"]] = Field(default_factory=lambda: ["decoder", "head"], min_length=1)
-    steps: int = Field(200, ge=1)  # about 20 s on 2 threads with the features kept
+    steps: int = Field(200, ge=1)
     batch_size: int = Field(8, ge=1)
     replay_share: float = Field(0.25, ge=0, lt=1)  # of each batch, from the replay dataset when there is one
     replay_val_every: int = Field(5, ge=2)  # every this many replay frames is held back, to see what was forgotten
