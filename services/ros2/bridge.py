@@ -3,16 +3,21 @@
 A ROS message becomes one of ours (or nothing yet, for half an RGB-D pair) or is refused with a
 `ConvertError` whose `kind` names the reason. Beyond what the conversions check, the bridge keeps
 the per-topic order of stamps: a stamp earlier than the last one accepted is refused as
-`stamp_backwards` (a reordered or replayed message must not reach the estimator), unless it is
-more than `stamp_reset_s` back, which is a driver or a sim clock that restarted: that is
-accepted and counted as `clock_restart`, as our own sim's episode resets are.
+`stamp_backwards` (a reordered or replayed message must not reach the estimator), unless the clock
+restarted. A restart is seen two ways, and counted as `clock_restart`:
+- `/clock` stepped back, by any amount: as tf2_ros's Buffer takes a backward jump of ROS time as a
+  restart and clears itself, every topic's order starts afresh. A sim that resets its episode a
+  fraction of a second after it started (its world built slowly on a loaded computer) steps back
+  by less than any threshold would tell from a late message.
+- With no `/clock` to say so (a robot on the wall clock, a bag), a stamp more than `stamp_reset_s`
+  back is a driver that restarted.
 """
 from __future__ import annotations
 
 import threading
 from typing import Any, Callable, Optional
 
-from common.messages import CmdVel, Estop, GnssFix, GoalRequest, Imu, RgbdFrame, WheelSpeeds
+from common.messages import Clock, CmdVel, Estop, GnssFix, GoalRequest, Imu, RgbdFrame, WheelSpeeds
 from common.ros2 import convert
 from common.ros2.types import ConvertError
 from services.ros2.settings import Ros2Settings
@@ -33,9 +38,17 @@ class StampOrder:
             self.on_restart(topic)
             del self._last[topic]
 
+    def last(self, topic: str) -> Optional[float]:
+        return self._last.get(topic)
+
     def accept(self, topic: str, stamp: float) -> None:
         """A message of this stamp was passed on (one refused for its content does not move the order)."""
         self._last[topic] = stamp
+
+    def restart_all(self) -> None:
+        for topic in list(self._last):
+            self.on_restart(topic)
+        self._last.clear()
 
 
 class Inbound:
@@ -63,6 +76,18 @@ class Inbound:
         out = convert_fn()
         self.order.accept(topic, stamp)
         return out
+
+    def clock(self, msg: Any) -> Clock:
+        t = convert.stamp_s(msg.clock)
+        if t < 0:
+            raise ConvertError("bad_clock", f"/clock reads {t}")
+        last = self.order.last("clock")
+        if last is not None and t < last:
+            self.order.restart_all()
+        self.order.accept("clock", t)
+        clock = Clock(time=t)
+        clock.header.stamp = t
+        return clock
 
     def gnss(self, msg: Any) -> GnssFix:
         fix, self.datum = self._ordered("gnss", msg, lambda: convert.gnss_from_navsatfix(msg, self.datum))

@@ -68,7 +68,7 @@ class Ros2Bridge:
         self._ros_in(t.estop, "std_msgs/msg/Bool", self.inbound.estop, self._estop.put)  # a Bool has no stamp
         if s.follow_clock:
             self._clock = node.publisher(K.CLOCK, Clock, express=True, drop_when_congested=True)
-            self._ros_in(t.clock, "rosgraph_msgs/msg/Clock", self._clock_of, stamped(self._clock), Qos(reliable=False, depth=1))
+            self._ros_in(t.clock, "rosgraph_msgs/msg/Clock", self.inbound.clock, stamped(self._clock), Qos(reliable=False, depth=1))
 
         cmd_type = "geometry_msgs/msg/TwistStamped" if s.cmd_vel_stamped else "geometry_msgs/msg/Twist"
         self._cmd_pub = self._ros_out(K.CMD_VEL, CmdVel, t.cmd_vel, cmd_type, self._twist)
@@ -130,15 +130,6 @@ class Ros2Bridge:
             self._reject(topic, kind, reason)
 
         self.ros.subscription(topic, ros_type, on_message, on_reject, qos)
-
-    @staticmethod
-    def _clock_of(msg: Any) -> Clock:
-        t = convert.stamp_s(msg.clock)
-        if t < 0:
-            raise ConvertError("bad_clock", f"/clock reads {t}")
-        clock = Clock(time=t)
-        clock.header.stamp = t
-        return clock
 
     def _send_goals(self) -> None:
         """Goal poses go through the same `goal` queryable, with its validation, as the operator's goals;

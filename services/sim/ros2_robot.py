@@ -69,7 +69,9 @@ class Ros2Robot:
         self._info = self.node.publisher(t.camera_info, "sensor_msgs/msg/CameraInfo", SENSOR_QOS)
         self._tf_static = self.node.publisher(t.tf_static, "tf2_msgs/msg/TFMessage", LATCHED_QOS)
         self._joints = self.node.publisher(t.joint_states or "/joint_states", "sensor_msgs/msg/JointState", SENSOR_QOS)
-        self._clock = self.node.publisher(t.clock, "rosgraph_msgs/msg/Clock", Qos(reliable=False, depth=1))
+        # Reliable, so that the step back of an episode reset is never the /clock message dropped: a
+        # subscriber takes it as the restart, and the sensor stamps behind it as the new episode's.
+        self._clock = self.node.publisher(t.clock, "rosgraph_msgs/msg/Clock", Qos(depth=1))
         self._tf_sent_at = -float("inf")
         self._lock = threading.Lock()
         self.gnss, self.imu = RosPut(self._put_gnss), RosPut(self._put_imu)

@@ -182,6 +182,25 @@ def test_every_bad_input_is_counted_logged_once_and_not_passed_on(rig, caplog):
     assert wait_until(lambda: len(got[K.GNSS]) == 1)
 
 
+def test_a_clock_that_steps_back_restarts_every_topics_stamp_order(rig):
+    """A sim reset 0.09 s after it started steps back by less than `stamp_reset_s`: /clock says it
+    restarted, so the next IMU stamp is not a late message. Without /clock stepping back it is."""
+    bridge, robot, probe, got = rig
+    topics = bridge.settings.topics
+    imu_pub = robot.publisher(topics.imu, "sensor_msgs/msg/Imu")
+    clock = robot.publisher(topics.clock, "rosgraph_msgs/msg/Clock")
+    time.sleep(0.5)
+    for publish in (lambda: clock.publish(convert.clock_from_time(0.09)), lambda: imu_pub.publish(imu(0.09)),
+                    lambda: imu_pub.publish(imu(0.05)),  # late: refused
+                    lambda: clock.publish(convert.clock_from_time(0.0)), lambda: imu_pub.publish(imu(0.01))):
+        publish()
+        time.sleep(0.1)  # topics are not ordered with each other
+    assert wait_until(lambda: len(got[K.IMU]) == 2), counters(probe, bridge)
+    assert [m.stamp for m in got[K.IMU].items] == [pytest.approx(0.09), pytest.approx(0.01)]
+    c = counters(probe, bridge)
+    assert c.get(f"rejected/ros2{topics.imu}/stamp_backwards") == 1 and c.get("clock_restart/imu") == 1, c
+
+
 def test_our_outputs_reach_ros2_and_a_stale_cmd_vel_stops_the_robot(rig):
     bridge, robot, probe, got = rig
     topics = bridge.settings.topics

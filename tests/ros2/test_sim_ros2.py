@@ -87,7 +87,7 @@ def test_a_mission_through_ros2_reaches_its_goal(tmp_path):
             assert bridge.get(f"published/{key}", 0) > 0, bridge
         # Only the camera's first frames, before its CameraInfo and /tf_static arrived, may be refused.
         refused = {k: n for k, n in bridge.items() if k.startswith("rejected/")}
-        assert all(k.rsplit("/", 1)[1] in ("no_camera_info", "no_transform") and n <= 3 for k, n in refused.items()), bridge
+        assert all(k.rsplit("/", 1)[1] in ("no_camera_info", "no_transform") and n <= 3 for k, n in refused.items()), (refused, tails(tmp_path))
     finally:
         session.close()
         launcher.stop()
