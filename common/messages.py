@@ -343,6 +343,9 @@ class LearnerRound(Strict):
     parent_masked_mae: Optional[float] = None
     replay_mae: Optional[float] = None  # None: no replay
     parent_replay_mae: Optional[float] = None
+    # how much higher the candidate reads, in mean mu, the replay's held-back pixels the start model reads
+    # impassable (None: no replay)
+    impassable_rise: Optional[float] = None
     kept_back: str = ""  # why a candidate that scored better was not pushed
     frames: int = 0
     val_frames: int = 0

@@ -240,6 +240,8 @@ def print_learner(st) -> None:
         else:
             replay = ("" if r.replay_mae is None else
                       f"; replay {r.replay_mae:.4f} against {r.parent_replay_mae:.4f}")
+            if r.impassable_rise is not None:
+                replay += f", impassable read {r.impassable_rise:+.4f}"
             outcome = f"  -> {r.pushed}" if r.pushed else f"  kept back ({r.kept_back})" if r.kept_back else ""
             print(f"  round at {r.stamp:9.1f} s: candidate {r.masked_mae:.4f} against {r.parent_masked_mae:.4f} "
                   f"on {r.val_frames} held-back frames ({r.frames} trained on){replay}{outcome}")

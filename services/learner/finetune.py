@@ -15,6 +15,10 @@ a robot drove and the faces it pushed against, and the rest of what the start mo
 pixels, a tree's) is kept by matching its prediction there. Every `replay_val_every`-th replay frame is
 never trained on: candidate and running model are scored on those too (plain masked MAE), so the learner
 can refuse a candidate that learnt the new ground by forgetting the old (LearnerSettings.max_forgetting).
+Those labels hold few obstacle pixels (a robot labels a tree only by pushing against it), so what the
+start model knew a robot cannot cross is checked apart: on the same frames, the pixels the start model
+reads below `impassable_mu`, and how much higher the candidate reads them on average
+(LearnerSettings.max_impassable_rise). A decoder that learns a low-mu ground anew drifts exactly there.
 The score is a masked MAE of mu (train.Scores), by default weighted as the loss is: the held-back frames
 are mostly familiar ground, and weighted, what a candidate learnt on the rare ground counts as much as it
 did in training. The candidate's model card keeps both MAEs and names its parent (name and sha256) and
@@ -49,6 +53,10 @@ class Round:
     val_frames: int
     replay_mae: Optional[float] = None  # the candidate's masked MAE on the replay's held-back frames (None: no replay)
     parent_replay_mae: Optional[float] = None
+    # mean mu the candidate reads above the start model on the held-back replay pixels the start model
+    # reads impassable (None: no replay, or no such pixels)
+    impassable_rise: Optional[float] = None
+    parent_impassable_rise: Optional[float] = None
 
 
 @dataclass
@@ -146,6 +154,20 @@ def score(net: TravNet, frames: list[Frame], bin_weights: torch.Tensor, batch_si
     return scores.result()
 
 
+@torch.no_grad()
+def impassable_rise(net: TravNet, frames: list[Frame], held_to: list[torch.Tensor], below: float) -> Optional[float]:
+    """Mean of `net`'s mu minus the teacher's (`held_to`, per frame) over the pixels the teacher reads below
+    `below`; None where there are none."""
+    total, count = 0.0, 0
+    for frame, teacher in zip(frames, held_to):
+        teacher = teacher.float()
+        low = teacher < below
+        if low.any():
+            total += float((decode(net, [frame]) - teacher)[low].sum())
+            count += int(low.sum())
+    return total / count if count else None
+
+
 def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[dict], s: OnlineTrainSettings,
                    replay: Optional[Path] = None, should_stop: Callable[[], bool] = lambda: False,
                    seed: int = 0, features: Optional[FrozenFeatures] = None,
@@ -165,7 +187,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     net.eval()
     features.use(net)
     distilled = s.distill > 0 and replay is not None and s.replay_share > 0
-    teacher_sha = features.hold_to(teacher if teacher is not None else parent) if distilled else None
+    teacher_sha = features.hold_to(teacher if teacher is not None else parent) if replay is not None else None
     train_set = FrameDataset(folder, train_entries, s.width, s.height)
     val = [features.frame(net, FrameDataset(folder, val_entries, s.width, s.height), i) for i in range(len(val_entries))]
     replay_set, replay_val = None, []
@@ -178,6 +200,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         replay_set = FrameDataset(replay, kept, s.width, s.height)
         held_set = FrameDataset(replay, held, s.width, s.height)
         replay_val = [features.frame(net, held_set, i) for i in range(len(held))]
+        held_to = [features.teacher_prediction(held_set, i) for i in range(len(held))]
         histogram = histogram + rebin(manifest["mu_histogram"], s.n_bins)
     weights = lds_weights(histogram, s.n_bins)
     if float(weights @ histogram) <= 0:
@@ -185,6 +208,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     bin_weights = torch.tensor(weights, dtype=torch.float32)
     parent_scores = score(net, val, bin_weights, s.batch_size)
     parent_replay = score(net, replay_val, bin_weights, s.batch_size)["masked_mae"] if replay_val else None
+    parent_rise = impassable_rise(net, replay_val, held_to, s.impassable_mu) if replay_val else None
 
     rng = np.random.default_rng(seed)
     n_replay = int(round(s.batch_size * s.replay_share)) if replay_set is not None and len(replay_set) else 0
@@ -217,11 +241,12 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     net.eval()
     scores = score(net, val, bin_weights, s.batch_size)
     replay_mae = score(net, replay_val, bin_weights, s.batch_size)["masked_mae"] if replay_val else None
+    rise = impassable_rise(net, replay_val, held_to, s.impassable_mu) if replay_val else None
     training_data = {
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],
         "replay": {"dataset": str(replay), "frames": len(replay_set), "held_back": len(replay_val),
-                   "distill": s.distill, "teacher": teacher_sha} if replay_set is not None else None,
+                   "distill": s.distill if distilled else 0.0, "teacher": teacher_sha} if replay_set is not None else None,
         "trained": list(s.trainable), "steps": s.steps, "batch_size": s.batch_size, "replay_per_batch": n_replay, "lr": s.lr,
         "resolution": [s.width, s.height], "augmentation": None, "lds_weights": [round(float(w), 4) for w in weights],
     }
@@ -231,7 +256,10 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     validation = {"masked_mae": scores["masked_mae"], "parent_masked_mae": parent_scores["masked_mae"],
                   "weighted_mae": scores["weighted_mae"], "parent_weighted_mae": parent_scores["weighted_mae"],
                   "replay_masked_mae": replay_mae, "parent_replay_masked_mae": parent_replay,
+                  "replay_impassable_rise": rise, "parent_replay_impassable_rise": parent_rise,
+                  "impassable_mu": s.impassable_mu,
                   "score": s.score, "val_frames": len(val),
                   "held_back": "every frame of the buffer's validation split (recent frames, never trained on)"}
     data = ckpt.to_bytes(net.eval(), training_data, validation, half=s.half)
-    return Round(data, scores[s.score], parent_scores[s.score], s.steps, len(val), replay_mae, parent_replay)
+    return Round(data, scores[s.score], parent_scores[s.score], s.steps, len(val), replay_mae, parent_replay,
+                 rise, parent_rise)

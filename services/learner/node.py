@@ -7,7 +7,8 @@ inputs back. A training thread runs a round (finetune.finetune_round) once the b
 frames, and new ones since the last round, at the service's CPU budget (common/cpu.py: one thread, nice
 19 on 2 to 7 cores, so the robot's own services keep their cores). A candidate that beats the running
 model by `min_improvement` on the held-back frames, and is at most `max_forgetting` worse than the start
-model on the replay's held-back frames (what it knew: obstacles, the ground it was trained on), is pushed
+model on the replay's held-back frames (what it knew: obstacles, the ground it was trained on) and reads
+what the start model held impassable there at most `max_impassable_rise` higher, is pushed
 through `perception/model` as a patch on the model perception serves (only the weights that changed,
 compressed: the decoder's, a few per cent of the file, so a push fits the field link): perception
 rebuilds the file, checks it and swaps it in one step, or refuses and goes on serving the old one.
@@ -158,13 +159,14 @@ class LearnerService:
             self._known_replay = result.parent_replay_mae  # the start model's: forgetting is counted from it
         pushed, kept_back = None, ""
         if result.parent_masked_mae - result.masked_mae >= self.s.min_improvement:
-            kept_back = forgetting(result, self.s.max_forgetting, self._known_replay)
+            kept_back = forgetting(result, self.s.max_forgetting, self._known_replay, self.s.max_impassable_rise)
             if kept_back:
                 self.node.stats.count("candidates/forgetting")
             else:
                 pushed = self._push_candidate(result, generation)
         self._rounds.append(LearnerRound(stamp=now, masked_mae=result.masked_mae, parent_masked_mae=result.parent_masked_mae,
                                          replay_mae=result.replay_mae, parent_replay_mae=result.parent_replay_mae,
+                                         impassable_rise=result.impassable_rise,
                                          kept_back=kept_back, frames=sum(e["split"] == "train" for e in entries),
                                          val_frames=result.val_frames, pushed=pushed))
         self.node.log.info("round: candidate %.4f, running %.4f on %d held-back frames%s", result.masked_mae,
@@ -296,17 +298,21 @@ class LearnerService:
         self._pub.put(self.status(), stamp=self.node.clock.now())
 
 
-def forgetting(result: Round, limit: Optional[float], known: Optional[float] = None) -> str:
+def forgetting(result: Round, limit: Optional[float], known: Optional[float] = None,
+               max_rise: Optional[float] = None) -> str:
     """Why `result` forgot too much of what the start model knew to be pushed, or "". `known`: the start
     model's masked MAE on the replay's held-back frames (default: the running model's), so that pushes
-    one after another cannot each forget a little more."""
+    one after another cannot each forget a little more. `max_rise`: how much higher, on average, the
+    candidate may read what the start model held impassable there (Round.impassable_rise is counted
+    from the start model already)."""
     known = result.parent_replay_mae if known is None else known
-    if limit is None or result.replay_mae is None or known is None:
-        return ""
-    if result.replay_mae - known <= limit:
-        return ""
-    return (f"forgetting: masked MAE {result.replay_mae:.4f} on the replay's held-back frames against "
-            f"{known:.4f} for the start model (at most {limit:g} more allowed)")
+    if limit is not None and result.replay_mae is not None and known is not None and result.replay_mae - known > limit:
+        return (f"forgetting: masked MAE {result.replay_mae:.4f} on the replay's held-back frames against "
+                f"{known:.4f} for the start model (at most {limit:g} more allowed)")
+    if max_rise is not None and result.impassable_rise is not None and result.impassable_rise > max_rise:
+        return (f"forgetting obstacles: reads what the start model held impassable on the replay's held-back "
+                f"frames {result.impassable_rise:+.4f} higher in mean mu (at most {max_rise:g} allowed)")
+    return ""
 
 
 def build(node: Node) -> LearnerService:

@@ -88,6 +88,9 @@ class OnlineTrainSettings(BaseModel):
     # What a candidate is judged on against the running model: the held-back frames' masked MAE, or
     # their weighted MAE, each pixel counted by its label bin's weight as in the loss (train.validate).
     score: Literal["masked_mae", "weighted_mae"] = "weighted_mae"
+    # what the start model reads below this mu is what it knew a robot cannot cross: a tree, a rock, a wall
+    # (LearnerSettings.max_impassable_rise)
+    impassable_mu: float = Field(0.2, gt=0, le=1)
     half: bool = True
 
 
@@ -136,6 +139,11 @@ class LearnerSettings(ServiceSettings):
     # the start model and still be pushed: a better fit to the new ground bought by forgetting obstacles or
     # the ground it knew is not served. None: not checked.
     max_forgetting: Optional[float] = Field(0.02, ge=0)
+    # mean mu a candidate may read above the start model on the replay's held-back pixels the start model
+    # reads impassable (train.impassable_mu). Those pixels are mostly obstacles the replay has no labels
+    # on; held to half the 0.02 a known class may lose, since they are a mean over every obstacle in a
+    # few dozen frames, and one kind of obstacle drifting is diluted there. None: not checked.
+    max_impassable_rise: Optional[float] = Field(0.01, ge=0)
     round_period_s: float = Field(5.0, gt=0)  # wall seconds between checks for a round
     push_timeout_s: float = Field(60.0, gt=0)
     keep_models: int = Field(5, ge=1)  # pushed models kept on disk for rollback

@@ -173,6 +173,38 @@ def test_a_candidate_that_forgets_what_the_replay_holds_back_is_kept_back(tmp_pa
     assert no_replay.replay_mae is None and forgetting(no_replay, 0.02) == ""
 
 
+def test_a_candidate_that_reads_what_the_start_model_held_impassable_higher_is_kept_back(tmp_path):
+    """A start model that reads every pixel near mu 0.05 (its head's bias), as it reads a tree; the
+    candidate learns recent ground at mu 1 with no replay in its batches and reads the replay's
+    held-back pixels higher. Its replay MAE is let through (limit 1), its rise is not."""
+    import torch
+
+    from common.traversability import checkpoint as ckpt
+    from common.traversability.travnet import TravNet
+    from services.learner.finetune import finetune_round
+    from services.learner.node import forgetting
+    from services.learner.settings import OnlineTrainSettings
+
+    torch.manual_seed(0)
+    recent, old = recent_and_old(tmp_path)
+    start = TravNet("rgbd", 1)
+    with torch.no_grad():
+        start.head.bias.fill_(-3.0)
+    s = OnlineTrainSettings(steps=8, batch_size=2, replay_share=0.0, lr=1e-3, width=48, height=32, half=False)
+    result = finetune_round(ckpt.to_bytes(start), "start", recent.folder, recent.entries, s, replay=old.folder)
+    assert abs(result.parent_impassable_rise) < 0.005  # the start model against itself
+    assert result.impassable_rise > 0.05
+    card = ckpt.load_bytes(result.checkpoint)[1]["validation"]
+    assert card["replay_impassable_rise"] == pytest.approx(result.impassable_rise) and card["impassable_mu"] == 0.2
+    why = forgetting(result, 1.0, max_rise=0.01)
+    assert why.startswith("forgetting obstacles") and f"{result.impassable_rise:+.4f}" in why
+    assert forgetting(result, 1.0, max_rise=1.0) == "" and forgetting(result, 1.0) == ""
+    # nothing the start model reads below impassable_mu: nothing to hold
+    high = finetune_round(ckpt.to_bytes(start), "start", recent.folder, recent.entries,
+                          s.model_copy(update={"impassable_mu": 0.001}), replay=old.folder)
+    assert high.impassable_rise is None and forgetting(high, 1.0, max_rise=0.0) == ""
+
+
 def test_frames_as_the_decoder_reads_them_are_kept_within_their_bound_while_the_frozen_weights_stay(tmp_path):
     import torch
 
