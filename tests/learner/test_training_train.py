@@ -83,6 +83,28 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint(tiny_data, tmp_path):
     assert y.shape == (1, 1, 240, 424)
 
 
+def test_the_checkpoint_keeps_the_epoch_with_the_lowest_validation_error(tiny_data, tmp_path):
+    """At lr 1e-3 on the tiny set the validation error falls for four epochs and then rises: the
+    checkpoint holds the fourth epoch's weights and validation, and a resumed run keeps them."""
+    out = tmp_path / "model.pt"
+    s = TrainSettings(epochs=6, batch_size=4, width=64, height=48, lr=1e-3, flip_p=0.0, jitter=0.0, half=False)
+    result = train(tiny_data, out, s, device="cpu", max_steps=3, progress=False, threads=1)
+    maes = [h["val_masked_mae"] for h in result["history"]]
+    best = int(np.argmin(maes))
+    assert best < len(maes) - 1  # else this would not tell the best epoch from the last
+    net, card = ckpt.load(out)
+    assert card["training_data"]["selected_epoch"] == best + 1 and card["training_data"]["epochs"] == 6
+    assert card["validation"]["masked_mae"] == pytest.approx(maes[best]) == result["validation"]["masked_mae"]
+    _, val_entries = split_by_recording(dataset.load_manifest(tiny_data), s.val_fraction, s.seed)
+    loader = torch.utils.data.DataLoader(FrameDataset(tiny_data, val_entries, s.width, s.height), batch_size=4)
+    again = validate(net, loader, torch.device("cpu"), s, torch.full((s.n_bins,), 1.0 / s.n_bins))
+    assert again["masked_mae"] == pytest.approx(maes[best], rel=1e-4)  # the weights are that epoch's
+    train(tiny_data, out, s.model_copy(update={"epochs": 7}), resume=True, device="cpu", max_steps=1,
+          progress=False, threads=1)
+    _, card = ckpt.load(out)
+    assert card["validation"]["masked_mae"] <= maes[best]
+
+
 def test_resume_continues_from_the_saved_epoch(tiny_data, tmp_path):
     out = tmp_path / "model.pt"
     s = TrainSettings(epochs=2, batch_size=4, width=64, height=48, flip_p=0.0, jitter=0.0)
