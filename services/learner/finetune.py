@@ -200,7 +200,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
         replay_set = FrameDataset(replay, kept, s.width, s.height)
         held_set = FrameDataset(replay, held, s.width, s.height)
         replay_val = [features.frame(net, held_set, i) for i in range(len(held))]
-        held_to = [features.teacher_prediction(held_set, i) for i in range(len(held))]
+        held_back_teacher = [features.teacher_prediction(held_set, i) for i in range(len(held))]
         histogram = histogram + rebin(manifest["mu_histogram"], s.n_bins)
     weights = lds_weights(histogram, s.n_bins)
     if float(weights @ histogram) <= 0:
@@ -208,7 +208,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     bin_weights = torch.tensor(weights, dtype=torch.float32)
     parent_scores = score(net, val, bin_weights, s.batch_size)
     parent_replay = score(net, replay_val, bin_weights, s.batch_size)["masked_mae"] if replay_val else None
-    parent_rise = impassable_rise(net, replay_val, held_to, s.impassable_mu) if replay_val else None
+    parent_rise = impassable_rise(net, replay_val, held_back_teacher, s.impassable_mu) if replay_val else None
 
     rng = np.random.default_rng(seed)
     n_replay = int(round(s.batch_size * s.replay_share)) if replay_set is not None and len(replay_set) else 0
@@ -241,7 +241,7 @@ def finetune_round(parent: bytes, parent_name: str, folder: Path, entries: list[
     net.eval()
     scores = score(net, val, bin_weights, s.batch_size)
     replay_mae = score(net, replay_val, bin_weights, s.batch_size)["masked_mae"] if replay_val else None
-    rise = impassable_rise(net, replay_val, held_to, s.impassable_mu) if replay_val else None
+    rise = impassable_rise(net, replay_val, held_back_teacher, s.impassable_mu) if replay_val else None
     training_data = {
         "online": True, "parent": {"name": parent_name, "sha256": sha256(parent)},
         "frames": len(train_set), "frame_ids": [train_entries[0]["id"], train_entries[-1]["id"]],

@@ -199,6 +199,10 @@ def test_a_candidate_that_reads_what_the_start_model_held_impassable_higher_is_k
     why = forgetting(result, 1.0, max_rise=0.01)
     assert why.startswith("forgetting obstacles") and f"{result.impassable_rise:+.4f}" in why
     assert forgetting(result, 1.0, max_rise=1.0) == "" and forgetting(result, 1.0) == ""
+    # and with the replay in its batches, distilled (the service's way), it is measured all the same
+    mixed = finetune_round(ckpt.to_bytes(start), "start", recent.folder, recent.entries,
+                           s.model_copy(update={"replay_share": 0.5, "distill": 0.5}), replay=old.folder)
+    assert mixed.impassable_rise is not None and abs(mixed.parent_impassable_rise) < 0.005
     # nothing the start model reads below impassable_mu: nothing to hold
     high = finetune_round(ckpt.to_bytes(start), "start", recent.folder, recent.entries,
                           s.model_copy(update={"impassable_mu": 0.001}), replay=old.folder)
