@@ -76,6 +76,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--width", type=int, default=424, help="training resolution (the model still runs at 424x240)")
     p.add_argument("--height", type=int, default=240)
+    p.add_argument("--val-width", type=int, default=424, help="validation resolution, by which the epoch kept is chosen")
+    p.add_argument("--val-height", type=int, default=240)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--workers", type=int, default=0, help="data loader processes")
     p.add_argument("--variant", choices=("rgbd", "rgb"), default="rgbd")
@@ -138,7 +140,8 @@ def train_settings(args):
     from services.learner.settings import TrainSettings
 
     return TrainSettings(epochs=args.epochs, batch_size=args.batch_size, width=args.width, height=args.height,
-                         lr=args.lr, workers=args.workers, variant=args.variant, outputs=args.outputs,
+                         val_width=args.val_width, val_height=args.val_height, lr=args.lr, workers=args.workers,
+                         variant=args.variant, outputs=args.outputs,
                          pretrained=args.pretrained, init=checkpoint_path(args.init), half=not args.full_precision,
                          seed=args.seed)
 

@@ -50,6 +50,11 @@ class TrainSettings(BaseModel):
     weight_decay: float = Field(1e-5, ge=0)
     width: int = Field(424, ge=16)  # training resolution; the checkpoint always runs at 424x240
     height: int = Field(240, ge=16)
+    # Validation resolution: the size perception serves the checkpoint at, so the epoch kept is chosen by
+    # the error a robot sees. At the quick preset's 212x120 training size a fine-tune of the shipped model
+    # validated at 0.059 there and 0.143 at 424x240 (2026-12-24).
+    val_width: int = Field(424, ge=16)
+    val_height: int = Field(240, ge=16)
     n_bins: int = Field(5, ge=2)  # label distribution smoothing bins over mu in [0, 1]
     val_fraction: float = Field(0.2, ge=0, lt=1)  # by recording
     variant: Literal["rgbd", "rgb"] = "rgbd"

@@ -11,7 +11,8 @@
 - CPU or CUDA; several GPUs with `torchrun --nproc-per-node N -m deploy.cli train ...` (DDP, one
   DistributedSampler per split; the process group starts only when WORLD_SIZE > 1).
 Training may run at a reduced resolution (the quick preset); the network is fully convolutional
-with a head at the input size, and the checkpoint runs at 424x240 as always.
+with a head at the input size, and the checkpoint runs at 424x240 as always. Validation, and so the
+choice of the epoch kept, is at the served 424x240 (`val_width`, `val_height`) whatever the training size.
 """
 from __future__ import annotations
 
@@ -160,7 +161,7 @@ def curves_path(out: Path) -> Path:
 
 # The checkpoint keeps the epoch with the lowest validation masked MAE, not the last: at the quick preset's
 # few hundred frames the validation error swings from epoch to epoch (0.066 after the sixth epoch, 0.150
-# after the tenth, in `wayfast learn --preset quick` on 2026-12-24), and the last epoch is as likely a low.
+# after the tenth, validated at 212x120 in `wayfast learn --preset quick` on 2026-12-24), and the last epoch is as likely a low.
 SELECT_BY = "val_masked_mae"
 
 
@@ -205,7 +206,7 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
             net, device_ids=[dist_info.local_rank] if dev.type == "cuda" else None)
 
     train_set = FrameDataset(data, train_entries, s.width, s.height, True, s.flip_p, s.jitter, s.seed)
-    val_set = FrameDataset(data, val_entries, s.width, s.height)
+    val_set = FrameDataset(data, val_entries, s.val_width, s.val_height)
     sampler = val_sampler = None
     if dist_info.world > 1:
         from torch.utils.data.distributed import DistributedSampler
@@ -262,7 +263,8 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
                      "labeled_pixels": int(sum(e["labeled_pixels"] for e in train_entries)),
                      "mu_histogram": [int(v) for v in histogram], "lds_weights": [round(float(w), 4) for w in weights_np],
                      "epochs": len(history), "selected_epoch": best["epoch"] if best is not None else None,
-                     "selected_by": SELECT_BY, "resolution": [s.width, s.height], "batch_size": s.batch_size,
+                     "selected_by": SELECT_BY, "resolution": [s.width, s.height],
+                     "val_resolution": [s.val_width, s.val_height], "batch_size": s.batch_size,
                      "lr": s.lr, "weight_decay": s.weight_decay, "init": s.init, "augmentation": {"flip_p": s.flip_p, "jitter": s.jitter},
                      "label_settings": manifest.get("settings", {}).get("labels", {})}
     if dist_info.main:

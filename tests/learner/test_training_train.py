@@ -87,7 +87,8 @@ def test_the_checkpoint_keeps_the_epoch_with_the_lowest_validation_error(tiny_da
     """At lr 1e-3 on the tiny set the validation error falls for four epochs and then rises: the
     checkpoint holds the fourth epoch's weights and validation, and a resumed run keeps them."""
     out = tmp_path / "model.pt"
-    s = TrainSettings(epochs=6, batch_size=4, width=64, height=48, lr=1e-3, flip_p=0.0, jitter=0.0, half=False)
+    s = TrainSettings(epochs=6, batch_size=4, width=64, height=48, val_width=64, val_height=48, lr=1e-3, flip_p=0.0,
+                      jitter=0.0, half=False)
     result = train(tiny_data, out, s, device="cpu", max_steps=3, progress=False, threads=1)
     maes = [h["val_masked_mae"] for h in result["history"]]
     best = int(np.argmin(maes))
@@ -96,13 +97,34 @@ def test_the_checkpoint_keeps_the_epoch_with_the_lowest_validation_error(tiny_da
     assert card["training_data"]["selected_epoch"] == best + 1 and card["training_data"]["epochs"] == 6
     assert card["validation"]["masked_mae"] == pytest.approx(maes[best]) == result["validation"]["masked_mae"]
     _, val_entries = split_by_recording(dataset.load_manifest(tiny_data), s.val_fraction, s.seed)
-    loader = torch.utils.data.DataLoader(FrameDataset(tiny_data, val_entries, s.width, s.height), batch_size=4)
+    loader = torch.utils.data.DataLoader(FrameDataset(tiny_data, val_entries, s.val_width, s.val_height), batch_size=4)
     again = validate(net, loader, torch.device("cpu"), s, torch.full((s.n_bins,), 1.0 / s.n_bins))
     assert again["masked_mae"] == pytest.approx(maes[best], rel=1e-4)  # the weights are that epoch's
     train(tiny_data, out, s.model_copy(update={"epochs": 7}), resume=True, device="cpu", max_steps=1,
           progress=False, threads=1)
     _, card = ckpt.load(out)
     assert card["validation"]["masked_mae"] <= maes[best]
+
+
+def test_validation_is_at_the_served_resolution_whatever_the_training_size(tiny_data, tmp_path):
+    """Trained at 48x32, the checkpoint's validation (and so the epoch it keeps) is the error at the 424x240
+    perception serves it at, not at the training size."""
+    out = tmp_path / "model.pt"
+    s = TrainSettings(epochs=4, batch_size=4, width=48, height=32, lr=1e-3, flip_p=0.0, jitter=0.0, half=False)
+    train(tiny_data, out, s, device="cpu", max_steps=3, progress=False, threads=1)
+    net, card = ckpt.load(out)
+    assert card["training_data"]["resolution"] == [48, 32]
+    assert card["training_data"]["val_resolution"] == [424, 240]
+    _, val_entries = split_by_recording(dataset.load_manifest(tiny_data), s.val_fraction, s.seed)
+    weights = torch.full((s.n_bins,), 1.0 / s.n_bins)
+
+    def mae_at(width, height):
+        loader = torch.utils.data.DataLoader(FrameDataset(tiny_data, val_entries, width, height), batch_size=4)
+        return validate(net, loader, torch.device("cpu"), s, weights)["masked_mae"]
+
+    served, trained = mae_at(424, 240), mae_at(48, 32)
+    assert abs(served - trained) > 1e-3  # else this would not tell the two apart
+    assert card["validation"]["masked_mae"] == pytest.approx(served, rel=1e-4)
 
 
 def test_resume_continues_from_the_saved_epoch(tiny_data, tmp_path):
