@@ -19,7 +19,8 @@ estimate that sits low where the robot stood still from the start (mu is unobser
 moves), or one that dips while the robot crawls on (labeling the ground with such dips once read snow as an obstacle).
 The mu and nu a path pose labels with are the estimate mu_lag_s after it: the estimator fits one
 traction over its window, so what it says at t it learnt over the seconds before (whether a pose is
-stuck is judged on the estimate at the pose, which is what held the robot there).
+stuck is judged on the estimate at the pose, which is what held the robot there). So the path ends
+mu_lag_s before the track does: the poses after that have no estimate of their own yet.
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
 from that ground point (the path keeps going where the depth camera no longer reaches).
 Only `state` (the estimator) is used; never truth.
@@ -248,14 +249,16 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
     t = frame.stamp
     if len(track) < 2 or t < track.start or track.gap_at(t) > settings.max_pose_gap_s:
         return None
-    t_end = min(t + settings.horizon_s, track.end)
+    # A pose less than mu_lag_s before the track's end has no estimate of its own yet: the last one is
+    # of the ground before it (at a recording's end, the drift a robot reached read as the grass it left).
+    t_end = min(t + settings.horizon_s, track.end - settings.mu_lag_s)
     if t_end - t < settings.min_future_s:
         return None
     now = {k: float(v[0]) for k, v in track.sample(np.array([t])).items()}
     stamps = np.arange(t, t_end + 1e-9, settings.pose_step_s)
     path = track.sample(stamps)
     path["t"] = stamps
-    felt = track.sample(np.minimum(stamps + settings.mu_lag_s, track.end))
+    felt = track.sample(stamps + settings.mu_lag_s)
     path["mu_felt"], path["nu_felt"] = felt["mu"], felt["nu"]
     camera = camera_of(frame.camera)
     T_world_base = pose_to_matrix(now["x"], now["y"], now["yaw"], now["z"], now["roll"], now["pitch"])

@@ -162,14 +162,17 @@ def curves_path(out: Path) -> Path:
 # The checkpoint keeps the epoch with the lowest validation masked MAE, not the last: at the quick preset's
 # few hundred frames the validation error swings from epoch to epoch (0.066 after the sixth epoch, 0.150
 # after the tenth, validated at 212x120 in `wayfast learn --preset quick` on 2026-12-24), and the last epoch is as likely a low.
+# A fine-tune's start model is a candidate too (epoch 0): on relief worlds the shipped model validated at
+# 0.0962 and its fine-tune's best epoch at 0.0968 (2026-12-24), and a fine-tune no better than its start
+# should say so rather than ship as new.
 SELECT_BY = "val_masked_mae"
 
 
 def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettings = TrainSettings(),
           resume: bool = False, device: str = "auto", max_steps: Optional[int] = None,
           progress: bool = True, threads: Optional[int] = None) -> dict:
-    """Train and write the checkpoint (the weights of the epoch with the lowest validation masked MAE, and
-    its validation); returns {"history": [...], "validation": {...}, "training_data": {...}}.
+    """Train and write the checkpoint (the weights of the epoch with the lowest validation masked MAE, or of
+    the start model when fine-tuning and no epoch beat it, and that validation); returns {"history": [...], "validation": {...}, "training_data": {...}}.
 
     max_steps caps optimizer steps per epoch (smoke tests)."""
     dist_info = init_distributed()
@@ -193,13 +196,13 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
     net = start_network(s)
     net.to(dev)
     optimizer = torch.optim.Adam(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
-    start_epoch, history, best = 0, [], None
+    start_epoch, history, best, start = 0, [], None, {}
     if resume and state_path(out).exists():
         saved = torch.load(state_path(out), map_location=dev, weights_only=True)
         net.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])
         start_epoch, history = int(saved["epoch"]), json.loads(saved["history"])
-        best = saved.get("best")
+        best, start = saved.get("best"), json.loads(saved.get("start", "{}"))
     model = net
     if dist_info.world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
@@ -219,6 +222,16 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
     train_loader = DataLoader(train_set, shuffle=sampler is None, sampler=sampler, generator=generator,
                               drop_last=len(train_set) > s.batch_size, **loader_args)
     val_loader = DataLoader(val_set, shuffle=False, sampler=val_sampler, **loader_args) if len(val_set) else None
+
+    if s.init and val_loader is not None and start_epoch == 0:
+        val = reduce_metrics(validate(net, val_loader, dev, s, bin_weights), dist_info)
+        start = {"epoch": 0, **{f"val_{k}": v for k, v in val.items()}}
+        best = {"epoch": 0, "model": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}}
+        if dist_info.main:
+            tqdm.write(json.dumps({"start_model": s.init, **start}))
+
+    def kept_record() -> dict:
+        return start if best["epoch"] == 0 else history[best["epoch"] - 1]
 
     for epoch in range(start_epoch, s.epochs):
         train_set.epoch = epoch
@@ -244,18 +257,20 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
         record = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)) if losses else math.nan,
                   "seconds": round(time.time() - t0, 2), **{f"val_{k}": v for k, v in val.items()}}
         history.append(record)
-        if best is None or SELECT_BY not in record or record[SELECT_BY] < history[best["epoch"] - 1].get(SELECT_BY, math.inf):
+        if best is None or SELECT_BY not in record or record[SELECT_BY] < kept_record().get(SELECT_BY, math.inf):
             best = {"epoch": epoch + 1, "model": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}}
         if dist_info.main:
             tqdm.write(json.dumps(record))
             torch.save({"model": net.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch + 1,
-                        "history": json.dumps(history), "best": best}, state_path(out))
+                        "history": json.dumps(history), "best": best, "start": json.dumps(start)}, state_path(out))
             plot_curves(history, curves_path(out))
     if best is not None:
         net.load_state_dict(best["model"])
-        if dist_info.main and best["epoch"] != len(history):
+        if dist_info.main and best["epoch"] == 0:
+            tqdm.write(f"no epoch beat the start model's {SELECT_BY.replace('_', ' ')}: the checkpoint holds it unchanged")
+        elif dist_info.main and best["epoch"] != len(history):
             tqdm.write(f"kept epoch {best['epoch']} of {len(history)}: the lowest {SELECT_BY.replace('_', ' ')}")
-    kept = history[best["epoch"] - 1] if best is not None else {}
+    kept = kept_record() if best is not None else {}
     validation = {k[4:]: v for k, v in kept.items() if k.startswith("val_")}
     training_data = {"dataset": str(data), "frames": len(train_entries), "val_frames": len(val_entries),
                      "recordings": sorted({e["recording"] for e in train_entries}),
@@ -263,7 +278,9 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
                      "labeled_pixels": int(sum(e["labeled_pixels"] for e in train_entries)),
                      "mu_histogram": [int(v) for v in histogram], "lds_weights": [round(float(w), 4) for w in weights_np],
                      "epochs": len(history), "selected_epoch": best["epoch"] if best is not None else None,
-                     "selected_by": SELECT_BY, "resolution": [s.width, s.height],
+                     "selected_by": SELECT_BY,
+                     "start_validation": {k[4:]: v for k, v in start.items() if k.startswith("val_")},
+                     "resolution": [s.width, s.height],
                      "val_resolution": [s.val_width, s.val_height], "batch_size": s.batch_size,
                      "lr": s.lr, "weight_decay": s.weight_decay, "init": s.init, "augmentation": {"flip_p": s.flip_p, "jitter": s.jitter},
                      "label_settings": manifest.get("settings", {}).get("labels", {})}

@@ -81,6 +81,23 @@ def test_an_estimate_that_lags_is_read_that_much_later():
     assert read_at_once[1] < 0.8  # past the patch, the lagging estimate still says patch
 
 
+def test_ground_reached_within_the_lag_of_the_track_end_is_not_labeled():
+    """The robot reaches a low patch half a second before its recording ends; the estimate, a second
+    behind, still says the ground before it. The poses of that last second have no estimate of their own,
+    so the patch is not labeled (read with the last estimate, it would be labeled as firm ground)."""
+    scene = Scene()
+    stamps, xs, mus = straight_run(lambda x: 0.3 if x >= 3.75 else 1.0, duration=8.0)
+    assert 7.4 < stamps[np.argmax(xs >= 3.75)] < 7.6
+    track = track_of(stamps, xs, np.interp(stamps - 1.0, stamps, mus))
+    (uv, vis) = ground_pixels(scene, [(2.0, 0.0), (3.95, 0.0)], 0.0)
+    assert vis.all()
+    px = np.round(uv).astype(int)
+    label = label_frame(frame(scene, 0.0, 0.0), track, ideal(horizon_s=10.0, mu_lag_s=1.0))
+    assert label.mask[px[0, 1], px[0, 0]] and label.mu[px[0, 1], px[0, 0]] == pytest.approx(1.0, abs=0.05)
+    assert not label.mask[px[1, 1], px[1, 0]]
+    assert label.future_s == pytest.approx(7.0, abs=0.05)
+
+
 def test_horizon_limits_the_path(run):
     scene = Scene()
     label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=2.0))

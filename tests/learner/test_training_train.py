@@ -5,7 +5,7 @@ import torch
 
 from common.traversability import checkpoint as ckpt
 from services.learner import dataset
-from services.learner.settings import DatasetSettings, TrainSettings
+from services.learner.settings import DatasetSettings, LabelSettings, TrainSettings
 from services.learner.train import (FrameDataset, lds_weights, masked_l1, split_by_recording, train, validate)
 
 from training_synthetic import Box, Scene, write_recording
@@ -25,7 +25,9 @@ def tiny_data(tmp_path_factory):
         path = root / f"run-{i}.mcap"
         write_recording(path, scene, mu_of_x, duration=6.0, frame_hz=4.0)
         paths.append(path)
-    dataset.build(paths, root / "data", DatasetSettings(min_labeled_pixels=5, preview_frames=0), progress=False)
+    # the synthetic tracks' mu is what the robot felt at each pose: an estimate with no lag
+    settings = DatasetSettings(min_labeled_pixels=5, preview_frames=0, labels=LabelSettings(mu_lag_s=0.0))
+    dataset.build(paths, root / "data", settings, progress=False)
     return root / "data"
 
 
@@ -156,6 +158,25 @@ def test_fine_tuning_starts_from_the_checkpoint_it_names(tiny_data, tmp_path):
     with pytest.raises(ValueError, match="rgbd TravNet"):
         train(tiny_data, tmp_path / "rgb.pt", s.model_copy(update={"init": str(base), "variant": "rgb"}),
               device="cpu", max_steps=1, progress=False, threads=1)
+
+
+def test_a_fine_tune_no_better_than_its_start_keeps_the_start_model(tiny_data, tmp_path):
+    """At lr 0.5 every epoch of the fine-tune is worse than the model it started from: the checkpoint holds
+    the start model's weights and validation, and its card says no epoch was kept."""
+    base = tmp_path / "base.pt"
+    s = TrainSettings(epochs=4, batch_size=4, width=64, height=48, val_width=64, val_height=48, lr=1e-3,
+                      flip_p=0.0, jitter=0.0, half=False)
+    train(tiny_data, base, s, device="cpu", max_steps=3, progress=False, threads=1)
+    tuned = tmp_path / "tuned.pt"
+    result = train(tiny_data, tuned, s.model_copy(update={"init": str(base), "lr": 0.5, "epochs": 2}), device="cpu",
+                   max_steps=3, progress=False, threads=1)
+    start = result["training_data"]["start_validation"]["masked_mae"]
+    assert min(h["val_masked_mae"] for h in result["history"]) > start  # else this would not test the rule
+    (before, base_card), (after, card) = ckpt.load(base), ckpt.load(tuned)
+    assert card["training_data"]["selected_epoch"] == 0
+    assert card["validation"]["masked_mae"] == pytest.approx(start) == pytest.approx(base_card["validation"]["masked_mae"])
+    for name, weight in before.state_dict().items():
+        assert torch.equal(after.state_dict()[name], weight), name
 
 
 @pytest.mark.slow
