@@ -161,10 +161,10 @@ def curves_path(out: Path) -> Path:
 
 # The checkpoint keeps the epoch with the lowest validation masked MAE, not the last: at the quick preset's
 # few hundred frames the validation error swings from epoch to epoch (0.066 after the sixth epoch, 0.150
-# after the tenth, validated at 212x120 in `wayfast learn --preset quick` on 2026-12-24), and the last epoch is as likely a low.
-# A fine-tune's start model is a candidate too (epoch 0): on relief worlds the shipped model validated at
-# 0.0962 and its fine-tune's best epoch at 0.0968 (2026-12-24), and a fine-tune no better than its start
-# should say so rather than ship as new.
+# after the tenth, validated at 212x120 in `wayfast learn --preset quick` on 2026-12-24), and the last
+# epoch is as likely a low. A fine-tune's start model is a candidate too (epoch 0): on relief worlds the
+# shipped model validated at 0.0947 and its fine-tune at 0.106, 0.098, 0.094 and 0.139 after each epoch
+# (`wayfast learn --init default --epochs 4`, 2026-12-24), so a fine-tune can be no better than its start.
 SELECT_BY = "val_masked_mae"
 
 
@@ -172,7 +172,8 @@ def train(data: str | os.PathLike, out: str | os.PathLike, settings: TrainSettin
           resume: bool = False, device: str = "auto", max_steps: Optional[int] = None,
           progress: bool = True, threads: Optional[int] = None) -> dict:
     """Train and write the checkpoint (the weights of the epoch with the lowest validation masked MAE, or of
-    the start model when fine-tuning and no epoch beat it, and that validation); returns {"history": [...], "validation": {...}, "training_data": {...}}.
+    the start model when fine-tuning and no epoch beat it, and that validation); returns
+    {"history": [...], "validation": {...}, "training_data": {...}}.
 
     max_steps caps optimizer steps per epoch (smoke tests)."""
     dist_info = init_distributed()
