@@ -86,8 +86,9 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint(tiny_data, tmp_path):
 
 
 def test_the_checkpoint_keeps_the_epoch_with_the_lowest_validation_error(tiny_data, tmp_path):
-    """At lr 1e-3 on the tiny set the validation error falls for four epochs and then rises: the
-    checkpoint holds the fourth epoch's weights and validation, and a resumed run keeps them."""
+    """At lr 1e-3 on the tiny set the validation error is lowest after the fifth of six epochs (0.121,
+    against 0.165 after the sixth): the checkpoint holds that epoch's weights and validation, and a
+    resumed run keeps them."""
     out = tmp_path / "model.pt"
     s = TrainSettings(epochs=6, batch_size=4, width=64, height=48, val_width=64, val_height=48, lr=1e-3, flip_p=0.0,
                       jitter=0.0, half=False)
