@@ -6,8 +6,9 @@ track run on) and alternate between
 - errands: a random goal 6-15 m away, and
 - exploration, as a person with a joystick would: straight across a nearby patch of snow, mud, sand,
   tall grass or deep snow, or into an obstacle (tree, rock, wall or building), the border wall included (recorded pushing against it, then
-  backing off unrecorded); every kind keeps its share of exploration (EXPLORE_SHARE). A robot trapped
-  in deep snow stays there: the next episode resets the sim instead.
+  backing off unrecorded); every kind keeps its share of exploration (EXPLORE_SHARE, or as
+  CollectSettings.explore_share sets some kinds' shares). A robot trapped in deep snow stays there: the
+  next episode resets the sim instead.
 Driver `controller`: MPPI drives (errands with the geometric or blind model, exploration with blind,
 so it goes through patches instead of around them); `teleop`: collect itself steers straight at
 each goal from the estimator's pose; `auto`: the controller when it is up.
@@ -94,26 +95,43 @@ def _border_points(scenario, step: float = 1.0) -> np.ndarray:
     return np.concatenate([np.stack(xy, -1) for xy in ((side, t), (-side, t), (t, side), (t, -side))])
 
 
-def pick_kind(kinds: list[str], explored: Optional[Counter], rng: np.random.Generator) -> str:
-    """The kind furthest behind its EXPLORE_SHARE of the exploration so far (ties at random); without a
-    history, a draw by share."""
-    share = np.array([EXPLORE_SHARE[k] for k in kinds])
+def explore_shares(overrides: dict[str, float]) -> dict[str, float]:
+    """EXPLORE_SHARE with some kinds' shares set (CollectSettings.explore_share); the other kinds split
+    what is left in their default proportions."""
+    unknown = sorted(set(overrides) - set(EXPLORE_SHARE))
+    if unknown:
+        raise ValueError(f"explore share for unknown kind(s) {', '.join(unknown)}; kinds: {', '.join(EXPLORE_SHARE)}")
+    bad = {k: v for k, v in overrides.items() if not 0.0 <= v <= 1.0}
+    if bad or sum(overrides.values()) > 1.0 + 1e-9:
+        raise ValueError(f"explore shares must each be in [0, 1] and sum to at most 1, got {overrides}")
+    rest = {k: v for k, v in EXPLORE_SHARE.items() if k not in overrides}
+    left = 1.0 - sum(overrides.values())
+    return {**{k: v * left / sum(rest.values()) for k, v in rest.items()}, **overrides}
+
+
+def pick_kind(kinds: list[str], explored: Optional[Counter], rng: np.random.Generator,
+              shares: dict[str, float] = EXPLORE_SHARE) -> str:
+    """The kind furthest behind its share of the exploration so far (ties at random); without a
+    history, a draw by share. A kind whose share is 0 is picked only when no other is there."""
+    pool = [k for k in kinds if shares[k] > 0] or kinds
+    share = np.array([shares[k] or 1.0 for k in pool])
     if explored is None:
-        return kinds[int(rng.choice(len(kinds), p=share / share.sum()))]
-    deficit = share * (sum(explored.values()) + 1) - np.array([explored[k] for k in kinds])
-    return kinds[int(rng.choice(np.flatnonzero(deficit >= deficit.max() - 1e-9)))]
+        return pool[int(rng.choice(len(pool), p=share / share.sum()))]
+    deficit = share * (sum(explored.values()) + 1) - np.array([explored[k] for k in pool])
+    return pool[int(rng.choice(np.flatnonzero(deficit >= deficit.max() - 1e-9)))]
 
 
 def plan_episode(scenario, rng: np.random.Generator, explore: bool, errand_model: str = "geometric",
                  origin: Optional[tuple[float, float]] = None, explored: Optional[Counter] = None,
-                 tries: int = 400) -> EpisodePlan:
+                 tries: int = 400, shares: dict[str, float] = EXPLORE_SHARE) -> EpisodePlan:
     """Start and goal for one episode (exploration aims straight across a hard patch or into an obstacle).
 
     origin: where the robot is; the episode then starts there (no reset) and aims at something near it.
-    explored: exploration episodes so far per kind, updated here; it keeps every kind in its share."""
+    explored: exploration episodes so far per kind, updated here; it keeps every kind in its share
+    (`shares`, from explore_shares)."""
     kinds = [k for k in HARD_GROUND + SOLID if len(_near(_targets(scenario, k), origin))] if explore else []
     while kinds:
-        kind = pick_kind(kinds, explored, rng)
+        kind = pick_kind(kinds, explored, rng, shares)
         plan = _explore_plan(scenario, rng, kind, origin, tries)
         if plan is not None:
             if explored is not None:
@@ -465,6 +483,7 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = settings
+    shares = explore_shares(s.explore_share)
     rng = np.random.default_rng(s.seed)
     paths: list[Path] = []
     per_world = s.minutes * 60.0 / len(s.seeds)
@@ -473,7 +492,8 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
     try:
         for seed in s.seeds:
             with stack(profile, s, log_dir, seed) as (client, ours):
-                episode = drive_world(client, s, seed, per_world, not ours, rng, out, paths, bar, episode, explored)
+                episode = drive_world(client, s, seed, per_world, not ours, rng, out, paths, bar, episode, explored,
+                                      shares)
     finally:
         bar.close()
     return paths
@@ -481,7 +501,7 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
 
 def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_first: bool,
                 rng: np.random.Generator, out: Path, paths: list[Path], bar: tqdm, episode: int,
-                explored: Counter) -> int:
+                explored: Counter, shares: dict[str, float]) -> int:
     from deploy.mission import wait_for_services
 
     session = open_session(client.zenoh)
@@ -507,7 +527,7 @@ def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_fir
         while driven < seconds:
             here = None if reset else (watch.state.pose.x, watch.state.pose.y)
             plan = plan_episode(scenario, rng, rng.random() < s.explore_fraction, s.model, origin=here,
-                                explored=explored)
+                                explored=explored, shares=shares)
             path = out / f"{recording_name(s.scenario, seed, episode, plan.kind)}.mcap"
             took, frames, reset = run_episode(session, keys, watch, plan, s.scenario, seed, path, s, bar, teleop, reset)
             driven += took

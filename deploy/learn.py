@@ -212,6 +212,9 @@ def register(commands, benches) -> None:
     collect.add_argument("--episode-s", type=float, default=d.episode_s, help="sim seconds per episode")
     collect.add_argument("--explore", type=float, default=d.explore_fraction,
                          help="fraction of episodes aimed across hard terrain or into obstacles")
+    collect.add_argument("--explore-share", type=parse_shares, default=d.explore_share, metavar="KIND=SHARE,...",
+                         help="share of the exploration aimed at these kinds (e.g. deepsnow=0.6); the other "
+                         "kinds split the rest in their default proportions")
     collect.add_argument("--model", choices=("geometric", "blind"), default=d.model)
     collect.add_argument("--driver", choices=("auto", "controller", "teleop"), default=d.driver,
                          help="controller: MPPI to each goal; teleop: steer straight at it; auto: MPPI if up")
@@ -270,13 +273,31 @@ def register(commands, benches) -> None:
     learn.set_defaults(func=cmd_learn)
 
 
+def parse_shares(text: str) -> dict[str, float]:
+    """"deepsnow=0.6,crustedmud=0.1" -> {"deepsnow": 0.6, "crustedmud": 0.1}, checked against the kinds."""
+    from deploy.collect import explore_shares
+
+    shares = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        kind, _, value = item.partition("=")
+        try:
+            shares[kind.strip()] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected KIND=SHARE, got {item!r}") from None
+    try:
+        explore_shares(shares)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return shares
+
+
 def cmd_collect(args) -> int:
     from deploy.collect import collect
 
     settings = CollectSettings(scenario=args.scenario, minutes=args.minutes,
                                seeds=[int(s) for s in args.seeds.split(",") if s.strip()], episode_s=args.episode_s,
-                               explore_fraction=args.explore, model=args.model, driver=args.driver,
-                               realtime_factor=args.realtime_factor)
+                               explore_fraction=args.explore, explore_share=args.explore_share, model=args.model,
+                               driver=args.driver, realtime_factor=args.realtime_factor)
     paths = collect(settings, args.out, log_dir=args.log_dir)
     print(f"{len(paths)} recording(s) in {args.out}")
     return 0 if paths else 1

@@ -105,6 +105,9 @@ class CollectSettings(BaseModel):
     seeds: list[int] = Field(default_factory=lambda: [1, 2, 3, 4, 5])  # worlds driven in; eval uses others
     episode_s: float = Field(60.0, gt=0)  # sim seconds per episode before the next goal
     explore_fraction: float = Field(0.6, ge=0, le=1)  # episodes aimed straight across hard terrain
+    # {kind: share} of the exploration episodes, e.g. {"deepsnow": 0.7} to learn a class the default
+    # shares (deploy.collect.EXPLORE_SHARE) leave rare; the other kinds split the rest in their proportions
+    explore_share: dict[str, float] = Field(default_factory=dict)
     model: Literal["geometric", "blind"] = "geometric"
     # controller: MPPI drives (errands with `model`, exploration with blind); teleop: collect steers
     # straight at the goal from the estimator's pose, as a person with a joystick; auto: controller if up

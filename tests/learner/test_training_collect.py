@@ -1,6 +1,8 @@
 """Collection parts: exploration plans cross hard terrain, the recorder thins frames and never records
 truth (real Zenoh on loopback), and a trained checkpoint is pushed to a real perception node."""
+import argparse
 import math
+import re
 import shutil
 import time
 
@@ -15,8 +17,9 @@ from common.testing import connect_zenoh, free_port, listen_zenoh
 from services.learner import recording
 from collections import Counter
 
-from deploy.collect import (EXPLORE_SHARE, HARD_GROUND, SOFT_GROUND, SOLID, EpisodeRecorder, header_stamp,
-                                                  plan_episode)
+from deploy.collect import (EXPLORE_SHARE, HARD_GROUND, SOFT_GROUND, SOLID, EpisodeRecorder, explore_shares,
+                            header_stamp, plan_episode)
+from deploy.learn import parse_shares
 
 from training_synthetic import Scene, frame, state
 
@@ -84,6 +87,39 @@ def test_exploration_keeps_every_kind_in_its_share_border_wall_included():
     for plan in walls:  # aimed through the border's inner face, the goal out of reach behind it
         assert max(abs(plan.goal[0]), abs(plan.goal[1])) > face
         assert math.dist(plan.start[:2], plan.goal) <= 10.0 + 2.0 + 1e-6
+
+
+def test_an_explore_share_sets_its_kinds_part_and_the_others_split_the_rest():
+    shares = explore_shares({"deepsnow": 0.7})
+    assert shares["deepsnow"] == 0.7 and abs(sum(shares.values()) - 1.0) < 1e-9
+    assert shares["tree"] / shares["snow"] == pytest.approx(EXPLORE_SHARE["tree"] / EXPLORE_SHARE["snow"])
+    scenario = terrain.make_scenario("drifts", 1)
+    rng = np.random.default_rng(5)
+    explored = Counter()
+    for _ in range(30):
+        plan = plan_episode(scenario, rng, explore=True, explored=explored, shares=shares)
+        assert aims_at(scenario, plan, plan.kind.split(":")[1]), plan
+    # drifts worlds hold deep snow, snow, trees, rocks and the border wall: deep snow takes 0.7 of 30
+    assert abs(explored["deepsnow"] - 21) <= 1, explored
+    assert sum(explored.values()) == 30
+
+
+def test_a_zero_share_leaves_its_kind_out_while_others_are_there():
+    shares = explore_shares({"tree": 0.0, "rock": 0.0})
+    scenario = terrain.make_scenario("mixed", 1)
+    rng = np.random.default_rng(6)
+    explored = Counter()
+    for _ in range(20):
+        plan_episode(scenario, rng, explore=True, explored=explored, shares=shares)
+    assert not explored["tree"] and not explored["rock"] and sum(explored.values()) == 20, explored
+
+
+@pytest.mark.parametrize("text, error", [("snowman=0.5", "unknown kind"), ("deepsnow=1.5", "in [0, 1]"),
+                                         ("deepsnow=0.7,snow=0.5", "sum to at most 1"), ("deepsnow", "KIND=SHARE")])
+def test_a_bad_explore_share_is_refused_with_what_is_wrong(text, error):
+    with pytest.raises(argparse.ArgumentTypeError, match=re.escape(error)):
+        parse_shares(text)
+    assert parse_shares("deepsnow=0.6, crustedmud=0.1") == {"deepsnow": 0.6, "crustedmud": 0.1}
 
 
 def test_urban_exploration_pushes_into_buildings_and_walls():
