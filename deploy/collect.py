@@ -483,7 +483,6 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = settings
-    shares = explore_shares(s.explore_share)
     rng = np.random.default_rng(s.seed)
     paths: list[Path] = []
     per_world = s.minutes * 60.0 / len(s.seeds)
@@ -492,8 +491,7 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
     try:
         for seed in s.seeds:
             with stack(profile, s, log_dir, seed) as (client, ours):
-                episode = drive_world(client, s, seed, per_world, not ours, rng, out, paths, bar, episode, explored,
-                                      shares)
+                episode = drive_world(client, s, seed, per_world, not ours, rng, out, paths, bar, episode, explored)
     finally:
         bar.close()
     return paths
@@ -501,9 +499,10 @@ def collect(settings: CollectSettings, out: str | Path, log_dir: str = "logs", p
 
 def drive_world(client, s: CollectSettings, seed: int, seconds: float, reset_first: bool,
                 rng: np.random.Generator, out: Path, paths: list[Path], bar: tqdm, episode: int,
-                explored: Counter, shares: dict[str, float]) -> int:
+                explored: Counter) -> int:
     from deploy.mission import wait_for_services
 
+    shares = explore_shares(s.explore_share)
     session = open_session(client.zenoh)
     keys = K.Keys(client.robot)
     watch = SimClockWatch(session, keys)
