@@ -58,7 +58,7 @@ def missions(session, keys, scenario: str, seeds: list[int], model: str, limit: 
     results = [run_mission(session, keys, scenario, s, model, time_limit_s=limit, progress=lambda _: None,
                            realtime_factor=rtf) for s in seeds]
     ok = [r for r in results if r.success]
-    return {"success_rate": len(ok) / len(results), "time_s": float(np.mean([r.time_s for r in ok])) if ok else None,
+    return {"success_rate": len(ok) / len(results) if results else None, "time_s": float(np.mean([r.time_s for r in ok])) if ok else None,
             "outcomes": [r.outcome for r in results]}
 
 
@@ -82,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
     from deploy.mission import stack_on_free_port, wait_for_services
     from services.learner.settings import CollectSettings
 
+    if args.missions < 0 or args.minutes <= 0 or args.frames < 1:
+        raise SystemExit("--missions must be >= 0, --minutes > 0 and --frames >= 1")
     new = args.new_class or NEW_CLASS.get(args.scenario)
     if new is None:
         raise SystemExit(f"no new class known for {args.scenario}: name one with --new-class")
@@ -185,7 +187,8 @@ def register(benches) -> None:
     p.add_argument("--new-class", help="the ground class the shipped model never saw (default: the scenario's)")
     p.add_argument("--seed", type=int, default=100)
     p.add_argument("--minutes", type=float, default=10.0, help="sim minutes of driving with the learner on")
-    p.add_argument("--missions", type=int, default=3, help="missions before and after (worlds seed, seed + 1, ...)")
+    p.add_argument("--missions", type=int, default=3,
+                   help="missions before and after (worlds seed, seed + 1, ...); 0: the learner's curve alone")
     p.add_argument("--frames", type=int, default=40,
                    help="rendered frames each model is measured on (crusted mud fills few of them)")
     p.add_argument("--time-limit", type=float, default=120.0)
