@@ -24,6 +24,9 @@ def register(commands, benches) -> None:
     build.add_argument("--horizon", type=float, default=8.0, help="seconds of future path per frame")
     build.add_argument("--mu-lag", type=float, default=LabelSettings().mu_lag_s,
                        help="seconds the estimator's mu runs behind the robot (`wayfast audit-lag` in the sim)")
+    build.add_argument("--spread-radius", type=float, default=LabelSettings().spread_radius_m,
+                       help="m: spread a held robot's ground label over the image segment it lies in, this far "
+                            "from where it was held (0: off)")
     build.add_argument("--append", action="store_true",
                        help="add to the dataset in OUT (same settings); recordings it holds are not labeled again")
     build.add_argument("--quiet", action="store_true")
@@ -122,7 +125,8 @@ def cmd_dataset_build(args) -> int:
     if missing:
         print(f"no such recording: {', '.join(missing)}")
         return 2
-    settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon, mu_lag_s=args.mu_lag))
+    settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon, mu_lag_s=args.mu_lag,
+                                                                          spread_radius_m=args.spread_radius))
     try:
         m = build(paths, args.out, settings, progress=not args.quiet, append=args.append,
                   load=args.load or recording.load)

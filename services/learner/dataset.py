@@ -168,7 +168,8 @@ def build(paths: Iterable[str | os.PathLike], out: str | os.PathLike,
     paths = [Path(p) for p in paths]
     if append and (out / MANIFEST).exists():
         old = load_manifest(out)
-        if old["settings"] != settings.model_dump():
+        # read through the settings class: a dataset built before a setting existed had its default
+        if DatasetSettings.model_validate(old["settings"]).model_dump() != settings.model_dump():
             raise ValueError(f"{out} was built with other settings ({old['settings']}); build a new dataset")
         entries, unreadable = old["frames"], old.get("unreadable", {})
         skipped = {k: skipped[k] + old["skipped"].get(k, 0) for k in skipped}

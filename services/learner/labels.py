@@ -23,6 +23,12 @@ stuck is judged on the estimate at the pose, which is what held the robot there)
 mu_lag_s before the track does: the poses after that have no estimate of their own yet.
 Pixels without a return whose ray meets the path's ground beyond the sensor's range are labeled
 from that ground point (the path keeps going where the depth camera no longer reaches).
+A held robot drives only the edge of what held it (a drift traps it within a second), while its
+camera saw the whole of it ahead: with spread_radius_m > 0 that ground label spreads over the image segment it lies in
+(Felzenszwalb and Huttenlocher, "Efficient graph-based image segmentation", IJCV 2004), up to
+spread_radius_m from where the robot was held, as Wild Visual Navigation (Frey et al., RSS 2023) spreads
+its footprint labels over superpixels. A segment the moving robot also labeled firm is not spread: held
+ground must be spread_min_share of its labels.
 Only `state` (the estimator) is used; never truth.
 """
 from __future__ import annotations
@@ -32,6 +38,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from skimage.segmentation import felzenszwalb
 
 from common.geometry import PinholeCamera, pixels_to_ground, pose_to_matrix, transform_points
 from common.messages import CameraInfo, RgbdFrame, State
@@ -281,7 +288,7 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
     else:
         usable = returned
     swept = sweep(path, settings)
-    ground, faces = swept.ground, []
+    ground, faces, held = swept.ground, [], []
     tolerance, evidence = settings.ground_tolerance_m, settings.stop_evidence_pixels
     for stop in swept.stops:
         band, face_mu, face_nu, face_z = stop.face.lookup(points[..., 0], points[..., 1])
@@ -291,6 +298,7 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
         bare = band & (np.abs(face_height) <= tolerance)
         if stop.held(settings) and face.sum() < evidence and bare.sum() >= evidence:
             ground = ground.plus(stop.ground)  # nothing stands before it: the ground it is on held it
+            held.append(stop)
         else:
             faces.append((face, face_mu, face_nu))
     on_path, mu, nu, path_z = ground.lookup(points[..., 0], points[..., 1])
@@ -302,7 +310,37 @@ def label_frame(frame: RgbdFrame, track: Track, settings: LabelSettings) -> Opti
         mu, nu = np.where(face, face_mu, mu), np.where(face, face_nu, nu)
         at_face |= face
     mask = usable & (on_path | at_face)
+    if held and settings.spread_radius_m > 0:
+        mu, nu, mask = spread_held_ground(np.asarray(frame.rgb), points, usable, mask, at_face, mu, nu, held, settings)
     pose = {"x": now["x"], "y": now["y"], "z": now["z"], "roll": now["roll"], "pitch": now["pitch"],
             "yaw": float(wrap_angle(now["yaw"]))}
     return FrameLabel(np.where(mask, mu, 0).astype(np.float32), np.where(mask, nu, 0).astype(np.float32),
                       mask, pose, float(t_end - t))
+
+
+def spread_held_ground(rgb: np.ndarray, points: np.ndarray, usable: np.ndarray, mask: np.ndarray,
+                       at_face: np.ndarray, mu: np.ndarray, nu: np.ndarray, held: list[Stop],
+                       settings: LabelSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Labels with the held stops' ground spread over the RGB segments it lies in (the module docstring)."""
+    tolerance = settings.ground_tolerance_m
+    is_held = np.zeros(mask.shape, bool)
+    held_mu, held_nu = np.zeros(mask.shape), np.zeros(mask.shape)
+    near = np.zeros(mask.shape, bool)
+    for stop in held:
+        covered, stop_mu, stop_nu, stop_z = stop.ground.lookup(points[..., 0], points[..., 1])
+        on = covered & mask & ~at_face & (np.abs(points[..., 2] - stop_z) <= tolerance)
+        held_mu, held_nu = np.where(on, stop_mu, held_mu), np.where(on, stop_nu, held_nu)
+        is_held |= on
+        near |= np.hypot(points[..., 0] - stop.x, points[..., 1] - stop.y) <= settings.spread_radius_m
+    if not is_held.any():
+        return mu, nu, mask
+    segments = felzenszwalb(rgb, scale=settings.spread_scale, sigma=0.8, min_size=settings.spread_min_size)
+    n = int(segments.max()) + 1
+    held_n = np.bincount(segments[is_held], minlength=n)
+    labeled_n = np.bincount(segments[mask], minlength=n)
+    spreads = (held_n >= settings.stop_evidence_pixels) & (held_n >= settings.spread_min_share * labeled_n)
+    safe = np.maximum(held_n, 1)
+    segment_mu = np.bincount(segments[is_held], weights=held_mu[is_held], minlength=n) / safe
+    segment_nu = np.bincount(segments[is_held], weights=held_nu[is_held], minlength=n) / safe
+    spread = spreads[segments] & usable & near & ~mask
+    return (np.where(spread, segment_mu[segments], mu), np.where(spread, segment_nu[segments], nu), mask | spread)

@@ -34,6 +34,17 @@ class LabelSettings(BaseModel):
     max_jump_m: float = Field(1.0, gt=0)  # a pose step longer than this ends a segment (episode reset)
     beyond_range_margin: float = Field(0.05, ge=0)  # relative: a no-return pixel is "beyond range" past (1 - this) x the farthest return
     label_beyond_range: bool = True  # pixels without a depth return whose ground hit lies beyond the sensor's range
+    # With spread_radius_m > 0, a held robot's ground label spreads over the image segment it lies in
+    # (Felzenszwalb and Huttenlocher's graph segmentation of the RGB frame), up to this far from where the
+    # robot was held: it sees the whole drift that trapped it, but drives only its edge. Off by default:
+    # at 3 m in the drifts worlds it quadrupled deep snow's labels but also put low labels on snow, and
+    # the model fine-tuned on them navigated no better (README, Learning).
+    spread_radius_m: float = Field(0.0, ge=0)
+    spread_scale: float = Field(200.0, gt=0)  # skimage.segmentation.felzenszwalb: larger, larger segments
+    spread_min_size: int = Field(50, ge=1)  # px: smallest segment
+    # a segment spreads only where the held ground is this share of its labelled pixels (ground the
+    # moving robot labelled firm in the same segment says the segment is not all of what held it)
+    spread_min_share: float = Field(0.5, ge=0, le=1)
 
 
 class DatasetSettings(BaseModel):

@@ -9,7 +9,7 @@ from services.learner import dataset, recording
 from services.learner.labels import Track, label_frame, split_tracks
 from services.learner.settings import DatasetSettings, LabelSettings
 
-from training_synthetic import Box, Scene, frame, ground_pixels, state, straight_run, write_recording
+from training_synthetic import Box, Patch, Scene, frame, ground_pixels, state, straight_run, write_recording
 
 
 def ideal(**overrides) -> LabelSettings:
@@ -154,10 +154,11 @@ def test_collision_face_gets_mu_near_zero_and_the_ground_at_its_foot_does_not():
 def test_a_robot_stopped_with_no_face_before_it_labels_the_ground_it_sank_in():
     """The same stop as against the wall (mu -> 0 at x = 2.0), on open ground: nothing stands at the
     stopped robot's front edge in the frame, so the ground under its leading half held it and gets
-    the low mu; its trailing half stands on the ground it drove over to get there."""
+    the low mu; its trailing half stands on the ground it drove over to get there. (Without spreading:
+    the next test spreads that label over the ground that looks the same.)"""
     scene = Scene()
     run = straight_run(lambda x: 0.0 if x >= 2.0 else 1.0, duration=12.0)
-    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0))
+    label = label_frame(frame(scene, 0.0, 0.0), track_of(*run), ideal(horizon_s=12.0, spread_radius_m=0))
     (uv, vis) = ground_pixels(scene, [(1.0, 0.0), (1.85, 0.0), (2.1, 0.0), (2.4, 0.0)], 0.0)
     (u0, v0), (u1, v1), (u2, v2), (u3, v3) = np.round(uv).astype(int)
     assert vis.all() and label.mask[v0, u0] and label.mask[v1, u1] and label.mask[v2, u2]
@@ -169,6 +170,44 @@ def test_a_robot_stopped_with_no_face_before_it_labels_the_ground_it_sank_in():
     standing = straight_run(lambda x: 0.0, duration=12.0)
     label = label_frame(frame(scene, 0.0, 0.0), track_of(*standing), ideal(horizon_s=12.0))
     assert label is None or not label.mask.any()
+
+
+def test_a_held_robots_ground_label_spreads_over_the_drift_it_saw_and_no_further():
+    """A drift (a white patch from x = 2 to 6, y within 1.5) holds the robot at its edge. The frame
+    taken on the approach sees the drift: its pixels within spread_radius_m (2 m) of where the robot
+    was held get the held mu; the grass around it, the drift beyond the radius and, with spreading off,
+    the drift beside the robot's strip stay unlabelled."""
+    scene = Scene(width=212, height=120, patches=[Patch((2.0, -1.5), (6.0, 1.5))])
+    run = straight_run(lambda x: 0.0 if x >= 2.0 else 1.0, duration=12.0)
+    shot = frame(scene, 0.0, 0.0)
+    held_x = float(run[1][-1])
+    near = [(held_x + 0.5, 0.5), (held_x + 1.0, -0.8), (held_x + 1.6, 0.0)]
+    far = [(held_x + 2.4, 0.0)]  # the drift beyond the 2 m radius
+    grass = [(held_x + 0.8, 1.7), (1.5, -0.6)]
+    (uv, vis) = ground_pixels(scene, near + far + grass, 0.0)
+    assert vis.all()
+    uv = np.round(uv).astype(int)
+    spread = label_frame(shot, track_of(*run), ideal(horizon_s=12.0, spread_radius_m=2.0))
+    alone = label_frame(shot, track_of(*run), ideal(horizon_s=12.0, spread_radius_m=0))
+    for u, v in uv[:3]:
+        assert spread.mask[v, u] and spread.mu[v, u] < 0.1
+        assert not alone.mask[v, u]
+    for u, v in uv[3:]:
+        assert not spread.mask[v, u]
+    # the labels the robot drove over are as without spreading
+    assert (spread.mu[alone.mask] == alone.mu[alone.mask]).all()
+
+
+def test_a_held_robots_label_does_not_spread_over_ground_it_drove_firm():
+    """Held where the ground looks the same as the firm ground it came over (a plain field): the
+    segment is mostly labelled firm, so the held label stays under the robot."""
+    scene = Scene(width=212, height=120, patches=[Patch((-5.0, -5.0), (20.0, 5.0), (80, 160, 70))])
+    run = straight_run(lambda x: 0.0 if x >= 2.0 else 1.0, duration=12.0)
+    shot = frame(scene, 0.0, 0.0)
+    spread = label_frame(shot, track_of(*run), ideal(horizon_s=12.0, spread_radius_m=3.0))
+    alone = label_frame(shot, track_of(*run), ideal(horizon_s=12.0, spread_radius_m=0))
+    assert (spread.mask == alone.mask).all() and (spread.mu == alone.mu).all()
+    assert (alone.mask & (alone.mu < 0.2)).sum() > 20  # it was held there all the same
 
 
 def test_an_estimate_that_dips_while_the_robot_crawls_on_is_no_stop():
@@ -265,3 +304,38 @@ def test_dataset_append_labels_only_new_recordings_and_names_unreadable_ones(tmp
     assert newest["mu"][newest["mask"]].mean() == pytest.approx(0.5, abs=0.01)  # run-b's label, under its own id
     with pytest.raises(ValueError, match="other settings"):
         dataset.build([b], data, settings.model_copy(update={"fps": 4.0}), progress=False, append=True)
+
+
+def test_dataset_build_spreads_held_labels_when_asked(tmp_path):
+    from deploy.cli import main
+
+    scene = Scene(width=212, height=120, patches=[Patch((2.0, -1.5), (6.0, 1.5))])
+    write_recording(tmp_path / "drift.mcap", scene, lambda x: 0.0 if x >= 2.0 else 1.0, duration=12.0, frame_hz=2.0)
+    built = {}
+    for radius in ("0", "2"):
+        out = tmp_path / f"spread{radius}"
+        assert main(["dataset", "build", str(tmp_path / "drift.mcap"), "-o", str(out), "--mu-lag", "0",
+                     "--spread-radius", radius, "--quiet"]) == 0
+        built[radius] = json.loads((out / "manifest.json").read_text())
+    assert built["0"]["settings"]["labels"]["spread_radius_m"] == 0
+    assert built["2"]["settings"]["labels"]["spread_radius_m"] == 2
+    low = {r: m["mu_histogram"][0] for r, m in built.items()}
+    assert low["2"] > 2 * low["0"] > 0  # the drift ahead, not only the strip the robot drove
+
+def test_a_dataset_built_before_a_label_setting_existed_takes_its_default_when_appended_to(tmp_path):
+    scene = Scene(width=96, height=64)
+    a, b = tmp_path / "run-a.mcap", tmp_path / "run-b.mcap"
+    write_recording(a, scene, mu_patch, duration=4.0)
+    write_recording(b, scene, lambda x: 0.5, duration=4.0)
+    settings = DatasetSettings(min_labeled_pixels=10, preview_frames=0)
+    data = tmp_path / "data"
+    dataset.build([a], data, settings, progress=False)
+    manifest = json.loads((data / "manifest.json").read_text())
+    for key in [k for k in manifest["settings"]["labels"] if k.startswith("spread_")]:
+        del manifest["settings"]["labels"][key]  # as a dataset written before spreading was
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    grown = dataset.build([b], data, settings, progress=False, append=True)
+    assert grown["recordings"] == ["run-a", "run-b"]
+    with pytest.raises(ValueError, match="other settings"):
+        dataset.build([b], data, settings.model_copy(update={"labels": LabelSettings(spread_radius_m=3.0)}),
+                      progress=False, append=True)

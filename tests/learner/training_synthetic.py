@@ -22,12 +22,22 @@ class Box:
 
 
 @dataclass
+class Patch:
+    """Ground of another look: the rectangle lo <= (x, y) < hi, drawn in one colour."""
+
+    lo: tuple[float, float]
+    hi: tuple[float, float]
+    color: tuple[int, int, int] = (245, 248, 255)
+
+
+@dataclass
 class Scene:
     width: int = 160
     height: int = 96
     hfov_deg: float = 69.0
     mount: tuple[float, float, float] = (0.17, 0.37, 0.4)  # forward, up, pitch_down
     boxes: list[Box] = field(default_factory=list)
+    patches: list[Patch] = field(default_factory=list)
 
     @property
     def camera(self) -> PinholeCamera:
@@ -61,6 +71,9 @@ def render(scene: Scene, x: float, y: float = 0.0, yaw: float = 0.0):
     hit_ground = origin + dirs * np.where(np.isfinite(t_ground), t_ground, 0)[..., None]
     checker = ((np.floor(hit_ground[..., 0] * 2) + np.floor(hit_ground[..., 1] * 2)) % 2).astype(bool)
     rgb[:] = np.where(checker[..., None], [70, 150, 60], [90, 170, 80]).astype(np.uint8)
+    for patch in scene.patches:
+        inside = ((hit_ground[..., :2] >= patch.lo) & (hit_ground[..., :2] < patch.hi)).all(-1)
+        rgb[inside & np.isfinite(t_ground)] = patch.color
     rgb[~np.isfinite(t_ground)] = (150, 190, 235)
     for box in scene.boxes:
         tb = _ray_box(origin, dirs, box)
