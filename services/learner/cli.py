@@ -125,8 +125,8 @@ def cmd_dataset_build(args) -> int:
     if missing:
         print(f"no such recording: {', '.join(missing)}")
         return 2
-    settings = DatasetSettings(fps=args.fps, labels=LabelSettings(horizon_s=args.horizon, mu_lag_s=args.mu_lag,
-                                                                          spread_radius_m=args.spread_radius))
+    labels = LabelSettings(horizon_s=args.horizon, mu_lag_s=args.mu_lag, spread_radius_m=args.spread_radius)
+    settings = DatasetSettings(fps=args.fps, labels=labels)
     try:
         m = build(paths, args.out, settings, progress=not args.quiet, append=args.append,
                   load=args.load or recording.load)

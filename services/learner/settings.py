@@ -38,7 +38,7 @@ class LabelSettings(BaseModel):
     # (Felzenszwalb and Huttenlocher's graph segmentation of the RGB frame), up to this far from where the
     # robot was held: it sees the whole drift that trapped it, but drives only its edge. Off by default:
     # at 3 m in the drifts worlds it quadrupled deep snow's labels but also put low labels on snow, and
-    # the model fine-tuned on them navigated no better (README, Learning).
+    # the model fine-tuned on them navigated worse (README, Learning).
     spread_radius_m: float = Field(0.0, ge=0)
     spread_scale: float = Field(200.0, gt=0)  # skimage.segmentation.felzenszwalb: larger, larger segments
     spread_min_size: int = Field(50, ge=1)  # px: smallest segment
