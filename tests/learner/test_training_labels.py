@@ -322,6 +322,7 @@ def test_dataset_build_spreads_held_labels_when_asked(tmp_path):
     low = {r: m["mu_histogram"][0] for r, m in built.items()}
     assert low["2"] > 2 * low["0"] > 0  # the drift ahead, not only the strip the robot drove
 
+
 def test_a_dataset_built_before_a_label_setting_existed_takes_its_default_when_appended_to(tmp_path):
     scene = Scene(width=96, height=64)
     a, b = tmp_path / "run-a.mcap", tmp_path / "run-b.mcap"
