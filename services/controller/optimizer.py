@@ -27,7 +27,8 @@ from services.controller.cost_to_go import CostToGo, along, time_to_goal
 from services.controller.critics import CostToGo as CostToGoCritic, CriticInput, Reference, build_critics
 from services.controller.maps import GridMuMap, MapMemory, MuMap, footprint_ring, map_from_message, paint_avoided
 from services.controller.motion import Rollouts, limit_controls, rollout
-from services.controller.rollout_cost import available as fused_available, fused_weights, rollout_cost
+from services.controller.rollout_cost import Sampling, available as fused_available, fused_weights, rollout_cost, \
+    sample_cost
 from services.controller.settings import ControllerSettings
 
 
@@ -46,16 +47,26 @@ class PlanResult:
     stalled: str = ""  # why the robot has stalled short of the goal (MppiOptimizer._stall); "" while it has not
 
 
-def _interpolation_matrix(steps: int, every: int) -> np.ndarray:
-    """[knots, steps] weights that interpolate knot values linearly onto every step."""
+def _knots_between(steps: int, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """For every step, the two noise knots it lies between [steps, 2] and their linear weights [steps, 2]."""
     knots = math.ceil((steps - 1) / every) + 1
-    W = np.zeros((knots, steps))
+    pairs, shares = np.zeros((steps, 2), np.int32), np.zeros((steps, 2), np.float32)
     for t in range(steps):
         k, frac = divmod(t, every)
         if k + 1 < knots:
-            W[k, t], W[k + 1, t] = 1.0 - frac / every, frac / every
+            pairs[t], shares[t] = (k, k + 1), (1.0 - frac / every, frac / every)
         else:
-            W[k, t] = 1.0
+            pairs[t], shares[t] = (k, k), (1.0, 0.0)
+    return pairs, shares
+
+
+def _interpolation_matrix(steps: int, every: int) -> np.ndarray:
+    """[knots, steps] weights that interpolate knot values linearly onto every step."""
+    pairs, shares = _knots_between(steps, every)
+    W = np.zeros((int(pairs.max()) + 1, steps))
+    for t, ((a, b), (wa, wb)) in enumerate(zip(pairs, shares)):
+        W[a, t] += wa
+        W[b, t] += wb
     return W
 
 
@@ -95,6 +106,7 @@ class MppiOptimizer:
         f32 = dict(device=self.device, dtype=torch.float32)
         self.sigma = torch.tensor([s.sigma_v, s.sigma_omega], **f32).view(2, 1, 1)
         self.knots_to_steps = torch.tensor(_interpolation_matrix(self.T, s.noise_knot_every), **f32)
+        self.knots_between = [torch.from_numpy(a) for a in _knots_between(self.T, s.noise_knot_every)]
         S = _savgol_matrix(self.T, s.savgol_window, s.savgol_order)
         self.smoother = None if S is None else torch.tensor(S.T, **f32)
         self.dv = None if s.accel_max is None else s.accel_max * s.dt
@@ -297,14 +309,18 @@ class MppiOptimizer:
         U = torch.cat((self.U[:, 1:], self.U[:, -1:]), 1)
         # Smooth noise: Gaussian knots every few steps, linearly interpolated: [2, T, K].
         knots = torch.randn(2, self.knots_to_steps.shape[0], K, device=self.device, generator=self.generator)
-        eps = (knots if s.noise_knot_every == 1 else torch.matmul(self.knots_to_steps.T, knots)).mul_(self.sigma)
-        V = limit_controls(eps.add_(U.unsqueeze(-1)), self.u_last, s.v_min, s.v_max, s.omega_max, self.dv, self.domega)
-        eps = V - U.unsqueeze(-1)  # the noise that survived the limits
-
-        cost = self._cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
-        if s.control_cost_gamma > 0:
-            precision_weighted = (U / self.sigma[:, :, 0] ** 2).view(1, 2 * T)
-            cost.add_(torch.mm(precision_weighted, eps.view(2 * T, K))[0], alpha=s.control_cost_gamma)
+        # The MPPI control cost gamma U^T Sigma^-1 eps, as weights of the noise eps: [2, T].
+        precision = s.control_cost_gamma * U / self.sigma[:, :, 0] ** 2
+        if self.fused:
+            V, cost = self._sampled_cost(knots, U, precision, yaw0, mu_map, origin, nu, mu_now, reference)
+        else:
+            eps = (knots if s.noise_knot_every == 1 else torch.matmul(self.knots_to_steps.T, knots)).mul_(self.sigma)
+            V = limit_controls(eps.add_(U.unsqueeze(-1)), self.u_last, s.v_min, s.v_max, s.omega_max, self.dv,
+                               self.domega)
+            eps = V - U.unsqueeze(-1)  # the noise that survived the limits
+            cost = self._cost(V, yaw0, mu_map, origin, nu, mu_now, reference)
+            if s.control_cost_gamma > 0:
+                cost += torch.mm(precision.view(1, 2 * T), eps.view(2 * T, K))[0]
 
         best = int(torch.argmin(cost))
         weights = torch.softmax((cost[best] - cost) / s.temperature, 0)
@@ -352,6 +368,22 @@ class MppiOptimizer:
             return f"oscillating in place ({path:.2f} m driven, {turned:.2f} rad turned, no net motion)"
         return f"standing still {s.stall_window_s:.0f} s short of the goal: no sample costs less than standing"
 
+    def _sampled_cost(self, knots, U, precision, yaw0, mu_map, origin, nu, mu_now, reference):
+        """(V, its cost [K]): the fused pass draws V from the knots around U within the limits, as
+        limit_controls, and scores it with every critic and the control cost; the cost to go in torch."""
+        s = self.settings
+        sampling = Sampling(knots, *self.knots_between, U.contiguous(), precision.contiguous(),
+                            (s.sigma_v, s.sigma_omega), (s.v_min, -s.omega_max), (s.v_max, s.omega_max),
+                            (self.dv, self.domega), tuple(float(u) for u in self.u_last))
+        V, cost, ends = sample_cost(sampling, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius,
+                                    self.v_bound, reference, fused_weights(s, reference), self.threads)
+        return V, self._with_cost_to_go(cost, ends, reference, nu)
+
+    def _with_cost_to_go(self, cost, ends, reference, nu) -> torch.Tensor:
+        if self.settings.q_cost_to_go > 0 and reference.seconds is not None:
+            cost += self.cost_to_go.of(ends[0], ends[1], ends[2], reference, nu)
+        return cost
+
     def _cost(self, V, yaw0, mu_map, origin, nu, mu_now, reference) -> torch.Tensor:
         """The cost of V's rollouts over every critic [K]: fused on the CPU, else the torch reference;
         the cost to go from the last states in torch either way."""
@@ -359,9 +391,7 @@ class MppiOptimizer:
         if self.fused:
             _, cost, ends = rollout_cost(V, yaw0, mu_map, origin, nu, self.dt, mu_now, s.near_field_radius,
                                          self.v_bound, reference, fused_weights(s, reference), self.threads, keep=False)
-            if s.q_cost_to_go > 0 and reference.seconds is not None:
-                cost += self.cost_to_go.of(ends[0], ends[1], ends[2], reference, nu)
-            return cost
+            return self._with_cost_to_go(cost, ends, reference, nu)
         inputs = CriticInput(self._rollout(V, yaw0, mu_map, origin, nu, mu_now, reference), V, reference)
         cost = self.critics[0](inputs)
         for critic in self.critics[1:]:

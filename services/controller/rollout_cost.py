@@ -1,12 +1,13 @@
 """Rollouts and their cost in one fused pass on the CPU (rollout_cost.c, built with the system's C compiler).
 
-The eager path, motion.rollout then the critics, runs a few dozen small torch operations per step
-(a projective divide, a grid_sample, the near-field fill, the updates): at K = 4096 that is most of
-an iteration, in per-operation overhead and memory traffic. What does not depend on position
-(headings, their cosine and sine, the displacements at mu = 1, for a map without nu) stays in
-torch, vectorized over every step; the sequential rest runs here, one sample at a time with its
-state in registers (the headings too when the map's nu makes them depend on position). torch.compile
-was tried first: unrolled over T = 30 steps, inductor took ~10 min to compile and ran slower than eager.
+The eager path, motion.limit_controls, motion.rollout then the critics, runs a few dozen small torch
+operations per step (a projective divide, a grid_sample, the near-field fill, the updates): at
+K = 4096 that is most of an iteration, in per-operation overhead and memory traffic. Here each
+sample goes through its whole horizon at once, its state in L1: the controls (drawn from the
+optimizer's noise knots within the limits, `sample_cost`, or given, `rollout_cost`), the headings,
+the lookups, the positions and every critic's cost. Only the noise itself comes from torch (its
+seeded generator). torch.compile was tried first: unrolled over T = 30 steps, inductor took ~10 min
+to compile and ran slower than eager.
 
 The library is compiled once per source (a hash in its name) into the user's cache and loaded with
 ctypes, which releases the GIL: samples are split across `threads` Python threads. Without a
@@ -28,6 +29,7 @@ import shutil
 import subprocess
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -35,7 +37,7 @@ import torch
 
 from services.controller.critics import Reference
 from services.controller.maps import MuMap
-from services.controller.motion import Rollouts, headings, near_field
+from services.controller.motion import Rollouts, near_field
 from services.controller.settings import ControllerSettings
 
 SOURCE = Path(__file__).with_name("rollout_cost.c")
@@ -50,6 +52,13 @@ class _Problem(ctypes.Structure):
                 ("always_near", ctypes.c_int), ("has_nu", ctypes.c_int), ("near_mu", ctypes.c_float),
                 ("near_r2", ctypes.c_float), ("ramp", ctypes.c_float), ("nu", ctypes.c_float),
                 ("dt", ctypes.c_float), ("yaw0", ctypes.c_float)]
+
+
+class _Sampling(ctypes.Structure):
+    _fields_ = [("knots", ctypes.c_void_p), ("share", ctypes.c_void_p), ("plan", ctypes.c_void_p),
+                ("precision", ctypes.c_void_p), ("knot", ctypes.c_void_p), ("knots_per_control", ctypes.c_int),
+                ("limited", ctypes.c_int * 2),
+                *((name, ctypes.c_float * 2) for name in ("sigma", "lo", "hi", "step", "last"))]
 
 
 def _cache_dir() -> Path:
@@ -111,6 +120,46 @@ def _ptr(t: Optional[torch.Tensor]):
     return None if t is None else ctypes.c_void_p(t.data_ptr())
 
 
+@dataclass
+class Sampling:
+    """How rollout_cost.c draws the controls around the plan (rollout_cost.c's Sampling, the
+    optimizer's noise, limits and control cost): knots [2, knots, K] standard normal; knot, share
+    [T, 2]: the two knots each step lies between and their weights; plan [2, T] (U); precision [2, T]
+    (gamma U / sigma^2); per control (v, omega): sigma, lo, hi, step (None: no limit on the change
+    per step) and last (the last command sent)."""
+
+    knots: torch.Tensor
+    knot: torch.Tensor
+    share: torch.Tensor
+    plan: torch.Tensor
+    precision: torch.Tensor
+    sigma: tuple[float, float]
+    lo: tuple[float, float]
+    hi: tuple[float, float]
+    step: tuple[Optional[float], Optional[float]]
+    last: tuple[float, float]
+
+    def native(self) -> _Sampling:
+        """The C struct, pointing into the tensors (which must outlive it), once they are checked:
+        rollout_cost.c reads through these pointers without bounds."""
+        T = self.plan.shape[1]
+        shapes = {"knots": (2, self.knots.shape[1], self.knots.shape[2]), "knot": (T, 2), "share": (T, 2),
+                  "plan": (2, T), "precision": (2, T)}
+        for name, shape in shapes.items():
+            t = getattr(self, name)
+            dtype = torch.int32 if name == "knot" else torch.float32
+            if tuple(t.shape) != shape or t.dtype != dtype or not t.is_contiguous() or t.device.type != "cpu":
+                raise ValueError(f"Sampling.{name}: {dtype} {list(shape)} contiguous on the CPU, not {t.dtype} "
+                                 f"{list(t.shape)}")
+        if int(self.knot.min()) < 0 or int(self.knot.max()) >= self.knots.shape[1]:
+            raise ValueError(f"Sampling.knot: indices outside the {self.knots.shape[1]} knots")
+        tensors = [self.knots, self.share, self.plan, self.precision, self.knot]
+        pair = ctypes.c_float * 2
+        return _Sampling(*(t.data_ptr() for t in tensors), self.knots.shape[1],
+                         (ctypes.c_int * 2)(*(s is not None for s in self.step)), pair(*self.sigma), pair(*self.lo),
+                         pair(*self.hi), pair(*(math.inf if s is None else s for s in self.step)), pair(*self.last))
+
+
 def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
                  near_mu: float, near_radius: float, v_bound: Optional[float], reference: Reference,
                  weights: torch.Tensor, threads: int = 1,
@@ -118,14 +167,25 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
     """For controls [2, T, K] on the CPU: (motion.rollout(...) or None unless keep, the sum of the
     critics' costs [K] (build_critics'), the final states [3, K]: x_T, y_T relative to the origin, yaw_T)."""
     controls = controls.contiguous()
+    return _run(controls, None, yaw0, mu_map, origin_xy, nu, dt, near_mu, near_radius, v_bound, reference, weights,
+                threads, keep)
+
+
+def sample_cost(sampling: Sampling, yaw0: float, mu_map: Optional[MuMap], origin_xy, nu: float, dt: float,
+                near_mu: float, near_radius: float, v_bound: Optional[float], reference: Reference,
+                weights: torch.Tensor, threads: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Controls drawn as `sampling` says and scored in the same pass: (the controls [2, T, K], the
+    critics' costs plus the control cost [K], the final states [3, K])."""
+    T, K = sampling.plan.shape[1], sampling.knots.shape[2]
+    controls = torch.empty(2, T, K)
+    _, cost, ends = _run(controls, sampling, yaw0, mu_map, origin_xy, nu, dt, near_mu, near_radius, v_bound,
+                         reference, weights, threads, keep=False)
+    return controls, cost, ends
+
+
+def _run(controls, sampling, yaw0, mu_map, origin_xy, nu, dt, near_mu, near_radius, v_bound, reference, weights,
+         threads, keep):
     T, K = controls.shape[1:]
-    turns = mu_map is not None and mu_map.has_nu  # the headings depend on the lookups: rollout_cost.c turns
-    if turns:
-        given = [None] * 4
-        yaw, cos, sin = torch.empty(3, T + 1, K) if keep else [None] * 3
-    else:
-        yaw, cos, sin, dx, dy = headings(controls, yaw0, nu, dt)
-        given = [dx, dy, cos, sin]
     r2, ramp, always_near = near_field(near_radius, T, dt, v_bound)
     if mu_map is None:
         texels, h, (rows, cols) = None, torch.eye(3), (0, 0)
@@ -133,15 +193,15 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
         texels, rows, cols = mu_map.texels, *mu_map.shape
         h = torch.tensor(mu_map.ground_to_grid(origin_xy), dtype=torch.float32)
     near = near_radius > 0  # without a near field, rollout_cost.c's fill is 0 (near_mu = 0)
+    turns = mu_map is not None and mu_map.has_nu
     problem = _Problem(T, K, rows, cols, always_near, turns, near_mu if near else 0.0, r2 if near else 0.0, ramp,
                        nu, dt, yaw0)
-    x, y, mu, footprint_mu, deficit = torch.empty(5, T + 1, K) if keep else [None] * 5
-    turned = [yaw, cos, sin] if turns else [None] * 3
+    planes = torch.empty(8, T + 1, K) if keep else [None] * 8
     cost, ends = torch.empty(K), torch.empty(3, K)
     ref = reference.xy.contiguous()
-    fixed = [ctypes.byref(problem)]
-    arrays = [_ptr(a) for a in (*given, controls[0], controls[1], texels, h, ref, weights, x, y, *turned, mu,
-                                footprint_mu, deficit, cost, ends)]
+    native = None if sampling is None else sampling.native()  # alive until the passes return
+    fixed = [ctypes.byref(problem), None if native is None else ctypes.byref(native)]
+    arrays = [_ptr(a) for a in (controls[0], controls[1], texels, h, ref, weights, *planes, cost, ends)]
     lib = _library()
 
     def run(k0: int, k1: int) -> None:
@@ -153,8 +213,7 @@ def rollout_cost(controls: torch.Tensor, yaw0: float, mu_map: Optional[MuMap], o
     else:
         for f in [_pool(threads).submit(run, a, b) for a, b in zip(bounds[:-1], bounds[1:])]:
             f.result()
-    if not turns:  # the last heading is torch's
-        ends[2] = yaw[-1]
     if not keep:
         return None, cost, ends
+    x, y, yaw, cos, sin, mu, footprint_mu, deficit = planes
     return Rollouts(x, y, yaw, cos, sin, mu, footprint_mu, deficit), cost, ends

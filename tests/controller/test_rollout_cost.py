@@ -8,9 +8,9 @@ import torch
 from services.controller.bench import GOAL, START, bench_map
 from services.controller.critics import CriticInput, Reference, build_critics
 from services.controller.maps import GridMuMap, footprint_ring
-from services.controller.motion import rollout
-from services.controller.optimizer import MppiOptimizer
-from services.controller.rollout_cost import available, fused_weights, rollout_cost
+from services.controller.motion import limit_controls, rollout
+from services.controller.optimizer import MppiOptimizer, _interpolation_matrix, _knots_between
+from services.controller.rollout_cost import Sampling, available, fused_weights, rollout_cost, sample_cost
 from services.controller.settings import ControllerSettings
 
 pytestmark = pytest.mark.skipif(not available(torch.device("cpu")), reason="no C compiler for rollout_cost.c")
@@ -93,6 +93,45 @@ def test_a_map_whose_nu_is_the_scalar_scores_as_one_without_nu():
     torch.testing.assert_close(ends_b, ends_a, atol=1e-5, rtol=0)
 
 
+def test_a_turn_past_the_series_takes_the_heading_itself():
+    """The pass rotates cos and sin by each step's turn through a series exact to 1 rad; past that, as
+    here (1.5 rad a step), it takes cosf and sinf of yaw, so the rollout still matches torch's headings."""
+    V = torch.stack([torch.full((6, 4), 0.5), torch.tensor([1.5, -1.5, 0.2, 3.0]).repeat(6, 1)])
+    reference = Reference.toward((1.0, 0.0), 6, 1.0, 1.0, "cpu")
+    expected = rollout(V, 0.3, None, (0.0, 0.0), 1.0, 1.0)
+    got, _, _ = rollout_cost(V, 0.3, None, (0.0, 0.0), 1.0, 1.0, 1.0, 0.0, 1.0, reference,
+                             fused_weights(SETTINGS, reference))
+    for name in ("x", "y", "yaw", "cos", "sin"):
+        torch.testing.assert_close(getattr(got, name), getattr(expected, name), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("mu_map", [IMAGE_MAP, NU_MAP, None], ids=["image", "grid-nu", "none"])
+@pytest.mark.parametrize("steps", [(0.15, 0.3), (None, None)], ids=["limited", "unlimited"])
+@pytest.mark.parametrize("every", [3, 1])
+def test_the_pass_samples_as_limit_controls_and_scores_as_given(mu_map, steps, every):
+    """sample_cost's controls are limit_controls' from the same knots, and their cost is rollout_cost's
+    over them plus the MPPI control cost."""
+    T, K, sigma, last, lo, hi = SETTINGS.horizon, 300, (0.3, 0.6), (0.4, -0.2), (-0.2, -1.5), (1.0, 1.5)
+    knots = torch.randn(2, len(_interpolation_matrix(T, every)), K, generator=torch.Generator().manual_seed(5))
+    U = torch.stack([torch.linspace(0.2, 0.9, T), torch.linspace(-0.5, 0.4, T)])
+    precision = 0.015 * U / torch.tensor(sigma).view(2, 1) ** 2
+    reference = Reference.toward(GOAL, T, SETTINGS.dt, 1.0, "cpu")
+    scene = (0.4, mu_map, (0.2, -0.1), 0.9, SETTINGS.dt, 0.7, 1.2, 1.0, reference, fused_weights(SETTINGS, reference))
+    sampling = Sampling(knots, *(torch.from_numpy(a) for a in _knots_between(T, every)), U, precision, sigma, lo, hi,
+                        steps, last)
+    V, cost, ends = sample_cost(sampling, *scene, threads=2)
+
+    W = torch.tensor(_interpolation_matrix(T, every), dtype=torch.float32)
+    noise = torch.matmul(W.T, knots) * torch.tensor(sigma).view(2, 1, 1)
+    expected = limit_controls(noise + U.unsqueeze(-1), torch.tensor(last), lo[0], hi[0], hi[1], *steps)
+    torch.testing.assert_close(V, expected, atol=1e-5, rtol=0)
+    assert not torch.equal(V[1], (noise + U.unsqueeze(-1))[1]), "the limits bind somewhere"
+    _, given, given_ends = rollout_cost(V, *scene)
+    control = (precision.view(1, 2 * T) @ (V - U.unsqueeze(-1)).view(2 * T, K))[0]
+    torch.testing.assert_close(cost, given + control, rtol=1e-5, atol=1e-5)
+    assert torch.equal(ends, given_ends)
+
+
 @pytest.mark.parametrize("mu_map", [IMAGE_MAP, NU_MAP], ids=["image", "grid-nu"])
 def test_threads_split_the_samples_without_changing_the_result(mu_map):
     V = controls(1000)
@@ -130,3 +169,16 @@ def test_the_cost_only_pass_scores_as_the_full_one(mu_map):
     assert full is not None and none is None
     assert torch.equal(cost, cost_only) and torch.equal(ends, ends_only)
     assert torch.equal(ends, torch.stack((full.x[-1], full.y[-1], full.yaw[-1])))
+
+
+def test_a_sampling_the_pass_cannot_read_safely_is_refused():
+    T, K = SETTINGS.horizon, 64
+    knot, share = (torch.from_numpy(a) for a in _knots_between(T, 3))
+    good = dict(knots=torch.zeros(2, 11, K), knot=knot, share=share, plan=torch.zeros(2, T),
+                precision=torch.zeros(2, T), sigma=(0.3, 0.6), lo=(0.0, -1.0), hi=(1.0, 1.0), step=(None, None),
+                last=(0.0, 0.0))
+    Sampling(**good).native()
+    for bad in ({"knots": torch.zeros(2, 3, K)}, {"knot": knot.long()}, {"plan": torch.zeros(T, 2).T},
+                {"precision": torch.zeros(2, T - 1)}):
+        with pytest.raises(ValueError, match="Sampling"):
+            Sampling(**{**good, **bad}).native()

@@ -27,9 +27,10 @@ def world(situation: str, index: int = 0) -> traps.World:
 
 @pytest.mark.parametrize("situation", ["ridge", "slow_goal"])
 def test_the_old_controller_stands_still_there_without_a_word(situation):
-    m = traps.run_mission(world(situation), settings(**traps.BASELINE))
-    assert not m.reached, m
-    assert m.stalls_silent > 0 and m.stalls_reported == 0
+    """In two worlds: in one of them it may creep about rather than stand, as its noise draws fall."""
+    missions = [traps.run_mission(world(situation, i), settings(**traps.BASELINE)) for i in range(2)]
+    assert not any(m.reached for m in missions), missions
+    assert sum(m.stalls_silent for m in missions) > 0 and sum(m.stalls_reported for m in missions) == 0
 
 
 @pytest.mark.parametrize("situation", [name for name in traps.SITUATIONS if name != "deep_snow"])  # its own test below
