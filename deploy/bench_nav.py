@@ -10,10 +10,12 @@ for its episodes perception is stopped and the benchmark itself republishes `tru
 started again for the next method that needs it. Success: within 1 m of the goal inside the time
 limit, no collision and not stuck.
 
-Each method's missions run at their own sim real-time factor (named in the episode request): TravNet
-needs the sim at half real time to keep up on a 2-core CPU, the baselines' perception does not.
-Results are in sim seconds, so the pace changes how long the benchmark takes, not what it measures,
-as long as every service keeps up (the sim reports `degraded` when it cannot hold its pace).
+Each method's missions run at their own sim real-time factor (named in the episode request): real
+time for every method by default, which the whole stack keeps up with on a 2-core CPU with
+AVX-512 VNNI (`wayfast bench stack`); on a slower computer, `--rtf wayfast=0.5` gives TravNet the
+time it needs. Results are in sim seconds, so the pace changes how long the benchmark takes, not
+what it measures, as long as every service keeps up (the sim reports `degraded` when it cannot hold
+its pace).
 """
 from __future__ import annotations
 
@@ -40,7 +42,7 @@ from deploy.mission import MissionResult, plot_missions, run_mission, wait_for_p
 # The model id of each method's maps: perception's models, and the benchmark's own truth relay.
 METHOD_MODELS = {"wayfast": "default", "geometric": "geometric", "blind": "blind", "oracle": oracle.MODEL_ID}
 # Sim real-time factor per method: what the whole stack keeps up with on a 2-core CPU.
-METHOD_RTF = {"wayfast": 0.5, "geometric": 1.0, "blind": 1.0, "oracle": 1.0}
+METHOD_RTF = {"wayfast": 1.0, "geometric": 1.0, "blind": 1.0, "oracle": 1.0}
 PERCEPTION = "perception"
 
 
